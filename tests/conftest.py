@@ -1,0 +1,29 @@
+"""Shared fixtures: the path to ../shared/data, skipped (or failed when SLAMSCALE_REQUIRE_SHARED=1) if absent."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
+
+
+def shared_path(*parts: str) -> Path:
+    """Path under ../shared/data; skips the test when absent, or fails it when SLAMSCALE_REQUIRE_SHARED=1."""
+    path = SHARED_DATA.joinpath(*parts)
+    if not path.exists():
+        message = f"shared data not found: {path}"
+        if os.environ.get("SLAMSCALE_REQUIRE_SHARED") == "1":
+            pytest.fail(message + " (SLAMSCALE_REQUIRE_SHARED=1)")
+        pytest.skip(message)
+    return path
+
+
+@pytest.fixture
+def rng():
+    import numpy as np
+
+    return np.random.default_rng(12345)
