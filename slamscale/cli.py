@@ -56,9 +56,12 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale calibrate samples.csv --model hyperbolic --out cal.json\n"
                               "SAMPLES.csv has the columns distance_mm,lens_position.")
     p.add_argument("samples", type=Path, help="CSV with columns distance_mm,lens_position")
-    p.add_argument("--model", required=True, help="model kind (see --help of slamscale.calibration.MODEL_NAMES)")
+    p.add_argument("--model", required=True,
+                   help="two-point | hyperbolic | hyperbolic-one-step | linear-dioptre | thin-lens-actuator")
     p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
     p.add_argument("--focal-length-mm", type=float, default=None, help="focal length (thin-lens models)")
+    p.add_argument("--position-sigma", type=float, default=None,
+                   help="expected lens-position noise (sets the robust loss scale and the monotonicity tolerance)")
     _add_common(p)
 
     p = sub.add_parser("dff", formatter_class=fmt, help="distance to the focused plane from a focus sweep",
@@ -77,6 +80,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--align", choices=("sim3", "se3"), default="sim3")
     p.add_argument("--max-difference-s", type=float, default=0.01, help="timestamp association tolerance")
     p.add_argument("--json", type=Path, default=None, help="also write the result as JSON")
+    p.add_argument("--keep-duplicate-timestamps", action="store_true",
+                   help="keep the first pose of a repeated timestamp instead of failing")
     _add_common(p)
 
     p = sub.add_parser("simulate", formatter_class=fmt, help="render a simulated recorded AR session",
@@ -116,6 +121,8 @@ def cmd_calibrate(args) -> int:
     kwargs = {}
     if args.focal_length_mm is not None:
         kwargs["focal_length_mm"] = args.focal_length_mm
+    if args.position_sigma is not None:
+        kwargs["position_sigma"] = args.position_sigma
     fit = calibration.fit_calibration(args.model, distances, positions, **kwargs)
     calibration.save_calibration(fit.model, args.out)
     print(fit.report())
@@ -161,7 +168,20 @@ def cmd_dff(args) -> int:
     return 0
 
 
+def cmd_eval(args) -> int:
+    from slamscale.evaluation import format_table, run_eval
+    from slamscale.io_utils import write_json_atomic
+
+    result = run_eval(args.groundtruth, args.estimate, max_difference_s=args.max_difference_s, align=args.align,
+                      duplicates="keep_first" if args.keep_duplicate_timestamps else "error")
+    print(format_table(result))
+    if args.json is not None:
+        write_json_atomic(args.json, result.to_dict())
+    return 0
+
+
 COMMANDS: dict[str, Callable] = {
+    "eval": cmd_eval,
     "calibrate": cmd_calibrate,
     "dff": cmd_dff,
 }

@@ -10,6 +10,7 @@ Positions are in metres for metric trajectories and in map units for up-to-scale
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +23,7 @@ from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.io_utils import write_text_atomic
 
 __all__ = ["Trajectory"]
+logger = logging.getLogger(__name__)
 
 
 def _canonical_unit_quaternions(q: np.ndarray, tolerance: float, name: str) -> np.ndarray:
@@ -36,7 +38,7 @@ def _canonical_unit_quaternions(q: np.ndarray, tolerance: float, name: str) -> n
     return q / norms[:, None]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # holds arrays: compare fields explicitly
 class Trajectory:
     """Timestamped ``world_from_cam`` poses.
 
@@ -128,12 +130,19 @@ class Trajectory:
 
     # --- TUM file format ---------------------------------------------------------------------------------
     @classmethod
-    def read_tum(cls, path: str | Path, *, quaternion_tolerance: float = 1e-3) -> "Trajectory":
+    def read_tum(cls, path: str | Path, *, quaternion_tolerance: float = 1e-3,
+                 duplicates: str = "error") -> "Trajectory":
         """Read a TUM trajectory file. Malformed content raises DataFormatError naming the file and line.
+
+        A repeated timestamp is an error unless ``duplicates="keep_first"``, which keeps the first pose and logs a
+        warning (the published TUM fr2/desk ground truth repeats one timestamp with two different poses).
+        Backwards timestamps are always an error.
 
         Quaternions whose norm differs from one by at most ``quaternion_tolerance`` are normalised (files
         written with 4 decimals are off by ~1e-4); larger deviations are an error.
         """
+        if duplicates not in ("error", "keep_first"):
+            raise InvalidInputError(f"duplicates must be 'error' or 'keep_first', got {duplicates!r}")
         path = Path(path)
         try:
             text = path.read_text()
@@ -161,6 +170,9 @@ class Trajectory:
                 raise DataFormatError(
                     f"quaternion norm {norm:.6g} is not 1 (tolerance {quaternion_tolerance:g})", path, number
                 )
+            if rows and values[0] == rows[-1][0] and duplicates == "keep_first":
+                logger.warning("%s:%d: duplicate timestamp %s, keeping the first pose", path, number, fields[0])
+                continue
             if rows and values[0] <= rows[-1][0]:
                 kind = "duplicate" if values[0] == rows[-1][0] else "backwards"
                 raise DataFormatError(

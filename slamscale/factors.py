@@ -1,0 +1,183 @@
+"""GTSAM factors that put a DFF observation into any factor graph.
+
+Conventions: a ``gtsam.Pose3`` in a graph is world_from_cam (camera frame x right, y down, z forward); OpenCV,
+pycolmap and ``tracker.interfaces`` use cam_from_world (4, 4). Convert at the boundary with
+``pose3_from_cam_from_world`` / ``cam_from_world_from_pose3``. Depth is z in the camera frame. Distances in the graph
+are metres; DFF distances arrive in mm and go through ``slamscale.scale.metres_from_mm``.
+
+Jacobians follow GTSAM's Pose3 tangent convention: xi = (omega, v), retract(xi) = pose * Exp(xi), so a camera-frame
+point q = R^T (p - t) moves by dq = [q]x omega - v; d(R^T (p - t))/dp = R^T.
+
+Two forms of the paper's constraint:
+- ``focused_depth_factor``: the depth of a map point in the focused keyframe equals the DFF distance u.
+- ``two_point_distance_factor``: the distance between two focused-plane points equals s * pixel distance, with
+  s = u / f_px the scale unit of eq. (2) (s = h / h' with h = u tan(fov / 2), h' = half the image size in px).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Sequence
+
+import gtsam
+import numpy as np
+
+from slamscale._validate import finite_array, positive_float
+from slamscale.errors import InvalidInputError
+from slamscale.focused_plane import DffMetricObservation
+from slamscale.scale import metres_from_mm
+
+__all__ = [
+    "DffMetricObservation",
+    "cam_from_world_from_pose3",
+    "factors_for_observation",
+    "focused_depth_error",
+    "focused_depth_factor",
+    "metres_from_mm",
+    "metric_distance_between_pixels_m",
+    "pose3_from_cam_from_world",
+    "robust_noise",
+    "two_point_distance_error",
+    "two_point_distance_factor",
+    "two_point_factors_for_observation",
+]
+
+
+def pose3_from_cam_from_world(cam_from_world: np.ndarray) -> gtsam.Pose3:
+    """cam_from_world (4, 4) (OpenCV) -> gtsam.Pose3 world_from_cam (graph convention)."""
+    t = finite_array("cam_from_world", cam_from_world, (4, 4))
+    if not np.allclose(t[3], [0, 0, 0, 1]) or not np.allclose(t[:3, :3] @ t[:3, :3].T, np.eye(3), atol=1e-6):
+        raise InvalidInputError("cam_from_world must be a rigid (4, 4) transform with an orthonormal rotation")
+    r = t[:3, :3]
+    return gtsam.Pose3(gtsam.Rot3(r.T), -r.T @ t[:3, 3])
+
+
+def cam_from_world_from_pose3(world_from_cam: gtsam.Pose3) -> np.ndarray:
+    """gtsam.Pose3 world_from_cam -> cam_from_world (4, 4) float64."""
+    return np.asarray(world_from_cam.inverse().matrix(), dtype=np.float64)
+
+
+_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+
+
+def robust_noise(sigma: float, dim: int = 1, robust: bool = True, robust_k: float = 1.345,
+                 kernel: str = "huber") -> gtsam.noiseModel.Base:
+    """Isotropic Gaussian noise of ``sigma`` (same unit as the error), optionally wrapped in an m-estimator
+    (``kernel`` "huber" or "cauchy", ``robust_k`` in sigmas) so that one wrong reading is down-weighted instead of
+    wrecking the map. Huber bounds an outlier's influence; Cauchy (redescending) also shrinks it."""
+    base = gtsam.noiseModel.Isotropic.Sigma(dim, positive_float("sigma", sigma))
+    if not robust:
+        return base
+    if kernel not in _KERNELS:
+        raise InvalidInputError(f"kernel must be one of {sorted(_KERNELS)}, got {kernel!r}")
+    return gtsam.noiseModel.Robust.Create(_KERNELS[kernel].Create(positive_float("robust_k", robust_k)), base)
+
+
+def focused_depth_error(world_from_cam: gtsam.Pose3, point_world: np.ndarray, depth_m: float,
+                        jacobians: list | None = None) -> np.ndarray:
+    """Error z_cam - depth_m (1,); fills ``jacobians`` = [d/dpose (1, 6), d/dpoint (1, 3)] when given."""
+    r = world_from_cam.rotation().matrix()
+    t = world_from_cam.translation()
+    q = r.T @ (np.asarray(point_world, dtype=np.float64) - t)
+    if jacobians is not None:
+        jacobians[0] = np.array([[-q[1], q[0], 0.0, 0.0, 0.0, -1.0]])
+        jacobians[1] = r[:, 2].reshape(1, 3).copy()
+    return np.array([q[2] - depth_m])
+
+
+def focused_depth_factor(pose_key: int, point_key: int, depth_m: float, sigma_m: float, robust: bool = True,
+                         robust_k: float = 1.345, kernel: str = "huber") -> gtsam.CustomFactor:
+    """Factor: the depth (camera z) of the Point3 at ``point_key`` seen from the Pose3 (world_from_cam) at
+    ``pose_key`` equals ``depth_m`` with 1-sigma ``sigma_m``."""
+    depth = positive_float("depth_m", depth_m)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(this.keys()[0])
+        point = values.atPoint3(this.keys()[1])
+        return focused_depth_error(pose, point, depth, jacobians)
+
+    return gtsam.CustomFactor(robust_noise(sigma_m, 1, robust, robust_k, kernel), [pose_key, point_key], error)
+
+
+def two_point_distance_error(point_a: np.ndarray, point_b: np.ndarray, distance_m: float,
+                             jacobians: list | None = None) -> np.ndarray:
+    """Error |a - b| - distance_m (1,); fills ``jacobians`` = [d/da (1, 3), d/db (1, 3)] when given."""
+    diff = np.asarray(point_a, dtype=np.float64) - np.asarray(point_b, dtype=np.float64)
+    norm = float(np.linalg.norm(diff))
+    if jacobians is not None:
+        unit = diff / norm if norm > 1e-12 else np.zeros(3)
+        jacobians[0] = unit.reshape(1, 3)
+        jacobians[1] = -unit.reshape(1, 3)
+    return np.array([norm - distance_m])
+
+
+def two_point_distance_factor(point_key_a: int, point_key_b: int, distance_m: float, sigma_m: float,
+                              robust: bool = True, robust_k: float = 1.345, kernel: str = "huber") -> gtsam.CustomFactor:
+    """Factor: the distance between two map points (Point3) equals ``distance_m`` with 1-sigma ``sigma_m``."""
+    distance = positive_float("distance_m", distance_m)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        a = values.atPoint3(this.keys()[0])
+        b = values.atPoint3(this.keys()[1])
+        return two_point_distance_error(a, b, distance, jacobians)
+
+    return gtsam.CustomFactor(robust_noise(sigma_m, 1, robust, robust_k, kernel), [point_key_a, point_key_b], error)
+
+
+def metric_distance_between_pixels_m(pixel_a: Sequence[float], pixel_b: Sequence[float], focus_distance_mm: float,
+                                     focal_length_px: float | Sequence[float]) -> float:
+    """Eq. (2): metric distance between two points on the fronto-parallel focused plane at ``focus_distance_mm``.
+
+    The scale unit s = h[mm] / h'[px] = u tan(fov / 2) / (size_px / 2) = u / f_px (mm per pixel); the distance is
+    s times the pixel distance (per axis when fx != fy). ``focal_length_px``: f or (fx, fy), the effective focal
+    length at this focus (focus breathing).
+    """
+    a = finite_array("pixel_a", pixel_a, (2,))
+    b = finite_array("pixel_b", pixel_b, (2,))
+    u_m = metres_from_mm(positive_float("focus_distance_mm", focus_distance_mm))
+    f = np.atleast_1d(finite_array("focal_length_px", focal_length_px))
+    f = np.repeat(f, 2) if f.size == 1 else f
+    if f.size != 2 or np.any(f <= 0):
+        raise InvalidInputError(f"focal_length_px must be f or (fx, fy) > 0, got {focal_length_px!r}")
+    return float(np.linalg.norm((a - b) * u_m / f))
+
+
+def factors_for_observation(obs: DffMetricObservation, pose_key_fn: Callable[[int], int],
+                            point_key_fn: Callable[[int], int], robust: bool = True,
+                            robust_k: float = 1.345, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+    """One ``focused_depth_factor`` per point of ``obs``, each with sigma = ``obs.factor_sigma_mm`` in metres: the DFF
+    sigma (shared by the points, hence times sqrt(N)) combined with the point's possible deviation within the depth
+    of field."""
+    if not isinstance(obs, DffMetricObservation):
+        raise InvalidInputError(f"expected a DffMetricObservation, got {type(obs).__name__}")
+    depth_m = metres_from_mm(obs.distance_mm)
+    sigma_m = metres_from_mm(obs.factor_sigma_mm)
+    pose_key = pose_key_fn(obs.keyframe_id)
+    return [focused_depth_factor(pose_key, point_key_fn(pid), depth_m, sigma_m, robust, robust_k, kernel)
+            for pid in obs.point_ids]
+
+
+def two_point_factors_for_observation(obs: DffMetricObservation, point_key_fn: Callable[[int], int],
+                                      pixel_sigma_px: float = 1.0, robust: bool = True,
+                                      robust_k: float = 1.345, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+    """The paper's two-point form: one ``two_point_distance_factor`` per consecutive pair of points of ``obs``.
+
+    Needs ``obs.pixels_px`` and ``obs.focal_length_px``. Sigma of each distance d: hypot(d * sigma_u / u,
+    u / f * sqrt(2) * pixel_sigma_px), with sigma_u the per-point sigma (DFF and depth of field).
+    """
+    if obs.pixels_px is None or obs.focal_length_px is None:
+        raise InvalidInputError("two-point factors need obs.pixels_px and obs.focal_length_px")
+    positive_float("pixel_sigma_px", pixel_sigma_px)
+    u_m = metres_from_mm(obs.distance_mm)
+    rel = obs.point_sigma_mm / obs.distance_mm
+    f_mean = math.sqrt(obs.focal_length_px[0] * obs.focal_length_px[1])
+    out: list[gtsam.NonlinearFactor] = []
+    for i in range(len(obs.point_ids) - 1):
+        d = metric_distance_between_pixels_m(obs.pixels_px[i], obs.pixels_px[i + 1], obs.distance_mm,
+                                             obs.focal_length_px)
+        if d <= 0:
+            continue
+        sigma = math.hypot(d * rel, u_m / f_mean * math.sqrt(2.0) * pixel_sigma_px)
+        out.append(two_point_distance_factor(point_key_fn(obs.point_ids[i]), point_key_fn(obs.point_ids[i + 1]),
+                                             d, sigma, robust, robust_k, kernel))
+    return out

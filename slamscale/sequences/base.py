@@ -1,0 +1,153 @@
+"""The common interface of every recorded sequence (session folder, TUM RGB-D, EuRoC, video).
+
+A reader gives a :class:`Sequence`: ``camera`` (the calibrated, possibly distorted camera), ``len(seq)`` frames
+with ``timestamps_s`` (N,) strictly increasing, lazily loaded images, and optionally focus readings, a ground-truth
+trajectory (world_from_cam, metres), depth maps (metres) and lens data. ``image(i, undistort=True)`` returns the
+image remapped to the pinhole camera ``camera.without_distortion()`` (same K, no distortion).
+"""
+
+from __future__ import annotations
+
+import abc
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from slamscale._validate import positive_float
+from slamscale.camera import PinholeCamera
+from slamscale.camera_api import FocusReading
+from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.trajectory import Trajectory
+
+__all__ = ["LensInfo", "Sequence", "read_image_file"]
+
+
+@dataclass(frozen=True)
+class LensInfo:
+    """Lens and sensor data a recording may carry (for the thin-lens model): millimetres and micrometres."""
+
+    focal_length_mm: float
+    f_number: float
+    pixel_pitch_um: float
+
+    def __post_init__(self) -> None:
+        for name in ("focal_length_mm", "f_number", "pixel_pitch_um"):
+            object.__setattr__(self, name, positive_float(name, getattr(self, name)))
+
+    def to_mapping(self) -> dict[str, float]:
+        return {"focal_length_mm": self.focal_length_mm, "f_number": self.f_number,
+                "pixel_pitch_um": self.pixel_pitch_um}
+
+    @classmethod
+    def from_mapping(cls, data: Any, path: Path | None = None) -> "LensInfo":
+        keys = {"focal_length_mm", "f_number", "pixel_pitch_um"}
+        if not isinstance(data, dict) or set(data) != keys:
+            got = sorted(data) if isinstance(data, dict) else type(data).__name__
+            raise DataFormatError(f"lens must have exactly the keys {sorted(keys)}, got {got}", path)
+        try:
+            return cls(**data)
+        except InvalidInputError as exc:
+            raise DataFormatError(f"lens: {exc}", path) from None
+
+
+def read_image_file(path: Path, grey: bool, index_file: Path | None = None, line: int | None = None) -> np.ndarray:
+    """Read an 8-bit image (grey (H, W) or BGR (H, W, 3)); a missing or unreadable file is a DataFormatError."""
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataFormatError(f"cannot read image {path}", index_file or path, line)
+    return image
+
+
+class Sequence(abc.ABC):
+    """A recorded sequence. Subclasses set ``name``, ``camera`` and implement ``timestamps_s``, ``_read``."""
+
+    name: str
+    camera: PinholeCamera
+
+    def __init__(self) -> None:
+        self._undistort_maps: tuple[np.ndarray, np.ndarray] | None = None
+
+    @property
+    @abc.abstractmethod
+    def timestamps_s(self) -> np.ndarray:
+        """(N,) float64 frame timestamps, strictly increasing."""
+
+    @abc.abstractmethod
+    def _read(self, index: int, grey: bool) -> np.ndarray:
+        """The stored (distorted) image of frame ``index``."""
+
+    def __len__(self) -> int:
+        return int(self.timestamps_s.shape[0])
+
+    def _check_index(self, index: int) -> int:
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)):
+            raise InvalidInputError(f"frame index must be an integer, got {index!r}")
+        if not 0 <= int(index) < len(self):
+            raise InvalidInputError(f"frame index {index} out of range for {len(self)} frames of {self.name}")
+        return int(index)
+
+    def image(self, index: int, grey: bool = True, undistort: bool = True) -> np.ndarray:
+        """Frame ``index`` as uint8 (H, W) grey or (H, W, 3) BGR; undistorted to ``camera.without_distortion()``."""
+        index = self._check_index(index)
+        image = self._read(index, grey)
+        if image.shape[:2] != (self.camera.height_px, self.camera.width_px):
+            raise DataFormatError(f"frame {index} is {image.shape[1]}x{image.shape[0]}, the camera is "
+                                  f"{self.camera.width_px}x{self.camera.height_px}", self.name)
+        if not undistort or not self.camera.has_distortion:
+            return image
+        if self._undistort_maps is None:
+            self._undistort_maps = cv2.initUndistortRectifyMap(
+                self.camera.K, self.camera.dist_coeffs, None, self.camera.K, self.camera.size, cv2.CV_32FC1)
+        map_x, map_y = self._undistort_maps
+        return cv2.remap(image, map_x, map_y, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+
+    @property
+    def undistorted_camera(self) -> PinholeCamera:
+        return self.camera.without_distortion()
+
+    def focus(self, index: int) -> FocusReading | None:
+        """The focus reading of frame ``index``, or None when the recording has none."""
+        self._check_index(index)
+        return None
+
+    @property
+    def groundtruth(self) -> Trajectory | None:
+        """Ground-truth camera trajectory (world_from_cam, metres), or None."""
+        return None
+
+    def depth_m(self, index: int) -> np.ndarray | None:
+        """(H, W) float64 depth in metres (0 = no reading), or None when the recording has no depth."""
+        self._check_index(index)
+        return None
+
+    @property
+    def lens(self) -> LensInfo | None:
+        return None
+
+    def groundtruth_world_from_cam(self, index: int, max_difference_s: float = 0.02) -> np.ndarray | None:
+        """(4, 4) ground-truth world_from_cam nearest in time to frame ``index`` (within max_difference_s)."""
+        index = self._check_index(index)
+        gt = self.groundtruth
+        if gt is None or len(gt) == 0:
+            return None
+        t = self.timestamps_s[index]
+        k = int(nearest_indices(gt.timestamps_s, np.array([t]))[0])
+        if abs(gt.timestamps_s[k] - t) > max_difference_s:
+            return None
+        return gt.take([k]).world_from_cam()[0]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.name!r}, {len(self)} frames, {self.camera.width_px}x{self.camera.height_px})"
+
+
+def nearest_indices(reference_s: np.ndarray, query_s: np.ndarray) -> np.ndarray:
+    """For each query time, the index of the nearest reference time (reference increasing, non-empty)."""
+    ref = np.asarray(reference_s)
+    k = np.clip(np.searchsorted(ref, query_s), 1, max(len(ref) - 1, 1))
+    if len(ref) == 1:
+        return np.zeros(len(query_s), dtype=np.intp)
+    left = np.abs(ref[k - 1] - query_s) <= np.abs(ref[k] - query_s)
+    return np.where(left, k - 1, k).astype(np.intp)

@@ -1,0 +1,114 @@
+"""TUM RGB-D benchmark sequences: rgb.txt, depth.txt, groundtruth.txt and a camera.yaml.
+
+The benchmark download has no calibration file: write ``camera.yaml`` (keys width, height, fx, fy, cx, cy,
+distortion [k1, k2, p1, p2, k3], depth_scale) as documented in datasets/README.md. Depth maps are associated to
+colour frames by nearest timestamp within ``max_difference_s`` (TUM's tools use 20 ms); ``groundtruth`` is the
+full motion-capture trajectory (world_from_cam) and ``groundtruth_world_from_cam(i)`` the sample nearest frame i.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from slamscale.camera import PinholeCamera
+from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.sequences._yaml import read_simple_yaml
+from slamscale.sequences.base import Sequence, nearest_indices, read_image_file
+from slamscale.trajectory import Trajectory
+
+__all__ = ["TumRgbdSequence", "read_tum_rgbd", "read_tum_index"]
+
+
+def read_tum_index(path: Path, root: Path) -> tuple[np.ndarray, list[str]]:
+    """A TUM ``timestamp filename`` list (rgb.txt / depth.txt): checked columns, order and file existence."""
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"cannot read index: {exc}", path) from None
+    times: list[float] = []
+    names: list[str] = []
+    for number, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        fields = line.split()
+        if len(fields) != 2:
+            raise DataFormatError(f"expected 'timestamp filename', got {len(fields)} columns", path, number)
+        try:
+            t = float(fields[0])
+        except ValueError:
+            raise DataFormatError(f"non-numeric timestamp {fields[0]!r}", path, number) from None
+        if not math.isfinite(t):
+            raise DataFormatError("NaN or infinite timestamp", path, number)
+        if times and t <= times[-1]:
+            raise DataFormatError(f"timestamp {fields[0]} does not follow {times[-1]!r}", path, number)
+        if not (root / fields[1]).is_file():
+            raise DataFormatError(f"file {fields[1]!r} is missing", path, number)
+        times.append(t)
+        names.append(fields[1])
+    if not times:
+        raise DataFormatError("no entries", path)
+    return np.asarray(times), names
+
+
+def _camera_from_yaml(path: Path) -> tuple[PinholeCamera, float]:
+    if not path.is_file():
+        raise DataFormatError("camera.yaml missing: write it as documented in datasets/README.md", path)
+    data = read_simple_yaml(path)
+    try:
+        camera = PinholeCamera(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
+                               float(data["cx"]), float(data["cy"]), tuple(float(d) for d in data.get("distortion", [])))
+        depth_scale = float(data.get("depth_scale", 5000.0))
+    except KeyError as exc:
+        raise DataFormatError(f"missing key {exc}", path) from None
+    except (TypeError, ValueError, InvalidInputError) as exc:
+        raise DataFormatError(f"bad camera parameters: {exc}", path) from None
+    if not math.isfinite(depth_scale) or depth_scale <= 0:
+        raise DataFormatError(f"depth_scale must be > 0, got {depth_scale}", path)
+    return camera, depth_scale
+
+
+class TumRgbdSequence(Sequence):
+    def __init__(self, path: str | Path, max_difference_s: float = 0.02) -> None:
+        super().__init__()
+        self.path = Path(path)
+        self.name = self.path.name
+        self.camera, self.depth_scale = _camera_from_yaml(self.path / "camera.yaml")
+        self._timestamps, self._images = read_tum_index(self.path / "rgb.txt", self.path)
+        self._timestamps.setflags(write=False)
+        self._depth: list[str | None] = [None] * len(self._images)
+        if (self.path / "depth.txt").exists():
+            depth_t, depth_names = read_tum_index(self.path / "depth.txt", self.path)
+            k = nearest_indices(depth_t, self._timestamps)
+            ok = np.abs(depth_t[k] - self._timestamps) < max_difference_s
+            self._depth = [depth_names[j] if good else None for j, good in zip(k, ok)]
+        gt_path = self.path / "groundtruth.txt"
+        self._groundtruth = Trajectory.read_tum(gt_path) if gt_path.exists() else None
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        return self._timestamps
+
+    def _read(self, index: int, grey: bool) -> np.ndarray:
+        return read_image_file(self.path / self._images[index], grey, self.path / "rgb.txt")
+
+    @property
+    def groundtruth(self) -> Trajectory | None:
+        return self._groundtruth
+
+    def depth_m(self, index: int) -> np.ndarray | None:
+        name = self._depth[self._check_index(index)]
+        if name is None:
+            return None
+        raw = cv2.imread(str(self.path / name), cv2.IMREAD_UNCHANGED)
+        if raw is None or raw.dtype != np.uint16 or raw.ndim != 2:
+            raise DataFormatError("depth must be a 16-bit single-channel PNG", self.path / name)
+        return raw.astype(np.float64) / self.depth_scale
+
+
+def read_tum_rgbd(path: str | Path) -> TumRgbdSequence:
+    return TumRgbdSequence(path)

@@ -1,0 +1,149 @@
+"""A tiny geometric session simulator: metric landmarks, a keyframe trajectory, noisy pixel projections.
+
+Used by the mapping and scale tests and the scale-drift benchmark. Everything metric is in metres; poses are
+cam_from_world (4, 4) (OpenCV convention). The scene is a close-range desk: a fronto-parallel textured plane at
+``plane_depth_m`` (what the autofocus locks on) plus clutter at other depths, seen by a camera translating sideways
+and slightly forward while looking at the scene centre.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from slamscale.camera import PinholeCamera
+from slamscale.errors import InvalidInputError
+
+
+def rotation_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
+    """(3,) axis * angle (rad) -> (3, 3) rotation (Rodrigues)."""
+    r = np.asarray(rotvec, dtype=np.float64)
+    theta = float(np.linalg.norm(r))
+    if theta < 1e-15:
+        return np.eye(3)
+    k = r / theta
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * kx + (1 - np.cos(theta)) * kx @ kx
+
+
+def look_at_cam_from_world(centre_world: np.ndarray, target_world: np.ndarray) -> np.ndarray:
+    """cam_from_world (4, 4) of a camera at ``centre_world`` whose z axis points at ``target_world`` (y down ~ +y)."""
+    c = np.asarray(centre_world, dtype=np.float64)
+    z = np.asarray(target_world, dtype=np.float64) - c
+    z /= np.linalg.norm(z)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    r = np.vstack([x, y, z])  # rows: camera axes in world -> cam_from_world rotation
+    out = np.eye(4)
+    out[:3, :3] = r
+    out[:3, 3] = -r @ c
+    return out
+
+
+@dataclass(frozen=True)
+class GeometricSession:
+    """Ground truth of a simulated session (metres) and its noisy observations.
+
+    landmarks_world: (N, 3); cam_from_world: (K, 4, 4); observations[k]: point_id -> (x_px, y_px) noisy undistorted
+    pixels; plane_point_ids: ids of the landmarks on the focused plane.
+    """
+
+    camera: PinholeCamera
+    landmarks_world: np.ndarray
+    cam_from_world: np.ndarray
+    observations: tuple[dict[int, tuple[float, float]], ...]
+    plane_point_ids: tuple[int, ...]
+    plane_depth_m: float
+    pixel_sigma_px: float
+
+    @property
+    def n_keyframes(self) -> int:
+        return int(self.cam_from_world.shape[0])
+
+    def depths_in(self, keyframe_index: int, point_ids) -> np.ndarray:
+        """(M,) true depths (m) of ``point_ids`` in keyframe ``keyframe_index``."""
+        t = self.cam_from_world[keyframe_index]
+        p = self.landmarks_world[list(point_ids)]
+        return (p @ t[:3, :3].T + t[:3, 3])[:, 2]
+
+
+def simulate_session(
+    rng: np.random.Generator,
+    *,
+    n_keyframes: int = 8,
+    n_plane_points: int = 120,
+    n_clutter_points: int = 40,
+    plane_depth_m: float = 0.25,
+    baseline_m: float = 0.12,
+    pixel_sigma_px: float = 0.5,
+    clutter_depth_range: tuple[float, float] = (0.6, 1.8),
+    camera: PinholeCamera | None = None,
+) -> GeometricSession:
+    """Simulate a session. The first camera sits at the world origin looking down +z at the plane.
+    ``clutter_depth_range``: depths of the clutter points relative to ``plane_depth_m`` (keep it outside the depth
+    of field to have no clutter on the focused plane)."""
+    if n_keyframes < 2:
+        raise InvalidInputError(f"n_keyframes must be >= 2, got {n_keyframes}")
+    cam = camera or PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    half_w = plane_depth_m * 0.5 * cam.width_px / cam.fx_px * 0.8
+    half_h = plane_depth_m * 0.5 * cam.height_px / cam.fy_px * 0.8
+    plane = np.column_stack([
+        rng.uniform(-half_w, half_w, n_plane_points), rng.uniform(-half_h, half_h, n_plane_points),
+        np.full(n_plane_points, plane_depth_m),
+    ])
+    clutter_z = rng.uniform(clutter_depth_range[0] * plane_depth_m, clutter_depth_range[1] * plane_depth_m,
+                            n_clutter_points)
+    clutter = np.column_stack([
+        rng.uniform(-0.7, 0.7, n_clutter_points) * clutter_z * 0.5 * cam.width_px / cam.fx_px,
+        rng.uniform(-0.7, 0.7, n_clutter_points) * clutter_z * 0.5 * cam.height_px / cam.fy_px,
+        clutter_z,
+    ])
+    landmarks = np.vstack([plane, clutter])
+    target = np.array([0.0, 0.0, plane_depth_m])
+    poses = []
+    for k in range(n_keyframes):
+        a = k / (n_keyframes - 1)
+        centre = np.array([baseline_m * a, 0.02 * np.sin(np.pi * a), 0.04 * a])
+        t = look_at_cam_from_world(centre, target) if k else np.eye(4)
+        if k:
+            t[:3, :3] = rotation_from_axis_angle(rng.normal(0, 0.01, 3)) @ t[:3, :3]
+            t[:3, 3] = -t[:3, :3] @ centre
+        poses.append(t)
+    poses_arr = np.array(poses)
+    observations = []
+    for t in poses_arr:
+        pc = landmarks @ t[:3, :3].T + t[:3, 3]
+        obs: dict[int, tuple[float, float]] = {}
+        front = pc[:, 2] > 1e-3
+        px = np.full((len(landmarks), 2), np.nan)
+        px[front] = cam.project(pc[front])
+        noisy = px + rng.normal(0.0, pixel_sigma_px, px.shape) if pixel_sigma_px > 0 else px
+        inside = front & cam.contains(np.nan_to_num(px, nan=-1e9), margin_px=2.0)
+        for i in np.flatnonzero(inside):
+            obs[int(i)] = (float(noisy[i, 0]), float(noisy[i, 1]))
+        observations.append(obs)
+    return GeometricSession(cam, landmarks, poses_arr, tuple(observations), tuple(range(n_plane_points)),
+                            float(plane_depth_m), float(pixel_sigma_px))
+
+
+def initial_map_estimate(
+    session: GeometricSession,
+    rng: np.random.Generator,
+    *,
+    map_scale: float = 0.37,
+    rotation_noise_rad: float = 0.01,
+    translation_noise: float = 0.01,
+    point_noise: float = 0.02,
+) -> tuple[np.ndarray, np.ndarray]:
+    """A tracker-like initial map in map units = ``map_scale`` * metres, perturbed. Returns (cam_from_world
+    (K, 4, 4), points (N, 3)); noises are relative to the scene size (plane depth). The first pose stays exact."""
+    size = session.plane_depth_m * map_scale
+    poses = session.cam_from_world.copy()
+    poses[:, :3, 3] *= map_scale
+    for k in range(1, poses.shape[0]):
+        poses[k, :3, :3] = rotation_from_axis_angle(rng.normal(0, rotation_noise_rad, 3)) @ poses[k, :3, :3]
+        poses[k, :3, 3] += rng.normal(0, translation_noise * size, 3)
+    points = session.landmarks_world * map_scale + rng.normal(0, point_noise * size, session.landmarks_world.shape)
+    return poses, points

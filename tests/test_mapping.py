@@ -1,0 +1,159 @@
+"""Tests for tracker.mapping: batch LM and iSAM2 recover a simulated session's trajectory and metric scale."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from slamscale.errors import InvalidInputError
+from slamscale.focused_plane import select_focused_points
+from slamscale.lens import ThinLens
+from slamscale.sim.geometric import initial_map_estimate, simulate_session
+from tracker.interfaces import KeyframeData, MapPointData
+from tracker.mapping import BatchMapper, IncrementalMapper, IncrementalMapperConfig, MapperConfig, BatchMapperConfig
+
+LENS = ThinLens(5.2, 2.8)
+COC_MM = 0.005
+ROI = (220.0, 140.0, 200.0, 200.0)
+MAPPERS = [BatchMapper, IncrementalMapper]
+
+
+def _focus_distance_mm(session, k):
+    """What the autofocus measures: the median true depth of the plane landmarks seen inside the ROI."""
+    t = session.cam_from_world[k]
+    ids = [i for i in session.plane_point_ids if i in session.observations[k]]
+    px = np.array([session.observations[k][i] for i in ids])
+    inside = (px[:, 0] >= ROI[0]) & (px[:, 0] <= ROI[0] + ROI[2]) & (px[:, 1] >= ROI[1]) & (px[:, 1] <= ROI[1] + ROI[3])
+    return 1000.0 * float(np.median(session.depths_in(k, np.array(ids)[inside])))
+
+
+def _dff(session, k, poses0, points0, distance_mm, sigma_mm):
+    """The tracker's side: pick the focused-plane points in its own (map-unit) estimate of keyframe k."""
+    sel = select_focused_points(
+        keyframe_id=k, cam_from_world=poses0[k], points_world={i: points0[i] for i in session.observations[k]},
+        camera=session.camera, roi_px=ROI, distance_mm=distance_mm, sigma_mm=sigma_mm,
+        depth_of_field_mm=LENS.depth_of_field_mm(distance_mm, COC_MM))
+    assert sel.ok, sel.reason
+    return sel.observation
+
+
+def _run(mapper, session, poses0, points0, dff_at=(), dff_factor=None, sigma_mm=1.0, rng=None, dff_of=None):
+    """Feed the session keyframe by keyframe; a DFF observation of keyframe ``dff_of.get(k, k)`` arrives with each
+    keyframe k in ``dff_at``; ``dff_factor[k]`` multiplies its true focus distance (bias/outlier)."""
+    seen, states = set(), []
+    for k in range(session.n_keyframes):
+        new = [MapPointData(i, points0[i]) for i in session.observations[k] if i not in seen]
+        seen |= set(session.observations[k])
+        obs = []
+        if k in dff_at:
+            j = (dff_of or {}).get(k, k)
+            d = _focus_distance_mm(session, j) * (dff_factor or {}).get(k, 1.0)
+            if rng is not None:
+                d += rng.normal(0.0, sigma_mm)
+            obs = [_dff(session, j, poses0, points0, d, sigma_mm)]
+        states.append(mapper.add_keyframe(KeyframeData(k, k, 0.1 * k, poses0[k], session.observations[k]), new, obs))
+    return states
+
+
+def _scale_and_errors(session, state):
+    """(scale of the estimate w.r.t. truth, max camera-centre error m, median point error m). The first pose is
+    anchored at the true one, so no alignment is needed."""
+    ids = sorted(state.points_world)
+    est, true = np.array([state.points_world[i] for i in ids]), session.landmarks_world[ids]
+    scale = float(np.sum(est * true) / np.sum(true * true))
+    centre = lambda t: -t[:3, :3].T @ t[:3, 3]  # noqa: E731
+    cam_err = max(np.linalg.norm(centre(state.cam_from_world[k]) - centre(session.cam_from_world[k]))
+                  for k in state.cam_from_world)
+    return scale, cam_err, float(np.median(np.linalg.norm(est - true, axis=1)))
+
+
+@pytest.fixture
+def clean_session():
+    rng = np.random.default_rng(5)
+    session = simulate_session(rng, pixel_sigma_px=0.05, clutter_depth_range=(1.4, 2.0))  # no clutter in the DoF
+    poses0, points0 = initial_map_estimate(session, rng, map_scale=0.37)
+    return session, poses0, points0
+
+
+@pytest.fixture
+def noisy_session():
+    rng = np.random.default_rng(6)
+    session = simulate_session(rng, pixel_sigma_px=0.5)
+    poses0, points0 = initial_map_estimate(session, rng, map_scale=0.37)
+    return session, poses0, points0
+
+
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_recovers_scale_and_trajectory_nearly_noise_free(mapper_cls, clean_session):
+    session, poses0, points0 = clean_session
+    mapper = mapper_cls(session.camera)
+    states = _run(mapper, session, poses0, points0, dff_at=(0,))
+    scale, cam_err, pt_err = _scale_and_errors(session, states[-1])
+    assert mapper.is_metric
+    assert abs(scale - 1) < 0.002
+    assert cam_err < 1e-3 and pt_err < 1e-3
+
+
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_recovers_scale_with_noisy_pixels_and_dff(mapper_cls, noisy_session):
+    session, poses0, points0 = noisy_session
+    states = _run(mapper_cls(session.camera), session, poses0, points0, dff_at=(0, 3, 6), sigma_mm=2.0,
+                  rng=np.random.default_rng(1))
+    scale, cam_err, pt_err = _scale_and_errors(session, states[-1])
+    assert abs(scale - 1) < 0.03
+    assert cam_err < 0.01 and pt_err < 0.01
+
+
+def test_isam2_close_to_batch(noisy_session):
+    session, poses0, points0 = noisy_session
+    kw = dict(dff_at=(0, 3, 6), sigma_mm=2.0)
+    batch = _run(BatchMapper(session.camera), session, poses0, points0, rng=np.random.default_rng(1), **kw)[-1]
+    inc = _run(IncrementalMapper(session.camera), session, poses0, points0, rng=np.random.default_rng(1), **kw)[-1]
+    assert set(batch.points_world) == set(inc.points_world)
+    diffs = [np.linalg.norm(batch.points_world[i] - inc.points_world[i]) for i in batch.points_world]
+    assert np.median(diffs) < 5e-4
+    for k in batch.cam_from_world:
+        assert np.abs(batch.cam_from_world[k] - inc.cam_from_world[k]).max() < 2e-3
+
+
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_map_is_up_to_scale_until_dff_then_scale_comes_from_dff_only(mapper_cls, clean_session):
+    session, poses0, points0 = clean_session
+    mapper = mapper_cls(session.camera)
+    last = session.n_keyframes - 1
+    # a DFF reading of keyframe 0 (fronto-parallel plane), 10 % long, arriving only with the last keyframe
+    states = _run(mapper, session, poses0, points0, dff_at=(last,), dff_factor={last: 1.10}, dff_of={last: 0})
+    before, _, _ = _scale_and_errors(session, states[-2])
+    after, _, _ = _scale_and_errors(session, states[-1])
+    assert abs(before / 0.37 - 1) < 0.05  # still in the tracker's map units (gauge: first baseline)
+    assert after == pytest.approx(1.10, rel=0.003)  # the gauge factor is gone: DFF alone sets the scale
+
+
+@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+def test_wrong_dff_observation_is_down_weighted(kernel, clean_session):
+    session, poses0, points0 = clean_session
+    kw = dict(dff_at=(0, 2, 4, 7), dff_factor={7: 1.4})  # the last reading is 40 % long
+    plain = _run(BatchMapper(session.camera, BatchMapperConfig(MapperConfig(dff_robust=False))),
+                 session, poses0, points0, **kw)[-1]
+    robust = _run(BatchMapper(session.camera, BatchMapperConfig(MapperConfig(dff_kernel=kernel))),
+                  session, poses0, points0, **kw)[-1]
+    plain_err = abs(_scale_and_errors(session, plain)[0] - 1)
+    robust_err = abs(_scale_and_errors(session, robust)[0] - 1)
+    assert plain_err > 0.05
+    assert robust_err < 0.5 * plain_err
+
+
+def test_single_view_points_wait_and_bad_input_is_rejected(clean_session):
+    session, poses0, points0 = clean_session
+    mapper = IncrementalMapper(session.camera, IncrementalMapperConfig())
+    kf0 = KeyframeData(0, 0, 0.0, poses0[0], session.observations[0])
+    state = mapper.add_keyframe(kf0, [MapPointData(i, points0[i]) for i in session.observations[0]])
+    assert state.points_world == {} and set(state.cam_from_world) == {0}
+    with pytest.raises(InvalidInputError, match="already added"):
+        mapper.add_keyframe(kf0)
+    with pytest.raises(InvalidInputError, match="DffMetricObservation"):
+        mapper.add_keyframe(KeyframeData(1, 1, 0.1, poses0[1], session.observations[1]), (), [("not", "an obs")])
+    with pytest.raises(InvalidInputError, match="dff_kernel"):
+        MapperConfig(dff_kernel="l1")
+    with pytest.raises(InvalidInputError, match="PinholeCamera"):
+        BatchMapper("camera")

@@ -1,0 +1,151 @@
+"""Whole simulated sessions (AF hunt, lock, refocus, written format) and focus synthesis for real keyframes."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import shared_path
+from slamscale.camera_api import AfState, FocusUnit
+from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi
+from slamscale.sequences.session import read_session
+from slamscale.sim.actuator import ActuatorImperfections, ActuatorUnit
+from slamscale.sim.cameras import nokia_n900
+from slamscale.sim.session import (
+    KeyframeFocusStatus, SessionSimConfig, module_camera, simulate_session, synthesize_focus_at_keyframe,
+)
+from slamscale.sim.trajectories import look_at_world_from_cam
+from slamscale.trajectory import Trajectory
+
+IDEAL = SessionSimConfig(realistic_actuator=False)
+
+
+def _static_then_step(distances_m: list[float], seconds_each: float, fps: float = 30.0) -> Trajectory:
+    """Camera looking straight down at the box-free centre of the table, at each height in turn."""
+    mats, n = [], int(round(seconds_each * fps))
+    for h in distances_m:
+        wfc = np.eye(4)
+        wfc[:3, :3] = np.diag([1.0, -1.0, -1.0])
+        wfc[:3, 3] = (0.0, 0.0, h)
+        mats += [wfc] * n
+    return Trajectory.from_matrices(np.arange(len(mats)) / fps, np.stack(mats))
+
+
+def test_n900_camera_is_640x480():
+    camera, pitch_mm = module_camera(nokia_n900())
+    assert (camera.width_px, camera.height_px) == (640, 480)
+    assert pitch_mm == pytest.approx(nokia_n900().sensor.width_mm / 640)
+    assert camera.fx_px == pytest.approx(5.2 / pitch_mm)
+
+
+def test_session_reads_back_with_ground_truth(tmp_path):
+    out = tmp_path / "s"
+    summary = simulate_session(out, trajectory="orbit", duration_s=2.0, seed=2)
+    assert summary.n_frames == 61
+    seq = read_session(out)
+    assert len(seq) == 61
+    np.testing.assert_allclose(seq.timestamps_s, np.arange(61) / 30.0, atol=1e-12)
+    gt = seq.groundtruth
+    assert gt is not None and len(gt) == 61
+    depth = seq.depth_m(30)
+    assert depth.shape == (480, 640) and 0.08 < np.median(depth) < 0.5
+    # the ground truth pose and depth agree: the table point seen at the centre pixel lies on z = 0
+    wfc = seq.groundtruth_world_from_cam(30)
+    ray = wfc[:3, :3] @ np.array([(320 - seq.camera.cx_px) / seq.camera.fx_px,
+                                  (240 - seq.camera.cy_px) / seq.camera.fy_px, 1.0])
+    point = wfc[:3, 3] + depth[240, 320] * ray
+    assert abs(point[2]) < 1e-3 or point[2] > 0.04  # the table, or the top of a box
+    states = [seq.focus(i).af_state for i in range(len(seq))]
+    assert states[0] is AfState.SCANNING and AfState.LOCKED in states
+    assert seq.focus(0).unit is FocusUnit.MOTOR_COUNT
+    assert summary.n_scanning_frames == states.count(AfState.SCANNING)
+    assert seq.lens is not None and seq.lens.focal_length_mm == pytest.approx(5.2)
+
+
+def test_af_locks_near_the_centre_depth(tmp_path):
+    traj = _static_then_step([0.2], 1.5)
+    summary = simulate_session(tmp_path / "s", trajectory=traj, seed=3, config=IDEAL)
+    assert summary.n_hunts == 1 and len(summary.lock_positions) == 1
+    u = summary.lock_true_focus_distance_mm[0]
+    assert summary.lock_centre_distance_mm[0] == pytest.approx(200.0, abs=0.5)
+    near, far = nokia_n900().depth_of_field_mm(200.0)
+    assert near <= u <= far, (u, near, far)
+
+
+def test_refocus_when_the_distance_changes(tmp_path):
+    traj = _static_then_step([0.2, 0.12], 1.5)
+    summary = simulate_session(tmp_path / "s", trajectory=traj, seed=4, config=IDEAL)
+    assert summary.n_hunts == 2 and len(summary.lock_positions) == 2
+    assert summary.lock_frames[1] > 45  # after the step at frame 45
+    u2 = summary.lock_true_focus_distance_mm[1]
+    near, far = nokia_n900().depth_of_field_mm(120.0)
+    assert near <= u2 <= far, (u2, near, far)
+    assert summary.lock_positions[1] > summary.lock_positions[0]  # closer focus = larger VCM code
+    seq = read_session(tmp_path / "s")
+    states = [seq.focus(i).af_state for i in range(len(seq))]
+    assert AfState.SCANNING in states[46:]
+
+
+def test_session_rejects_bad_input(tmp_path):
+    with pytest.raises(InvalidInputError, match="camera module"):
+        simulate_session(tmp_path / "a", trajectory="orbit", duration_s=0.2, module="nikon")
+    (tmp_path / "exists").mkdir()
+    with pytest.raises(InvalidInputError, match="already exists"):
+        simulate_session(tmp_path / "exists", trajectory="orbit", duration_s=0.2)
+    with pytest.raises(InvalidInputError, match="roi_fraction"):
+        SessionSimConfig(roi_fraction=0.0)
+
+
+# --- focus for real keyframes ----------------------------------------------------------------------------
+
+
+def _ideal_unit():
+    return ActuatorUnit(nokia_n900().actuator, imperfections=ActuatorImperfections(
+        quantisation=False, hysteresis_units=0.0, gravity_offset_units=0.0, settling_jitter_units=0.0,
+        gain_spread=0.0, offset_spread_units=0.0, nonlinearity=0.0, nonlinearity_spread=0.0))
+
+
+def test_keyframe_focus_noise_free_is_the_thin_lens_position(rng):
+    depth = np.full((120, 160), 0.25)
+    depth[:10] = 0.0  # invalid readings are ignored
+    roi = Roi(40, 30, 80, 60)
+    out = synthesize_focus_at_keyframe(depth, roi, "n900", rng, unit=_ideal_unit(), lock_noise_units=0.0)
+    assert out.status is KeyframeFocusStatus.OK
+    assert out.true_distance_mm == pytest.approx(250.0)
+    assert out.lens_position == pytest.approx(nokia_n900().position_for_distance_mm(250.0), abs=1e-9)
+    assert out.reading.af_state is AfState.LOCKED and out.reading.value == out.lens_position
+    noisy = [synthesize_focus_at_keyframe(depth, roi, "n900", np.random.default_rng(i)).lens_position
+             for i in range(20)]
+    assert np.std(noisy) > 0.5 and abs(np.mean(noisy) - out.lens_position) < 25  # unit spread, hysteresis
+
+
+def test_keyframe_focus_without_depth_is_a_status(rng):
+    out = synthesize_focus_at_keyframe(np.zeros((50, 50)), Roi(10, 10, 20, 20), "n900", rng)
+    assert out.status is KeyframeFocusStatus.NO_VALID_DEPTH and math.isnan(out.lens_position)
+    with pytest.raises(InvalidInputError):
+        synthesize_focus_at_keyframe(np.zeros((50, 50)), Roi(40, 40, 20, 20), "n900", rng)
+    with pytest.raises(InvalidInputError, match="image"):
+        synthesize_focus_at_keyframe(np.full((50, 50), 0.3), Roi(10, 10, 20, 20), "n900", rng,
+                                     sweep_positions=[300, 310])
+
+
+def test_keyframe_sweep_on_a_real_tum_frame_peaks_at_the_lock(rng):
+    folder = shared_path("tum_fr1_xyz_37")
+    rgb_name = sorted((folder / "rgb").iterdir())[10]
+    depth_name = sorted((folder / "depth").iterdir())[10]
+    image = cv2.imread(str(rgb_name), cv2.IMREAD_GRAYSCALE)
+    depth = cv2.imread(str(depth_name), cv2.IMREAD_UNCHANGED).astype(np.float64) / 5000.0
+    roi = Roi.centered(image.shape, 0.2)
+    unit = _ideal_unit()
+    lock = synthesize_focus_at_keyframe(depth, roi, "n900", rng, unit=unit, lock_noise_units=0.0)
+    assert lock.status is KeyframeFocusStatus.OK and 500 < lock.true_distance_mm < 1500
+    positions = np.arange(lock.lens_position - 40, lock.lens_position + 41, 8.0)
+    sweep = synthesize_focus_at_keyframe(depth, roi, "n900", rng, unit=unit, lock_noise_units=0.0, image=image,
+                                         sweep_positions=positions)
+    peak = sweep.sweep_positions[int(np.argmax(sweep.sweep_focus_values))]
+    assert abs(peak - lock.lens_position) <= 8.0
+    assert sweep.sweep_focus_values.min() < 0.8 * sweep.sweep_focus_values.max()
