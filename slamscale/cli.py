@@ -86,7 +86,9 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", formatter_class=fmt, help="render a simulated recorded AR session",
                        epilog="example:\n  slamscale simulate --trajectory fr1_xyz_groundtruth.txt --out session/")
-    p.add_argument("--trajectory", default=None, help="TUM trajectory file, or a generated one: orbit, rotation")
+    p.add_argument("--trajectory", default=None,
+                   help="TUM trajectory file (world_from_cam), or a generated one: orbit, rotation, planar, long")
+    p.add_argument("--module", default="n900", choices=("n900", "rpi3"), help="simulated camera module")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--duration-s", type=float, default=None)
     p.add_argument("--seed", type=int, default=0)
@@ -180,7 +182,17 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_simulate(args) -> int:
+    from slamscale.sim.session import simulate_session
+
+    summary = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
+                               module=args.module, progress=not args.no_progress)
+    print(f"wrote {args.out}: {summary}")
+    return 0
+
+
 COMMANDS: dict[str, Callable] = {
+    "simulate": cmd_simulate,
     "eval": cmd_eval,
     "calibrate": cmd_calibrate,
     "dff": cmd_dff,

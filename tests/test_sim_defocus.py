@@ -51,9 +51,9 @@ def test_kernel_is_a_normalised_disc_with_the_right_second_moment():
         n = k.shape[0]
         yy, xx = np.mgrid[:n, :n] - n // 2
         m2 = float((k * (xx**2 + yy**2)).sum())
-        # disc of radius R: E[r^2] = R^2 / 2 ; Gaussian adds 2 sigma^2 ; pixel sampling adds 1/6
-        expect = (d / 2) ** 2 / 2 + 2 * s * s + 1 / 6
-        assert m2 == pytest.approx(expect, rel=0.05, abs=0.02)
+        # disc of radius R: E[r^2] = R^2 / 2 ; Gaussian adds 2 sigma^2 ; pixel integration adds up to 1/6
+        lower = (d / 2) ** 2 / 2 + 2 * s * s
+        assert lower * 0.99 - 0.01 <= m2 <= lower * 1.01 + 1 / 6 + 0.01
     with pytest.raises(InvalidInputError):
         defocus_kernel(-1.0, 0.3)
 

@@ -242,3 +242,18 @@ def test_fr2_desk_duplicates_are_dropped():
 def test_make_trajectory_rejects_unknown_names():
     with pytest.raises(InvalidInputError, match="neither"):
         make_trajectory("spiral", 2.0)
+
+
+def test_disc_kernel_level_matches_filter2d():
+    img = procedural_texture(160, 120, 1.0, np.random.default_rng(7))
+    cfg = DefocusConfig(kernel="disc")
+    d = float(cfg.level_diameters_px()[4])
+    got = apply_layered_defocus(img, np.full(img.shape, d, np.float32), cfg)
+    r = d / 2
+    n = int(math.ceil(r)) * 2 + 1
+    yy, xx = np.mgrid[:n, :n] - n // 2
+    kern = np.clip(r + 0.5 - np.hypot(xx, yy), 0, 1).astype(np.float32)
+    expected = cv2.filter2D(img.astype(np.float32), -1, kern / kern.sum(), borderType=cv2.BORDER_REFLECT)
+    np.testing.assert_allclose(got, expected, atol=1e-3)
+    with pytest.raises(InvalidInputError, match="kernel"):
+        DefocusConfig(kernel="box")

@@ -16,9 +16,8 @@ from slamscale.sequences.session import read_session
 from slamscale.sim.actuator import ActuatorImperfections, ActuatorUnit
 from slamscale.sim.cameras import nokia_n900
 from slamscale.sim.session import (
-    KeyframeFocusStatus, SessionSimConfig, module_camera, simulate_session, synthesize_focus_at_keyframe,
+    KeyframeFocusStatus, SessionSimConfig, dof_window_mm, module_camera, simulate_session, synthesize_focus_at_keyframe,
 )
-from slamscale.sim.trajectories import look_at_world_from_cam
 from slamscale.trajectory import Trajectory
 
 IDEAL = SessionSimConfig(realistic_actuator=False)
@@ -72,7 +71,8 @@ def test_af_locks_near_the_centre_depth(tmp_path):
     assert summary.n_hunts == 1 and len(summary.lock_positions) == 1
     u = summary.lock_true_focus_distance_mm[0]
     assert summary.lock_centre_distance_mm[0] == pytest.approx(200.0, abs=0.5)
-    near, far = nokia_n900().depth_of_field_mm(200.0)
+    # within the depth of field of the rendered image (1 px blur circle): ~170-242 mm
+    near, far = dof_window_mm(nokia_n900(), 200.0, module_camera(nokia_n900())[1])
     assert near <= u <= far, (u, near, far)
 
 
@@ -82,7 +82,7 @@ def test_refocus_when_the_distance_changes(tmp_path):
     assert summary.n_hunts == 2 and len(summary.lock_positions) == 2
     assert summary.lock_frames[1] > 45  # after the step at frame 45
     u2 = summary.lock_true_focus_distance_mm[1]
-    near, far = nokia_n900().depth_of_field_mm(120.0)
+    near, far = dof_window_mm(nokia_n900(), 120.0, module_camera(nokia_n900())[1])
     assert near <= u2 <= far, (u2, near, far)
     assert summary.lock_positions[1] > summary.lock_positions[0]  # closer focus = larger VCM code
     seq = read_session(tmp_path / "s")
@@ -135,17 +135,25 @@ def test_keyframe_focus_without_depth_is_a_status(rng):
 
 def test_keyframe_sweep_on_a_real_tum_frame_peaks_at_the_lock(rng):
     folder = shared_path("tum_fr1_xyz_37")
-    rgb_name = sorted((folder / "rgb").iterdir())[10]
-    depth_name = sorted((folder / "depth").iterdir())[10]
-    image = cv2.imread(str(rgb_name), cv2.IMREAD_GRAYSCALE)
-    depth = cv2.imread(str(depth_name), cv2.IMREAD_UNCHANGED).astype(np.float64) / 5000.0
+    image = cv2.imread(str(sorted((folder / "rgb").iterdir())[10]), cv2.IMREAD_GRAYSCALE)
+    real_depth = cv2.imread(str(sorted((folder / "depth").iterdir())[10]), cv2.IMREAD_UNCHANGED) / 5000.0
     roi = Roi.centered(image.shape, 0.2)
     unit = _ideal_unit()
-    lock = synthesize_focus_at_keyframe(depth, roi, "n900", rng, unit=unit, lock_noise_units=0.0)
-    assert lock.status is KeyframeFocusStatus.OK and 500 < lock.true_distance_mm < 1500
-    positions = np.arange(lock.lens_position - 40, lock.lens_position + 41, 8.0)
-    sweep = synthesize_focus_at_keyframe(depth, roi, "n900", rng, unit=unit, lock_noise_units=0.0, image=image,
+    # (a) the real image on a fronto-parallel depth of 250 mm: the sweep's plateau is centred on the lock.
+    # At 640 px the N900 blur grows ~1.1 px per dioptre, and blur under 1 px leaves the image unchanged, so the
+    # focus curve is flat over about +-1 D: the plateau's centre, not its argmax, is the estimate.
+    flat = np.full(real_depth.shape, 0.25)
+    lock = synthesize_focus_at_keyframe(flat, roi, "n900", rng, unit=unit, lock_noise_units=0.0)
+    positions = np.arange(lock.lens_position - 64, lock.lens_position + 65, 8.0)
+    sweep = synthesize_focus_at_keyframe(flat, roi, "n900", rng, unit=unit, image=image, sweep_positions=positions)
+    values = sweep.sweep_focus_values
+    top = sweep.sweep_positions[values >= values.max() * (1 - 1e-4)]
+    assert abs(0.5 * (top.min() + top.max()) - lock.lens_position) <= 4.0
+    assert values[0] < 0.9 * values.max() and values[-1] < 0.9 * values.max()
+    # (b) the real depth map (desk at ~1 m, near the infinity end): the lock lies on the sweep's plateau
+    lock = synthesize_focus_at_keyframe(real_depth, roi, "n900", rng, unit=unit, lock_noise_units=0.0)
+    assert lock.status is KeyframeFocusStatus.OK and 800 < lock.true_distance_mm < 1400
+    positions = np.array([lock.lens_position, lock.lens_position + 64.0])
+    sweep = synthesize_focus_at_keyframe(real_depth, roi, "n900", rng, unit=unit, image=image,
                                          sweep_positions=positions)
-    peak = sweep.sweep_positions[int(np.argmax(sweep.sweep_focus_values))]
-    assert abs(peak - lock.lens_position) <= 8.0
-    assert sweep.sweep_focus_values.min() < 0.8 * sweep.sweep_focus_values.max()
+    assert sweep.sweep_focus_values[1] < 0.9 * sweep.sweep_focus_values[0]

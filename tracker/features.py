@@ -112,4 +112,7 @@ def detect_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),
     if config.n_levels > 1 and len(pts):
         pts = cv2.cornerSubPix(image, pts.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
                                (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.05)).reshape(-1, 2)
-    return np.asarray(pts, dtype=np.float64)[: config.max_features]
+    pts = np.asarray(pts, dtype=np.float64)
+    lim = config.border_px - 3  # sub-pixel refinement (3 px window) may move a corner slightly towards the border
+    inside = np.all((pts >= lim) & (pts <= np.array([w - 1, h - 1]) - lim), axis=1)
+    return pts[inside][: config.max_features]

@@ -30,6 +30,8 @@ class MapPointData:
 
     point_id: int
     position_world: np.ndarray  # (3,) float64, map units
+    # earlier keyframes that also observe the point (e.g. its triangulation partner): keyframe_id -> (x_px, y_px)
+    observations: Mapping[int, tuple[float, float]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,15 @@ triangulated point. DFF factors whose pose or point is not in the graph yet wait
 Local windowing (PTAM's local BA) is not needed with iSAM2: it only re-linearises variables whose update exceeds
 ``relinearize_threshold`` and only re-eliminates the affected part of the Bayes tree, so the cost per keyframe stays
 local except when the scale changes (the first DFF observation moves every variable).
+
+Reading-level consistency check. Once the map is metric (a solve has included DFF factors), each new DFF reading is
+compared with the current map before its factors enter the graph: its implied scale ratio r = u / median(depth of its
+points in the current estimate) should be 1. With sigma_r = hypot(sigma_u / u, 1.2533 * DoF spread / (u sqrt(n)),
+``dff_map_scale_rel_sigma``) (DFF error, median of n points spread over the depth of field, and the scale the map may
+have drifted since the last reading), a reading with |ln r| > ``dff_consistency_k`` * sigma_r is rejected as a whole
+(a wrong autofocus lock), logged with its reason and listed in ``rejected_dff``; the per-point Huber kernel only
+bounds each point's pull. After ``dff_max_consecutive_rejections`` rejections in a row the next reading is accepted
+anyway (logged): then the map, not the autofocus, is the likely culprit.
 """
 
 from __future__ import annotations
@@ -67,15 +76,44 @@ class MapperConfig:
     first_pose_prior_sigma: float = 1e-6
     baseline_gauge_relative_sigma: float = 1e-3
     min_observations_per_point: int = 2
+    dff_consistency_check: bool = True
+    dff_consistency_k: float = 4.0
+    dff_map_scale_rel_sigma: float = 0.02
+    dff_max_consecutive_rejections: int = 3
 
     def __post_init__(self) -> None:
         for name in ("pixel_sigma_px", "projection_huber_k", "dff_robust_k", "first_pose_prior_sigma",
-                     "baseline_gauge_relative_sigma"):
+                     "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma"):
             positive_float(name, getattr(self, name))
         if self.dff_kernel not in ("huber", "cauchy"):
             raise InvalidInputError(f"dff_kernel must be 'huber' or 'cauchy', got {self.dff_kernel!r}")
         if int(self.min_observations_per_point) < 2:
             raise InvalidInputError(f"min_observations_per_point must be >= 2, got {self.min_observations_per_point}")
+        if int(self.dff_max_consecutive_rejections) < 1:
+            raise InvalidInputError(
+                f"dff_max_consecutive_rejections must be >= 1, got {self.dff_max_consecutive_rejections}")
+
+
+@dataclass(frozen=True)
+class DffRejection:
+    """A DFF reading rejected by the reading-level consistency check. implied_ratio = u / median map depth."""
+
+    keyframe_id: int
+    distance_mm: float
+    implied_ratio: float
+    threshold_log: float
+    reason: str
+    observation: DffMetricObservation | None = field(default=None, repr=False, compare=False)
+
+
+@dataclass(frozen=True)
+class MappingState(MapperState):
+    """MapperState plus the DFF bookkeeping of the GTSAM mappers."""
+
+    is_metric: bool = False
+    n_dff_factors: int = 0
+    n_dff_readings_accepted: int = 0
+    n_dff_readings_rejected: int = 0
 
 
 @dataclass(frozen=True)
@@ -85,6 +123,11 @@ class BatchMapperConfig:
     relative_error_tol: float = 1e-9
     absolute_error_tol: float = 1e-12
     lambda_upper_bound: float = 1e12  # gtsam's default 1e5 can give up on the large move when DFF rescales the map
+    solve_every_n_keyframes: int = 1  # > 1: add_keyframe solves only every n-th keyframe (call optimize() at will)
+
+    def __post_init__(self) -> None:
+        if int(self.solve_every_n_keyframes) < 1:
+            raise InvalidInputError(f"solve_every_n_keyframes must be >= 1, got {self.solve_every_n_keyframes}")
 
 
 @dataclass(frozen=True)
@@ -137,6 +180,10 @@ class _MapperBase:
         self._baseline_added = False
         self._estimate = gtsam.Values()
         self._update_time_s = 0.0
+        self._solved_metric = False  # a solve has included DFF factors: the current estimate is metric
+        self._rejected: list[DffRejection] = []
+        self._n_accepted_readings = 0
+        self._streak: list[DffMetricObservation] = []  # readings rejected in a row (re-admitted if the map gives way)
 
     @property
     def is_metric(self) -> bool:
@@ -146,6 +193,60 @@ class _MapperBase:
     @property
     def n_dff_factors(self) -> int:
         return self._n_dff_factors
+
+    @property
+    def rejected_dff(self) -> tuple[DffRejection, ...]:
+        """The DFF readings rejected by the reading-level consistency check, in arrival order."""
+        return tuple(self._rejected)
+
+    def _point_value(self, pid: int, new_values: gtsam.Values) -> np.ndarray | None:
+        for vals in (new_values, self._current_values()):
+            if vals.exists(point_key(pid)):
+                return np.asarray(vals.atPoint3(point_key(pid)), dtype=np.float64)
+        return self._point_init.get(pid)
+
+    def _check_reading(self, o: DffMetricObservation, new_values: gtsam.Values) -> list[DffMetricObservation]:
+        """Reading-level consistency check (module docstring). Returns the readings to accept now: [] (rejected),
+        [o], or, when the map gives way after repeated rejections, the rejected streak followed by o."""
+        cfg = self._cfg
+        if not (cfg.dff_consistency_check and self._solved_metric):
+            return [o]
+        key = pose_key(o.keyframe_id)
+        vals = new_values if new_values.exists(key) else self._current_values()
+        if not vals.exists(key):
+            logger.info("DFF reading of keyframe %d not checked: its pose is not in the map yet", o.keyframe_id)
+            return [o]
+        world_from_cam = vals.atPose3(key)
+        depths = np.array([float(world_from_cam.transformTo(p)[2]) for p in
+                           (self._point_value(pid, new_values) for pid in o.point_ids) if p is not None])
+        depths = depths[depths > 0]
+        if depths.size < 2:
+            logger.info("DFF reading of keyframe %d not checked: %d of its points have a depth in the map",
+                        o.keyframe_id, depths.size)
+            return [o]
+        ratio = metres_from_mm(o.distance_mm) / float(np.median(depths))
+        sigma = math.sqrt((o.sigma_mm / o.distance_mm) ** 2
+                          + (1.2533 * o.dof_spread_mm / (o.distance_mm * math.sqrt(depths.size))) ** 2
+                          + cfg.dff_map_scale_rel_sigma ** 2)
+        threshold = cfg.dff_consistency_k * sigma
+        if abs(math.log(ratio)) <= threshold:
+            self._streak = []
+            return [o]
+        if len(self._streak) >= int(cfg.dff_max_consecutive_rejections):
+            logger.warning("DFF reading of keyframe %d disagrees with the map (ratio %.4f) after %d rejections in a "
+                           "row: accepting it and re-admitting them (the map is the likely culprit)", o.keyframe_id,
+                           ratio, len(self._streak))
+            readmit, self._streak = self._streak, []
+            readmitted = {id(r) for r in readmit}
+            self._rejected = [r for r in self._rejected if id(r.observation) not in readmitted]
+            return readmit + [o]
+        self._streak.append(o)
+        reason = (f"implied scale ratio {ratio:.4f} (u {o.distance_mm:.1f} mm vs the map's median depth) is "
+                  f"{abs(math.log(ratio)) / sigma:.1f} sigma from 1 (limit {cfg.dff_consistency_k:g}, "
+                  f"relative sigma {sigma:.4f})")
+        logger.warning("DFF reading of keyframe %d rejected: %s", o.keyframe_id, reason)
+        self._rejected.append(DffRejection(o.keyframe_id, float(o.distance_mm), ratio, threshold, reason, o))
+        return []
 
     def _projection(self, kf_id: int, pid: int, px: tuple[float, float]) -> gtsam.NonlinearFactor:
         return gtsam.GenericProjectionFactorCal3_S2(np.asarray(px, dtype=np.float64), self._pixel_noise,
@@ -191,7 +292,9 @@ class _MapperBase:
                 self._points_in_graph.add(pid)
                 values.insert(point_key(pid), self._point_init[pid])
                 factors.extend(self._projection(okf, pid, px) for okf, px in obs.items())
-        for o in metric_observations:
+        accepted = [a for o in metric_observations for a in self._check_reading(o, values)]
+        for o in accepted:
+            self._n_accepted_readings += 1
             sigma_m = metres_from_mm(o.factor_sigma_mm)
             self._pending_dff.extend((o.keyframe_id, pid, metres_from_mm(o.distance_mm), sigma_m) for pid in o.point_ids)
         dff: list = []
@@ -229,7 +332,8 @@ class _MapperBase:
                  if est.exists(pose_key(kf))}
         points = {pid: np.asarray(est.atPoint3(point_key(pid)), dtype=np.float64)
                   for pid in sorted(self._points_in_graph) if est.exists(point_key(pid))}
-        return MapperState(poses, points, self._update_time_s)
+        return MappingState(poses, points, self._update_time_s, self.is_metric, self._n_dff_factors,
+                            self._n_accepted_readings, len(self._rejected))
 
 
 class BatchMapper(_MapperBase):
@@ -254,21 +358,34 @@ class BatchMapper(_MapperBase):
         baseline = self._maybe_baseline(self._estimate)
         if baseline is not None:
             self._baseline = baseline
+        n = int(self._batch_cfg.solve_every_n_keyframes)
+        if len(self._keyframe_order) >= 2 and len(self._keyframe_order) % n == 0:
+            self._solve()
+        self._update_time_s = time.perf_counter() - start
+        return self.state()
+
+    def optimize(self) -> MapperState:
+        """A full Levenberg-Marquardt solve now (warm-started); ``update_time_s`` is its duration."""
+        start = time.perf_counter()
+        if len(self._keyframe_order) >= 2:
+            self._solve()
+        self._update_time_s = time.perf_counter() - start
+        return self.state()
+
+    def _solve(self) -> None:
         graph = gtsam.NonlinearFactorGraph()
         for f in self._factors + self._dff_factors:
             graph.add(f)
         if not self.is_metric and self._baseline is not None:
             graph.add(self._baseline)
-        if len(self._keyframe_order) >= 2:
-            params = gtsam.LevenbergMarquardtParams()
-            params.setMaxIterations(self._batch_cfg.max_iterations)
-            params.setRelativeErrorTol(self._batch_cfg.relative_error_tol)
-            params.setAbsoluteErrorTol(self._batch_cfg.absolute_error_tol)
-            params.setlambdaUpperBound(self._batch_cfg.lambda_upper_bound)
-            self._estimate = gtsam.LevenbergMarquardtOptimizer(graph, self._estimate, params).optimize()
-            self.last_error = graph.error(self._estimate)
-        self._update_time_s = time.perf_counter() - start
-        return self.state()
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(self._batch_cfg.max_iterations)
+        params.setRelativeErrorTol(self._batch_cfg.relative_error_tol)
+        params.setAbsoluteErrorTol(self._batch_cfg.absolute_error_tol)
+        params.setlambdaUpperBound(self._batch_cfg.lambda_upper_bound)
+        self._estimate = gtsam.LevenbergMarquardtOptimizer(graph, self._estimate, params).optimize()
+        self.last_error = graph.error(self._estimate)
+        self._solved_metric = self.is_metric
 
 
 class IncrementalMapper(_MapperBase):
@@ -327,5 +444,6 @@ class IncrementalMapper(_MapperBase):
         for _ in range(int(extra)):
             self._isam.update()
         self._estimate = self._isam.calculateEstimate()
+        self._solved_metric = self.is_metric
         self._update_time_s = time.perf_counter() - start
         return self.state()

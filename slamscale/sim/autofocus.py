@@ -120,6 +120,20 @@ def _record(samples: dict, measure, p: float) -> float:
     return actual
 
 
+def _coarse_pass(coarse: dict, measure, p: float, direction: float, best: float, lo: float, hi: float, config):
+    """Coarse steps from ``p`` until the contrast drops below ratio x best (returns (True, p)) or the range ends."""
+    while True:
+        if (direction > 0 and p >= hi - 1e-9) or (direction < 0 and p <= lo + 1e-9):
+            return False, p
+        nxt = min(max(p + direction * config.coarse_step, lo), hi)
+        prev, p = p, _record(coarse, measure, nxt)
+        if p == prev:  # step smaller than the position quantum
+            return False, p
+        best = max(best, coarse[p])
+        if coarse[p] < config.contrast_ratio * best:
+            return True, p
+
+
 def _peak(samples, pick):
     xs = sorted(samples)
     ys = [samples[x] for x in xs]
@@ -180,18 +194,14 @@ def hill_climb_autofocus(
         else:
             p = _record(coarse, measure, p0)
             best = coarse[p]
-        # coarse pass
-        while True:
-            if (direction > 0 and p >= hi - 1e-9) or (direction < 0 and p <= lo + 1e-9):
-                break
-            nxt = min(max(p + direction * config.coarse_step, lo), hi)
-            prev, p = p, _record(coarse, measure, nxt)
-            if p == prev:  # step smaller than the position quantum
-                break
-            val = coarse[p]
-            best = max(best, val)
-            if val < config.contrast_ratio * best:
-                break
+        # coarse pass; from "current" it is reversed once when it reached the range limit without a contrast
+        # drop and without a rise of at least the contrast ratio either (i.e. no peak on that side)
+        dropped, p = _coarse_pass(coarse, measure, p, direction, best, lo, hi, config)
+        vals = coarse.values()
+        if config.start == "current" and not dropped and min(vals) >= config.contrast_ratio * max(vals):
+            direction = -direction
+            p = min(p0, probe) if direction < 0 else max(p0, probe)
+            dropped, p = _coarse_pass(coarse, measure, p, direction, max(coarse.values()), lo, hi, config)
         peak = _peak(coarse, config.final_pick)
         # fine pass: from 2 fine steps beyond the coarse peak, back towards it and past it
         if config.fine_step > 0:

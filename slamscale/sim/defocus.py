@@ -15,7 +15,7 @@ Sensor: irradiance in [0, 1] (poster reflectance) * exposure_scale * full well -
 drawn as a Gaussian of equal variance: all signals here are >= ~100 e-), read noise, ADC at ``bit_depth`` bits,
 shown as 8 bit (linear, no gamma).
 
-Speed: the poster is rasterised once per object distance (2x supersampled at the in-focus magnification, kept in
+Speed: the poster is rasterised once per object distance (~2.4x supersampled at the in-focus magnification, kept in
 the texture's ``view_cache``); each frame area-resamples that raster to the exact breathing magnification
 (cv2.resize INTER_AREA), convolves once (cv2.filter2D, kernels cached per blur size) and adds noise.
 """
@@ -49,7 +49,7 @@ __all__ = [
 ]
 
 _WAVELENGTH_MM = 0.55e-3
-_SUPERSAMPLE = 2
+_SUPERSAMPLE = 1.0 + math.sqrt(2.0)  # ~2.41, irrational on purpose: see _poster_view
 _VIEW_CACHE_SIZE = 8
 
 
@@ -108,11 +108,11 @@ def _floor_sigma_px(module: CameraModule) -> float:
 
 @functools.lru_cache(maxsize=256)
 def _kernel_cached(diameter_centi_px: int, sigma_milli_px: int) -> np.ndarray:
-    """Continuous PSF (disc * Gaussian) built on an 8x sub-pixel grid, then integrated over each pixel."""
+    """Continuous PSF (disc * Gaussian) built on a 16x sub-pixel grid, then integrated over each pixel."""
     radius = diameter_centi_px / 200.0
     sigma = sigma_milli_px / 1000.0
     half = int(math.ceil(radius + 3.0 * sigma)) + 1
-    n_sub = 8
+    n_sub = 16
     size = 2 * half + 1
     fine = (np.arange(size * n_sub) + 0.5) / n_sub - (half + 0.5)  # sub-sample centres, pixel units
     fine_psf = ((fine[:, None] ** 2 + fine[None, :] ** 2) <= radius * radius).astype(np.float32)
@@ -140,8 +140,12 @@ def defocus_kernel(diameter_px: float, floor_sigma_px: float) -> np.ndarray:
 
 
 def _poster_view(texture: PosterTexture, module: CameraModule, u_mm: float, axis_mm, rect_mm) -> tuple:
-    """Cached 2x-supersampled raster of the poster around the axis for object distance ``u_mm`` covering
-    ``rect_mm`` = (x0, y0, x1, y1); returns (raster uint8-like float32, origin (x, y) mm, px_per_mm)."""
+    """Cached ~2.4x-supersampled raster of the poster around the axis for object distance ``u_mm`` covering
+    ``rect_mm`` = (x0, y0, x1, y1); returns (raster float32, origin (x, y) mm, px_per_mm).
+
+    The supersampling factor is irrational (1 + sqrt 2) so the area resampling to the breathing magnification is
+    never an exact integer/simple-ratio decimation at the in-focus position: an aligned 2:1 decimation is sharper
+    than a misaligned one and would bias the focus curve towards the truth by ~7 % (measured)."""
     v_o = module.lens.image_distance_mm(u_mm)
     ppm = _SUPERSAMPLE * v_o / (u_mm * module.sensor.pixel_pitch_mm)
     key = (module.lens.focal_length_mm, module.sensor.pixel_pitch_um, round(u_mm, 6), axis_mm)
@@ -154,7 +158,9 @@ def _poster_view(texture: PosterTexture, module: CameraModule, u_mm: float, axis
             cache.move_to_end(key)
             return hit
     x0, y0, x1, y1 = rect_mm
-    mx, my = 0.1 * (x1 - x0), 0.1 * (y1 - y0)
+    # margin: ~12 % breathing over a VCM's range plus the pad of a ~80 px blur, so an AF sweep rarely re-renders
+    extra_mm = 40.0 * _SUPERSAMPLE / ppm
+    mx, my = 0.12 * (x1 - x0) + extra_mm, 0.12 * (y1 - y0) + extra_mm
     x0, y0, x1, y1 = x0 - mx, y0 - my, x1 + mx, y1 + my
     w_px, h_px = int(math.ceil((x1 - x0) * ppm)), int(math.ceil((y1 - y0) * ppm))
     if w_px * h_px > 60e6:

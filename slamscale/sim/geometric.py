@@ -147,3 +147,109 @@ def initial_map_estimate(
         poses[k, :3, 3] += rng.normal(0, translation_noise * size, 3)
     points = session.landmarks_world * map_scale + rng.normal(0, point_noise * size, session.landmarks_world.shape)
     return poses, points
+
+
+@dataclass(frozen=True)
+class ExploringSceneConfig:
+    """A table-top scene explored by a moving camera (world: metres, z up, table top at z = 0).
+
+    Landmarks are created where the camera looks: each keyframe tops its tracked points up to
+    ``target_tracked_points`` (at most ``max_new_points_per_keyframe``) at random pixels, on the table (ray hits
+    z = 0) or, with probability ``clutter_fraction``, on an object above it (ray hits z = h, h uniform in
+    ``clutter_height_m``). A track lasts a random ``track_length_keyframes`` (inclusive range) and ends for good when
+    the point leaves the image (no re-detection, no loop closure), so the map explores and new points keep being
+    triangulated from short baselines: the realistic source of monocular scale drift.
+    """
+
+    pixel_sigma_px: float = 0.7
+    target_tracked_points: int = 60
+    max_new_points_per_keyframe: int = 30
+    track_length_keyframes: tuple[int, int] = (3, 10)
+    clutter_fraction: float = 0.25
+    clutter_height_m: tuple[float, float] = (0.01, 0.08)
+    margin_px: float = 4.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.track_length_keyframes
+        if not 2 <= int(lo) <= int(hi):
+            raise InvalidInputError(f"track_length_keyframes must be 2 <= low <= high, got {self.track_length_keyframes}")
+        if not 0.0 <= self.clutter_fraction <= 1.0:
+            raise InvalidInputError(f"clutter_fraction must be in [0, 1], got {self.clutter_fraction}")
+        if self.pixel_sigma_px < 0 or int(self.target_tracked_points) < 8:
+            raise InvalidInputError("pixel_sigma_px must be >= 0 and target_tracked_points >= 8")
+
+
+@dataclass(frozen=True)
+class ExploringSession:
+    """landmarks_world: (N, 3) m; cam_from_world: (K, 4, 4); observations[k]: point_id -> noisy (x_px, y_px);
+    first_keyframe: (N,) keyframe index where each landmark was created; is_clutter: (N,) bool."""
+
+    camera: PinholeCamera
+    landmarks_world: np.ndarray
+    cam_from_world: np.ndarray
+    observations: tuple[dict[int, tuple[float, float]], ...]
+    first_keyframe: np.ndarray
+    is_clutter: np.ndarray
+    pixel_sigma_px: float
+
+    @property
+    def n_keyframes(self) -> int:
+        return int(self.cam_from_world.shape[0])
+
+    def depths_in(self, keyframe_index: int, point_ids) -> np.ndarray:
+        """(M,) true depths (m) of ``point_ids`` in keyframe ``keyframe_index``."""
+        t = self.cam_from_world[keyframe_index]
+        return (self.landmarks_world[list(point_ids)] @ t[:3, :3].T + t[:3, 3])[:, 2]
+
+
+def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndarray, camera: PinholeCamera,
+                               config: ExploringSceneConfig = ExploringSceneConfig()) -> ExploringSession:
+    """Simulate the landmarks and noisy tracks of a table-top session along keyframe poses ``cam_from_world``
+    (K, 4, 4) (see :class:`ExploringSceneConfig`). Cameras must be above the table (z > clutter heights)."""
+    poses = np.asarray(cam_from_world, dtype=np.float64)
+    if poses.ndim != 3 or poses.shape[1:] != (4, 4) or poses.shape[0] < 2 or not np.all(np.isfinite(poses)):
+        raise InvalidInputError(f"cam_from_world must be finite (K >= 2, 4, 4), got shape {poses.shape}")
+    landmarks: list[np.ndarray] = []
+    first: list[int] = []
+    clutter: list[bool] = []
+    ends: list[int] = []
+    active: list[int] = []
+    observations = []
+    lo, hi = (int(v) for v in config.track_length_keyframes)
+    for k, t in enumerate(poses):
+        obs: dict[int, tuple[float, float]] = {}
+        if active:
+            pc = np.array([landmarks[i] for i in active]) @ t[:3, :3].T + t[:3, 3]
+            front = pc[:, 2] > 1e-3
+            px = np.full((len(active), 2), -1e9)
+            px[front] = camera.project(pc[front])
+            ok = front & camera.contains(px, margin_px=config.margin_px)
+            keep = []
+            for i, visible, p in zip(active, ok, px):
+                if visible and k <= ends[i]:
+                    keep.append(i)
+                    obs[i] = tuple(p + rng.normal(0.0, config.pixel_sigma_px, 2)) if config.pixel_sigma_px else tuple(p)
+            active = keep
+        n_new = min(int(config.max_new_points_per_keyframe), max(0, int(config.target_tracked_points) - len(active)))
+        world_from_cam_r, centre = t[:3, :3].T, -t[:3, :3].T @ t[:3, 3]
+        m = config.margin_px
+        px_new = np.column_stack([rng.uniform(m, camera.width_px - 1 - m, n_new),
+                                  rng.uniform(m, camera.height_px - 1 - m, n_new)])
+        rays = world_from_cam_r @ camera.unproject(px_new, 1.0).T  # (3, n) world directions
+        for j in range(n_new):
+            is_obj = bool(rng.random() < config.clutter_fraction)
+            height = float(rng.uniform(*config.clutter_height_m)) if is_obj else 0.0
+            if rays[2, j] >= -1e-6 or centre[2] <= height:
+                continue  # the ray does not go down to the table / object
+            point = centre + rays[:, j] * (height - centre[2]) / rays[2, j]
+            i = len(landmarks)
+            landmarks.append(point)
+            first.append(k)
+            clutter.append(is_obj)
+            ends.append(k + int(rng.integers(lo, hi + 1)) - 1)
+            active.append(i)
+            obs[i] = tuple(px_new[j] + rng.normal(0.0, config.pixel_sigma_px, 2)) if config.pixel_sigma_px else \
+                tuple(px_new[j])
+        observations.append({i: (float(x), float(y)) for i, (x, y) in obs.items()})
+    return ExploringSession(camera, np.array(landmarks).reshape(-1, 3), poses, tuple(observations), np.array(first),
+                            np.array(clutter, dtype=bool), float(config.pixel_sigma_px))

@@ -220,16 +220,18 @@ def apply_layered_defocus(image: np.ndarray, blur_px: np.ndarray, config: Defocu
     with np.errstate(divide="ignore"):
         idx = np.where(c < 1.0, c, np.float32(1.0) + np.log(np.maximum(c, 1.0)) * np.float32(1.0 / math.log(ratio)))
     idx = np.minimum(idx, np.float32(len(levels) - 1 - 1e-4))
-    lo = idx.astype(np.int32)
-    frac = idx - lo
-    counts = np.bincount(lo.ravel(), minlength=len(levels))
+    counts = np.bincount(idx.astype(np.int32).ravel(), minlength=len(levels))
     src = image.astype(np.float32)
     out = np.zeros(image.shape, np.float32)
-    used = sorted({i for i in np.flatnonzero(counts)} | {i + 1 for i in np.flatnonzero(counts)})
+    weight = np.empty(image.shape, np.float32)
+    used = sorted({int(i) for i in np.flatnonzero(counts)} | {int(i) + 1 for i in np.flatnonzero(counts)})
     for level in used:
-        blurred = _blur(src, float(levels[level]), config.kernel)
-        weight = np.where(lo == level, 1.0 - frac, np.where(lo == level - 1, frac, 0.0)).astype(np.float32)
-        out += weight * blurred
+        # triangle weight max(0, 1 - |idx - level|): linear interpolation between the bracketing levels
+        np.subtract(idx, np.float32(level), out=weight)
+        np.abs(weight, out=weight)
+        np.subtract(np.float32(1.0), weight, out=weight)
+        np.maximum(weight, np.float32(0.0), out=weight)
+        out += weight * (src if level == 0 else _blur(src, float(levels[level]), config.kernel))
     return out
 
 

@@ -5,7 +5,12 @@ autofocus has at that frame (:mod:`slamscale.sim.scene_render`). The autofocus b
 hunts (hill climb on the focus value of the centre ROI of the frames themselves, one AF step = one frame of the
 session, so the camera keeps moving during the hunt), then locks; while locked it watches the true scene distance at
 the centre (median depth in the ROI) and re-hunts, starting from the locked position, when that distance has left the
-depth of field of the locked focus distance for ``refocus_after_frames`` consecutive frames. Frames record the lens
+depth of field of the locked focus distance (circle of confusion ``dof_coc_px`` pixels of the rendered image) for
+``refocus_after_frames`` consecutive frames.
+
+Precision limit (physical, not a bug): at 640 px wide the N900's blur grows by only ~1.1 px per dioptre of defocus,
+so blur under ~1 px (about +-0.5 D, e.g. 170-240 mm when focused at 200 mm) barely changes the image and a lock
+lands anywhere in that window (sensor noise decides). AF statistics at full sensor resolution are not simulated. Frames record the lens
 position (actuator units, uncalibrated motor counts) and the AF state (SCANNING / LOCKED / FAILED).
 
 The recorded image is 640 pixels wide (height: the module's sensor aspect, rounded to a multiple of 8; 480 for the
@@ -43,7 +48,7 @@ from slamscale.sim.scene_render import (DefocusConfig, NoiseConfig, RenderConfig
 from slamscale.sim.trajectories import PlacementConfig, make_trajectory
 from slamscale.trajectory import Trajectory
 
-__all__ = ["SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera",
+__all__ = ["SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "dof_window_mm",
            "KeyframeFocusStatus", "KeyframeFocus", "synthesize_focus_at_keyframe"]
 
 log = logging.getLogger(__name__)
@@ -65,6 +70,7 @@ class SessionSimConfig:
     focus_measure: str = "tenengrad"
     refocus_after_frames: int = 8       # consecutive out-of-DoF frames before a new hunt
     refocus_dof_factor: float = 1.0     # the DoF window is widened by this factor about the focus distance
+    dof_coc_px: float = 1.0             # circle of confusion for that DoF, in pixels of the RENDERED image
     retry_after_failure_frames: int = 30
     realistic_actuator: bool = True     # unit-to-unit spread, hysteresis, gravity, jitter; False: ideal unit
     save_depth: bool = True
@@ -78,6 +84,7 @@ class SessionSimConfig:
             if int(value) != value or value < 1:
                 raise InvalidInputError(f"{name} must be an integer >= 1, got {value!r}")
         positive_float("refocus_dof_factor", self.refocus_dof_factor)
+        positive_float("dof_coc_px", self.dof_coc_px)
 
 
 @dataclass(frozen=True)
@@ -130,9 +137,10 @@ def _centre_distance_mm(depth_m: np.ndarray, roi: Roi) -> float:
     return float(np.median(valid)) * 1000.0 if valid.size else math.inf
 
 
-def _dof_window_mm(module: CameraModule, focus_mm: float, factor: float) -> tuple[float, float]:
-    """(near, far) depth-of-field limits about ``focus_mm``, widened by ``factor`` (far may be inf)."""
-    near, far = module.depth_of_field_mm(focus_mm)
+def dof_window_mm(module: CameraModule, focus_mm: float, coc_mm: float, factor: float = 1.0) -> tuple[float, float]:
+    """(near, far) depth-of-field limits about ``focus_mm`` for a circle of confusion ``coc_mm``, widened by
+    ``factor`` (far may be inf)."""
+    near, far = module.lens.depth_of_field_mm(focus_mm, coc_mm)
     if not math.isfinite(focus_mm):
         return (near / factor, math.inf)
     lo = focus_mm - factor * (focus_mm - near)
@@ -262,7 +270,8 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
                     wait -= 1
                     need_hunt = wait <= 0
                     continue
-                lo, hi = _dof_window_mm(cam_module, actuator.in_focus_distance_mm(), config.refocus_dof_factor)
+                lo, hi = dof_window_mm(cam_module, actuator.in_focus_distance_mm(), config.dof_coc_px * pitch_mm,
+                                       config.refocus_dof_factor)
                 centre_mm = _centre_distance_mm(rec.last_depth_m, roi)
                 out_of_dof = out_of_dof + 1 if not lo <= centre_mm <= hi else 0
                 if out_of_dof >= config.refocus_after_frames:
