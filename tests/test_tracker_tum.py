@@ -118,6 +118,11 @@ def test_sudden_jump_is_lost_or_tracked_then_recovers(tum):
     noise = np.random.default_rng(0).integers(0, 256, (480, 640), dtype=np.uint8)
     r2 = tracker.process(noise, frames[-1][0] + 0.5)
     assert r2.state is TrackerState.LOST and r2.cam_from_world is None
+    # the camera is back where it was: re-localisation against the recent keyframes brings it back to TRACKING
+    r3 = tracker.process(frames[-1][1], frames[-1][0] + 0.6)
+    assert r3.state is TrackerState.TRACKING and "re-localised" in r3.reason
+    np.testing.assert_allclose(r3.cam_from_world[:3, 3], r.cam_from_world[:3, 3], atol=0.02)
+    assert tracker.process(frames[-2][1], frames[-1][0] + 0.63).state is TrackerState.TRACKING
 
 
 class RecordingMapper(NullMapper):

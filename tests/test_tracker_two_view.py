@@ -7,7 +7,7 @@ import pytest
 
 from slamscale.errors import InvalidInputError
 from tracker.triangulation import TriangulationConfig, triangulate
-from tracker.two_view import InitStatus, TwoViewConfig, TwoViewModel, initialise_two_view, score_homography
+from tracker.two_view import InitStatus, TwoViewModel, initialise_two_view, score_homography
 
 K = np.array([[520.0, 0.0, 320.0], [0.0, 520.0, 240.0], [0.0, 0.0, 1.0]])
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from slamscale._validate import finite_array
 from slamscale.errors import InvalidInputError
-from tracker.triangulation import Triangulation, TriangulationConfig, triangulate
+from tracker.triangulation import TriangulationConfig, triangulate
 
 logger = logging.getLogger(__name__)
 
@@ -144,7 +144,7 @@ def rotation_only_residual_px(K: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> 
 
 
 def _candidates(model: TwoViewModel, M: np.ndarray, K: np.ndarray, p1: np.ndarray, p2: np.ndarray,
-                mask: np.ndarray, cfg: TwoViewConfig) -> list[np.ndarray]:
+                mask: np.ndarray) -> list[np.ndarray]:
     """Pose hypotheses cam2_from_cam1 (translation up to scale) from a homography or an essential matrix."""
     if model is TwoViewModel.HOMOGRAPHY:
         _, Rs, ts, _ = cv2.decomposeHomographyMat(M, K)
@@ -157,10 +157,6 @@ def _candidates(model: TwoViewModel, M: np.ndarray, K: np.ndarray, p1: np.ndarra
     chosen = _pose(R, t_rp)
     rest = [h for h in hyps if not np.allclose(h, chosen, atol=1e-9)]
     return [chosen] + rest
-
-
-def _median_parallax(tri: Triangulation) -> float:
-    return float(np.median(tri.parallax_deg[tri.valid])) if tri.valid.any() else 0.0
 
 
 def initialise_two_view(points1_px: np.ndarray, points2_px: np.ndarray, K: np.ndarray,
@@ -216,13 +212,13 @@ def initialise_two_view(points1_px: np.ndarray, points2_px: np.ndarray, K: np.nd
         return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{model.value}: {int(inl.sum())} inliers, need >= "
                              f"{config.min_triangulated}", model=model, **common)
     tri_cfg = config.triangulation
-    hyps = _candidates(model, M, K, p1, p2, inl, config)
+    hyps = _candidates(model, M, K, p1, p2, inl)
     if not hyps and model is TwoViewModel.HOMOGRAPHY and best_e is not None and inl_f.sum() >= config.min_triangulated:
         # OpenCV's homography decomposition returns NaN in some near-degenerate cases; the five-point model
         # still handles planar scenes, so fall back to it rather than refuse
         logger.debug("homography decomposition failed; falling back to the essential matrix")
         model, M, inl = TwoViewModel.ESSENTIAL, best_e, inl_f
-        hyps = _candidates(model, M, K, p1, p2, inl, config)
+        hyps = _candidates(model, M, K, p1, p2, inl)
     evaluated = []
     for T21 in hyps:
         tri = triangulate(K, np.eye(4), T21, p1, p2, tri_cfg)

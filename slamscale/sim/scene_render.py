@@ -10,6 +10,11 @@ c = A |v_s - v_o| / v_o, converted to pixels of the rendered image), then a laye
 (0 and a geometric series up to ``max_blur_px``), the image blurred once per level in use, and every pixel linearly
 interpolated between the two levels that bracket its diameter. Noise: shot + read noise in electrons, quantised to
 uint8.
+
+Autofocus window: a phone's ISP computes its AF statistics at FULL sensor resolution in a centre window, not on the
+binned video frame. :func:`sensor_window_camera` gives the pinhole camera of the sensor crop behind a ROI of the
+rendered frame at the sensor's native pixel pitch (same optical axis and focal length, principal point shifted), so
+the window renders through the same :func:`render_frame` with the defocus sized at the native pitch.
 """
 
 from __future__ import annotations
@@ -23,12 +28,13 @@ import numpy as np
 from slamscale._validate import finite_array, positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 from slamscale.sim.scene import Scene, TexturedPlane
 
 __all__ = [
     "DefocusConfig", "NoiseConfig", "RenderConfig", "RenderedView", "render_view", "blur_diameter_px",
-    "apply_layered_defocus", "add_sensor_noise", "render_frame",
+    "apply_layered_defocus", "add_sensor_noise", "render_frame", "sensor_window_camera",
 ]
 
 
@@ -259,3 +265,24 @@ def render_frame(scene: Scene, camera: PinholeCamera, world_from_cam: np.ndarray
     blur = blur_diameter_px(view.depth_m, lens, sensor_distance_mm, pixel_pitch_mm)
     defocused = apply_layered_defocus(view.image, blur, config.defocus)
     return RenderedView(add_sensor_noise(defocused, rng, config.noise), view.depth_m)
+
+
+def sensor_window_camera(camera: PinholeCamera, roi: Roi, scale: float) -> PinholeCamera:
+    """The camera of the sensor crop behind ``roi`` of ``camera``'s image, sampled ``scale`` times finer.
+
+    camera: the rendered (binned) frame's pinhole camera, no distortion. roi: a window of that frame (pixels).
+    scale: frame pixel pitch / native pixel pitch (e.g. sensor_width_px / frame_width_px, 4.025 for the N900 at
+    640 px). The window is round(roi.width * scale) x round(roi.height * scale) pixels, fx and fy are scaled by
+    ``scale`` and the principal point is shifted so that the ROI's centre (frame pixel (x + (w - 1) / 2,
+    y + (h - 1) / 2)) projects to the window's centre ((W - 1) / 2, (H - 1) / 2): a ray's window pixel is
+    ``((frame_px - roi_centre) * scale) + window_centre``.
+    """
+    s = positive_float("scale", scale)
+    if camera.has_distortion:
+        raise InvalidInputError("sensor_window_camera needs an undistorted camera: pass camera.without_distortion()")
+    roi.validate((camera.height_px, camera.width_px))
+    width, height = max(1, int(round(roi.width * s))), max(1, int(round(roi.height * s)))
+    roi_cx, roi_cy = roi.x + (roi.width - 1) / 2.0, roi.y + (roi.height - 1) / 2.0
+    cx = (camera.cx_px - roi_cx) * s + (width - 1) / 2.0
+    cy = (camera.cy_px - roi_cy) * s + (height - 1) / 2.0
+    return PinholeCamera(width, height, camera.fx_px * s, camera.fy_px * s, cx, cy)

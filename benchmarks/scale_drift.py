@@ -1,0 +1,327 @@
+"""Scale drift of a monocular map with DFF: iSAM2 vs batch LM, one DFF reading at initialisation vs a new one at
+every autofocus refocus, on simulated table-top sessions along real (TUM) and generated hand-held trajectories.
+
+Run from the repository root: ``python -m benchmarks.scale_drift [--quick]``. Writes
+benchmarks/results/scale_drift.json and benchmarks/results/scale_drift_{time,distance,timing}.png.
+
+Simulation (``run_session``): keyframe poses every ``keyframe_interval_s`` along a trajectory placed over a table
+(``slamscale.sim.trajectories``), landmarks and noisy tracks from ``slamscale.sim.geometric.simulate_exploring_session``
+(pixel noise, limited track length, no re-detection: the map explores). A minimal tracker front end gives the
+mapper its initial values: the first two poses from a (noisy) two-view initialisation in map units, later poses by
+PnP (OpenCV) on the current map, new points by DLT triangulation (OpenCV) from the current poses. Nothing injects a
+drift: it comes from the noise and the short-baseline triangulations. DFF: the autofocus locks on the median true
+depth of the landmarks in the central ROI; the reading is the N900 lens position (FCam map D = 0.0315 (ticks - 227))
+with a Gaussian sweep-fit error of ``sigma_ticks``, i.e. sigma_u / u = u[m] * 0.0315 * sigma_ticks; the tracker
+then picks the focused-plane points in its own map with ``slamscale.focused_plane.select_focused_points``.
+Refocus (mode "refocus"): whenever the centre depth leaves the depth of field of the last focus.
+
+Scale error at a keyframe: Sim(3) (Umeyama) scale truth <- estimate of the points seen in that keyframe, minus 1
+(positive: the map is too small). Batch LM solves every ``batch_solve_every`` keyframes (plus once right after the
+DFF initialisation and once at the end); its "update time" is that solve; iSAM2's is one update per keyframe.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from slamscale.camera import PinholeCamera
+from slamscale.evaluation import scale_drift, umeyama_alignment
+from slamscale.focused_plane import select_focused_points
+from slamscale.io_utils import write_json_atomic
+from slamscale.sim.cameras import nokia_n900
+from slamscale.sim.geometric import ExploringSceneConfig, ExploringSession, rotation_from_axis_angle, \
+    simulate_exploring_session
+from slamscale.sim.trajectories import PlacementConfig, long_session_trajectory, orbit_trajectory, \
+    place_trajectory, resample
+from slamscale.trajectory import Trajectory
+from tracker.interfaces import KeyframeData, MapPointData
+from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper
+
+logger = logging.getLogger(__name__)
+REPO = Path(__file__).resolve().parent.parent
+TRAJ_DIR = REPO.parent / "shared" / "data" / "trajectories"
+TUM_FILES = {"fr1_xyz_pingpong": "freiburg1_xyz-groundtruth.txt", "fr2_desk": "fr2_desk_groundtruth.txt"}
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """One simulated session. trajectory: "fr1_xyz_pingpong" (30 s forth and back), "fr2_desk", "orbit", "long"."""
+
+    name: str
+    trajectory: str
+    seed: int = 0
+    start_s: float = 0.0
+    duration_s: float = 60.0
+    keyframe_interval_s: float = 0.4
+    view_distance_m: float = 0.22
+    sigma_ticks: float = 0.75
+    roi_fraction: float = 0.25
+    map_scale: float = 0.37
+    mappers: tuple[str, ...] = ("isam2", "batch")
+    dff_modes: tuple[str, ...] = ("init", "refocus")
+    batch_solve_every: int = 10
+    timing_keyframe: int = 150
+    scene: ExploringSceneConfig = field(default_factory=ExploringSceneConfig)
+    trajectory_dir: str = str(TRAJ_DIR)
+
+
+def n900_tracking_camera(width_px: int = 640, height_px: int = 480) -> PinholeCamera:
+    """The N900 main camera (56 deg horizontal FOV) at tracking resolution, undistorted."""
+    f = 0.5 * width_px / math.tan(math.radians(28.0))
+    return PinholeCamera(width_px, height_px, f, f, (width_px - 1) / 2, (height_px - 1) / 2)
+
+
+def session_trajectory(cfg: SessionConfig, fps: float = 30.0) -> Trajectory:
+    """The session's world_from_cam trajectory at ``fps`` in table coordinates (metres)."""
+    if cfg.trajectory in ("orbit", "long"):
+        make = orbit_trajectory if cfg.trajectory == "orbit" else long_session_trajectory
+        return make(cfg.duration_s, fps, cfg.seed)
+    if cfg.trajectory not in TUM_FILES:
+        raise ValueError(f"unknown trajectory {cfg.trajectory!r}; use one of {sorted(TUM_FILES) + ['orbit', 'long']}")
+    source = Trajectory.read_tum(Path(cfg.trajectory_dir) / TUM_FILES[cfg.trajectory], duplicates="keep_first")
+    placed = place_trajectory(source, PlacementConfig(view_distance_m=cfg.view_distance_m)).trajectory
+    if cfg.trajectory == "fr2_desk":
+        return resample(placed, fps, cfg.duration_s, cfg.start_s)
+    once = resample(placed, fps)  # fr1/xyz is 30 s: forth, then back (the hand returns along its path)
+    back = Trajectory(once.timestamps_s[-1] + once.timestamps_s[1:], once.positions_m[::-1][1:],
+                      once.quaternions_xyzw[::-1][1:])
+    both = Trajectory(np.concatenate([once.timestamps_s, back.timestamps_s]),
+                      np.vstack([once.positions_m, back.positions_m]),
+                      np.vstack([once.quaternions_xyzw, back.quaternions_xyzw]))
+    return resample(both, fps, cfg.duration_s, cfg.start_s)
+
+
+def _centre(cam_from_world: np.ndarray) -> np.ndarray:
+    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+
+
+class _FrontEnd:
+    """The tracker's side: initial poses (two-view init, then PnP) and triangulated new points, in map units."""
+
+    def __init__(self, session: ExploringSession, map_scale: float, rng: np.random.Generator,
+                 min_parallax_deg: float) -> None:
+        self.s, self.map_scale, self.rng = session, map_scale, rng
+        self.k_mat = session.camera.K
+        self.created: set[int] = set()
+        self.first_seen: dict[int, int] = {}
+        self.min_cos = math.cos(math.radians(min_parallax_deg))
+
+    def pose(self, k: int, poses: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> np.ndarray:
+        truth = self.s.cam_from_world[k].copy()
+        truth[:3, 3] *= self.map_scale
+        if k == 0:
+            return truth
+        if len(poses) == 1:  # two-view initialisation: right up to a small error
+            truth[:3, :3] = rotation_from_axis_angle(self.rng.normal(0, 0.003, 3)) @ truth[:3, :3]
+            step = np.linalg.norm(truth[:3, 3] - poses[0][:3, 3])
+            truth[:3, 3] += self.rng.normal(0, 0.02 * step + 1e-9, 3)
+            return truth
+        prev = poses[max(poses)]
+        ids = [i for i in self.s.observations[k] if i in points]
+        if len(ids) < 6:
+            logger.warning("keyframe %d: only %d map points for PnP, keeping the previous pose", k, len(ids))
+            return prev.copy()
+        obj = np.array([points[i] for i in ids], dtype=np.float64)
+        img = np.array([self.s.observations[k][i] for i in ids], dtype=np.float64)
+        rvec, _ = cv2.Rodrigues(prev[:3, :3])
+        ok, rvec, tvec = cv2.solvePnP(obj, img, self.k_mat, None, rvec, prev[:3, 3].reshape(3, 1).copy(),
+                                      useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+        if not ok:
+            return prev.copy()
+        out = np.eye(4)
+        out[:3, :3] = cv2.Rodrigues(rvec)[0]
+        out[:3, 3] = tvec.ravel()
+        return out
+
+    def new_points(self, k: int, pose_k: np.ndarray, poses: dict[int, np.ndarray],
+                   points: dict[int, np.ndarray]) -> list[MapPointData]:
+        """Points seen in k and an earlier keyframe, not yet in the map: DLT from the first keyframe that saw them
+        and k, once the rays' parallax reaches ``min_parallax_deg``."""
+        obs_k = self.s.observations[k]
+        for i in obs_k:
+            self.first_seen.setdefault(i, k)
+        cand = [i for i in obs_k if i not in self.created and self.first_seen[i] < k]
+        if not cand:
+            return []
+        ref_depth = [(pose_k[:3, :3] @ points[i] + pose_k[:3, 3])[2] for i in obs_k if i in points]
+        fallback = float(np.median(ref_depth)) if ref_depth else 1.0
+        out = []
+        for j in sorted({self.first_seen[i] for i in cand}):
+            ids = [i for i in cand if self.first_seen[i] == j]
+            ids = [i for i in ids if parallax_cos(self.s.camera, poses[j], pose_k, self.s.observations[j][i],
+                                                  obs_k[i]) <= self.min_cos]
+            if not ids:
+                continue
+            x1 = np.array([self.s.observations[j][i] for i in ids]).T
+            x2 = np.array([obs_k[i] for i in ids]).T
+            p1, p2 = self.k_mat @ poses[j][:3], self.k_mat @ pose_k[:3]
+            hom = cv2.triangulatePoints(p1, p2, x1, x2)
+            xyz = (hom[:3] / hom[3]).T
+            for n, i in enumerate(ids):
+                z1 = (poses[j][:3, :3] @ xyz[n] + poses[j][:3, 3])[2]
+                z2 = (pose_k[:3, :3] @ xyz[n] + pose_k[:3, 3])[2]
+                if not (np.all(np.isfinite(xyz[n])) and 0.2 * fallback < z2 < 5 * fallback and z1 > 0):
+                    ray = self.s.camera.unproject(np.array([obs_k[i]]), fallback)[0]
+                    xyz[n] = pose_k[:3, :3].T @ (ray - pose_k[:3, 3])
+                out.append(MapPointData(i, xyz[n]))
+                self.created.add(i)
+        return out
+
+
+def parallax_cos(camera: PinholeCamera, cam1_from_world: np.ndarray, cam2_from_world: np.ndarray,
+                 px1: tuple[float, float], px2: tuple[float, float]) -> float:
+    """Cosine of the angle between the world rays of pixel px1 in camera 1 and px2 in camera 2."""
+    r1 = cam1_from_world[:3, :3].T @ camera.unproject(np.array([px1]))[0]
+    r2 = cam2_from_world[:3, :3].T @ camera.unproject(np.array([px2]))[0]
+    return float(r1 @ r2 / (np.linalg.norm(r1) * np.linalg.norm(r2)))
+
+
+def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points: int = 30) -> int | None:
+    """The first keyframe that forms a two-view initialisation with keyframe 0: at least ``min_points`` shared
+    tracks whose median true parallax is >= 2 * ``min_parallax_deg`` (the tracker waits for it)."""
+    obs0 = session.observations[0]
+    for k in range(1, session.n_keyframes):
+        shared = [i for i in session.observations[k] if i in obs0]
+        if len(shared) < min_points:
+            continue
+        cos = [parallax_cos(session.camera, session.cam_from_world[0], session.cam_from_world[k], obs0[i],
+                            session.observations[k][i]) for i in shared]
+        if math.degrees(math.acos(min(1.0, float(np.median(cos))))) >= 2 * min_parallax_deg:
+            return k
+    return None
+
+
+def _local_scale_error(session: ExploringSession, k: int, points: dict[int, np.ndarray]) -> float:
+    """Sim(3) scale (truth <- estimate) of the points seen in keyframe k, minus one (NaN if < 6 points)."""
+    ids = [i for i in session.observations[k] if i in points]
+    if len(ids) < 6:
+        return math.nan
+    _, _, s = umeyama_alignment(np.array([points[i] for i in ids]), session.landmarks_world[ids], with_scale=True)
+    return s - 1.0
+
+
+def _af_target_mm(session: ExploringSession, k: int, roi: tuple[float, float, float, float]) -> float:
+    """What the autofocus locks on: the median true depth of the landmarks seen in the ROI (mm)."""
+    obs = session.observations[k]
+    ids = [i for i, (x, y) in obs.items() if roi[0] <= x <= roi[0] + roi[2] and roi[1] <= y <= roi[1] + roi[3]]
+    if len(ids) < 3:
+        ids = list(obs)
+    return 1000.0 * float(np.median(session.depths_in(k, ids)))
+
+
+def _dff_reading_mm(u_true_mm: float, sigma_ticks: float, rng: np.random.Generator) -> tuple[float, float]:
+    """(measured distance, its sigma) in mm from an N900 lens-position error of sigma_ticks (FCam dioptre map)."""
+    act = nokia_n900().actuator
+    ticks = act.published_position(1000.0 / u_true_mm) + rng.normal(0.0, sigma_ticks)
+    u_mm = 1000.0 / float(act.published_dioptres(ticks))
+    return u_mm, u_mm * u_mm / 1000.0 * act.gain_dioptres_per_unit * sigma_ticks
+
+
+def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str, dff_mode: str,
+                 distance_m: np.ndarray, times_s: np.ndarray) -> dict:
+    rng = np.random.default_rng([cfg.seed, 7])  # same front-end and DFF noise for every variant
+    cam = session.camera
+    module = nokia_n900()
+    w, h = cfg.roi_fraction * cam.width_px, cfg.roi_fraction * cam.width_px
+    roi = ((cam.width_px - w) / 2, (cam.height_px - h) / 2, w, h)
+    if mapper_name == "isam2":
+        mapper = IncrementalMapper(cam)
+    else:
+        mapper = BatchMapper(cam, BatchMapperConfig(solve_every_n_keyframes=cfg.batch_solve_every))
+    front = _FrontEnd(session, cfg.map_scale, rng)
+    poses: dict[int, np.ndarray] = {}
+    points: dict[int, np.ndarray] = {}
+    curve, update_times, readings = [], [], []
+    focus_mm, init_k = None, None
+    for k in range(session.n_keyframes):
+        pose_k = front.pose(k, poses, points)
+        new = front.new_points(k, pose_k, poses, points)
+        cur_points = dict(points)
+        cur_points.update({p.point_id: p.position_world for p in new})
+        metric = []
+        af_mm = _af_target_mm(session, k, roi)
+        refocus = focus_mm is None or not (module.depth_of_field_mm(focus_mm)[0] <= af_mm
+                                           <= module.depth_of_field_mm(focus_mm)[1])
+        if k >= 1 and refocus and (dff_mode == "refocus" or focus_mm is None):
+            u_mm, sigma_mm = _dff_reading_mm(af_mm, cfg.sigma_ticks, rng)
+            sel = select_focused_points(keyframe_id=k, cam_from_world=pose_k, camera=cam, roi_px=roi,
+                                        points_world={i: cur_points[i] for i in session.observations[k]
+                                                      if i in cur_points},
+                                        distance_mm=u_mm, sigma_mm=sigma_mm,
+                                        depth_of_field_mm=module.depth_of_field_mm(u_mm))
+            readings.append(dict(keyframe=k, true_mm=af_mm, measured_mm=u_mm, ok=sel.ok,
+                                 n_points=len(sel.observation.point_ids) if sel.ok else 0))
+            if sel.ok:
+                metric = [sel.observation]
+                focus_mm = af_mm
+        state = mapper.add_keyframe(KeyframeData(k, k, float(times_s[k]), pose_k, session.observations[k]), new,
+                                    metric)
+        solved = mapper_name == "isam2" or (k + 1) % cfg.batch_solve_every == 0
+        if mapper_name == "batch" and init_k is None and mapper.is_metric and not solved:
+            state = mapper.optimize()  # solve right after the DFF initialisation
+            solved = True
+        if solved:
+            update_times.append((k + 1, state.update_time_s))
+        poses, points = dict(state.cam_from_world), dict(state.points_world)
+        if mapper.is_metric and solved:
+            init_k = k if init_k is None else init_k
+            curve.append((k, float(times_s[k]), float(distance_m[k]), _local_scale_error(session, k, points)))
+    if mapper_name == "batch":
+        state = mapper.optimize()
+        poses, points = dict(state.cam_from_world), dict(state.points_world)
+    last = session.n_keyframes - 1
+    err = np.array([c[3] for c in curve])
+    dist = np.array([c[2] for c in curve])
+    good = np.isfinite(err)
+    slope = float(np.polyfit(dist[good], 100 * err[good], 1)[0]) if good.sum() >= 3 else math.nan
+    k2 = [c for c in curve if c[1] - times_s[init_k] >= 2.0 - 1e-9] if init_k is not None else []
+    gt = Trajectory.from_matrices(times_s, np.linalg.inv(session.cam_from_world))
+    est = Trajectory.from_matrices(times_s, np.linalg.inv(np.array([poses[k] for k in range(session.n_keyframes)])))
+    drift = scale_drift(gt, est, window=0.3)
+    timing_k = min(update_times, key=lambda t: abs(t[0] - cfg.timing_keyframe)) if update_times else (0, math.nan)
+    near = [t for n, t in update_times if abs(n - cfg.timing_keyframe) <= 5]
+    return dict(
+        mapper=mapper_name, dff_mode=dff_mode,
+        init_keyframe=init_k, init_scale_error=float(curve[0][3]) if curve else math.nan,
+        scale_error_2s=float(k2[0][3]) if k2 else math.nan,
+        final_scale_error=_local_scale_error(session, last, points),
+        online_drift_percent_per_m=slope,
+        final_map_drift_percent_per_m=drift.drift_percent_per_m,
+        distance_m=float(distance_m[-1]), duration_s=float(times_s[-1] - times_s[0]),
+        n_readings=len(readings), n_readings_ok=sum(r["ok"] for r in readings),
+        n_readings_rejected=len(mapper.rejected_dff), n_points=len(points),
+        update_time_s_at_timing_keyframe=float(np.mean(near)) if (near and mapper_name == "isam2") else
+        float(timing_k[1]), timing_keyframe=int(timing_k[0]),
+        curve=[dict(keyframe=c[0], time_s=c[1], distance_m=c[2], scale_error=c[3]) for c in curve],
+        update_times=[dict(n_keyframes=n, seconds=t) for n, t in update_times],
+        readings=readings,
+    )
+
+
+def run_session(cfg: SessionConfig) -> dict:
+    """Simulate one session and run every (mapper, DFF mode) of ``cfg``; JSON-able dict with one entry per variant."""
+    fine = session_trajectory(cfg)
+    step = max(1, int(round(cfg.keyframe_interval_s * 30.0)))
+    idx = np.arange(0, len(fine), step)
+    kf = fine.take(idx)
+    distance = fine.cumulative_distance_m()[idx]
+    session = simulate_exploring_session(np.random.default_rng(cfg.seed), kf.cam_from_world(), n900_tracking_camera(),
+                                         cfg.scene)
+    out = dict(config=asdict(cfg), n_keyframes=session.n_keyframes, n_landmarks=len(session.landmarks_world),
+               mean_track_length=float(np.mean([len(o) for o in session.observations]) * session.n_keyframes /
+                                       max(1, len(session.landmarks_world))), variants={})
+    for m in cfg.mappers:
+        for d in cfg.dff_modes:
+            start = time.perf_counter()
+            out["variants"][f"{m}/{d}"] = _run_variant(cfg, session, m, d, distance, kf.timestamps_s)
+            out["variants"][f"{m}/{d}"]["wall_time_s"] = time.perf_counter() - start
+            logger.info("%s %s/%s: %.1f s", cfg.name, m, d, time.perf_counter() - start)
+    return out
