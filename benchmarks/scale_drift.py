@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 
 from slamscale.camera import PinholeCamera
-from slamscale.evaluation import scale_drift, umeyama_alignment
+from slamscale.evaluation import scale_drift
 from slamscale.focused_plane import select_focused_points
 from slamscale.io_utils import write_json_atomic
 from slamscale.sim.cameras import nokia_n900
@@ -63,11 +63,12 @@ class SessionConfig:
     keyframe_interval_s: float = 0.4
     view_distance_m: float = 0.22
     sigma_ticks: float = 0.75
-    roi_fraction: float = 0.25
+    roi_fraction: float = 0.4
     map_scale: float = 0.37
     mappers: tuple[str, ...] = ("isam2", "batch")
     dff_modes: tuple[str, ...] = ("init", "refocus")
     batch_solve_every: int = 10
+    min_parallax_deg: float = 1.0
     timing_keyframe: int = 150
     scene: ExploringSceneConfig = field(default_factory=ExploringSceneConfig)
     trajectory_dir: str = str(TRAJ_DIR)
@@ -103,6 +104,10 @@ def _centre(cam_from_world: np.ndarray) -> np.ndarray:
     return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
 
 
+class _TrackingLost(Exception):
+    """The simulated tracker has too few map points in view (a real tracker would relocalise)."""
+
+
 class _FrontEnd:
     """The tracker's side: initial poses (two-view init, then PnP) and triangulated new points, in map units."""
 
@@ -113,6 +118,7 @@ class _FrontEnd:
         self.created: set[int] = set()
         self.first_seen: dict[int, int] = {}
         self.min_cos = math.cos(math.radians(min_parallax_deg))
+        self.max_reprojection_px = 8.0 * max(session.pixel_sigma_px, 0.5)  # the poses are tracker estimates
 
     def pose(self, k: int, poses: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> np.ndarray:
         truth = self.s.cam_from_world[k].copy()
@@ -127,8 +133,7 @@ class _FrontEnd:
         prev = poses[max(poses)]
         ids = [i for i in self.s.observations[k] if i in points]
         if len(ids) < 6:
-            logger.warning("keyframe %d: only %d map points for PnP, keeping the previous pose", k, len(ids))
-            return prev.copy()
+            raise _TrackingLost(f"keyframe {k}: only {len(ids)} map points to track (PnP needs 6)")
         obj = np.array([points[i] for i in ids], dtype=np.float64)
         img = np.array([self.s.observations[k][i] for i in ids], dtype=np.float64)
         rvec, _ = cv2.Rodrigues(prev[:3, :3])
@@ -151,8 +156,6 @@ class _FrontEnd:
         cand = [i for i in obs_k if i not in self.created and self.first_seen[i] < k]
         if not cand:
             return []
-        ref_depth = [(pose_k[:3, :3] @ points[i] + pose_k[:3, 3])[2] for i in obs_k if i in points]
-        fallback = float(np.median(ref_depth)) if ref_depth else 1.0
         out = []
         for j in sorted({self.first_seen[i] for i in cand}):
             ids = [i for i in cand if self.first_seen[i] == j]
@@ -162,17 +165,19 @@ class _FrontEnd:
                 continue
             x1 = np.array([self.s.observations[j][i] for i in ids]).T
             x2 = np.array([obs_k[i] for i in ids]).T
-            p1, p2 = self.k_mat @ poses[j][:3], self.k_mat @ pose_k[:3]
-            hom = cv2.triangulatePoints(p1, p2, x1, x2)
+            hom = cv2.triangulatePoints(self.k_mat @ poses[j][:3], self.k_mat @ pose_k[:3], x1, x2)
             xyz = (hom[:3] / hom[3]).T
+            worst = np.zeros(len(ids))
+            for pose, x in ((poses[j], x1), (pose_k, x2)):
+                pc = xyz @ pose[:3, :3].T + pose[:3, 3]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    px = (pc @ self.k_mat.T)[:, :2] / pc[:, 2:3]
+                    err = np.where(pc[:, 2] > 0, np.linalg.norm(px - x.T, axis=1), np.inf)
+                worst = np.maximum(worst, np.nan_to_num(err, nan=np.inf))
             for n, i in enumerate(ids):
-                z1 = (poses[j][:3, :3] @ xyz[n] + poses[j][:3, 3])[2]
-                z2 = (pose_k[:3, :3] @ xyz[n] + pose_k[:3, 3])[2]
-                if not (np.all(np.isfinite(xyz[n])) and 0.2 * fallback < z2 < 5 * fallback and z1 > 0):
-                    ray = self.s.camera.unproject(np.array([obs_k[i]]), fallback)[0]
-                    xyz[n] = pose_k[:3, :3].T @ (ray - pose_k[:3, 3])
-                out.append(MapPointData(i, xyz[n]))
-                self.created.add(i)
+                if worst[n] <= self.max_reprojection_px:  # else: wait for a later keyframe (or drop the track)
+                    out.append(MapPointData(i, xyz[n]))
+                    self.created.add(i)
         return out
 
 
@@ -184,7 +189,7 @@ def parallax_cos(camera: PinholeCamera, cam1_from_world: np.ndarray, cam2_from_w
     return float(r1 @ r2 / (np.linalg.norm(r1) * np.linalg.norm(r2)))
 
 
-def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points: int = 30) -> int | None:
+def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points: int = 20) -> int | None:
     """The first keyframe that forms a two-view initialisation with keyframe 0: at least ``min_points`` shared
     tracks whose median true parallax is >= 2 * ``min_parallax_deg`` (the tracker waits for it)."""
     obs0 = session.observations[0]
@@ -199,22 +204,25 @@ def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points
     return None
 
 
-def _local_scale_error(session: ExploringSession, k: int, points: dict[int, np.ndarray]) -> float:
-    """Sim(3) scale (truth <- estimate) of the points seen in keyframe k, minus one (NaN if < 6 points)."""
+def _local_scale_error(session: ExploringSession, k: int, cam_from_world: np.ndarray,
+                       points: dict[int, np.ndarray]) -> float:
+    """The map's scale error as seen from keyframe k: median over its points of true depth / estimated depth,
+    minus one (positive: the map is too small; NaN if < 6 points)."""
     ids = [i for i in session.observations[k] if i in points]
     if len(ids) < 6:
         return math.nan
-    _, _, s = umeyama_alignment(np.array([points[i] for i in ids]), session.landmarks_world[ids], with_scale=True)
-    return s - 1.0
+    z = (np.array([points[i] for i in ids]) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3])[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = session.depths_in(k, ids) / z
+    return float(np.median(ratio[z > 0])) - 1.0 if np.any(z > 0) else math.nan
 
 
 def _af_target_mm(session: ExploringSession, k: int, roi: tuple[float, float, float, float]) -> float:
-    """What the autofocus locks on: the median true depth of the landmarks seen in the ROI (mm)."""
+    """What a contrast autofocus locks on (mm): the median true depth of the texture (landmarks) in the ROI,
+    table and clutter alike (NaN with fewer than 3 in the ROI)."""
     obs = session.observations[k]
     ids = [i for i, (x, y) in obs.items() if roi[0] <= x <= roi[0] + roi[2] and roi[1] <= y <= roi[1] + roi[3]]
-    if len(ids) < 3:
-        ids = list(obs)
-    return 1000.0 * float(np.median(session.depths_in(k, ids)))
+    return 1000.0 * float(np.median(session.depths_in(k, ids))) if len(ids) >= 3 else math.nan
 
 
 def _dff_reading_mm(u_true_mm: float, sigma_ticks: float, rng: np.random.Generator) -> tuple[float, float]:
@@ -236,13 +244,23 @@ def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str
         mapper = IncrementalMapper(cam)
     else:
         mapper = BatchMapper(cam, BatchMapperConfig(solve_every_n_keyframes=cfg.batch_solve_every))
-    front = _FrontEnd(session, cfg.map_scale, rng)
+    front = _FrontEnd(session, cfg.map_scale, rng, cfg.min_parallax_deg)
+    j = init_keyframe(session, cfg.min_parallax_deg)
+    if j is None:
+        raise RuntimeError(f"{cfg.name}: no keyframe gives a two-view initialisation with keyframe 0")
+    used = [0] + list(range(j, session.n_keyframes))
     poses: dict[int, np.ndarray] = {}
     points: dict[int, np.ndarray] = {}
     curve, update_times, readings = [], [], []
     focus_mm, init_k = None, None
-    for k in range(session.n_keyframes):
-        pose_k = front.pose(k, poses, points)
+    status, done = "ok", 0
+    for n_added, k in enumerate(used, start=1):
+        try:
+            pose_k = front.pose(k, poses, points)
+        except _TrackingLost as exc:
+            status = f"tracking lost: {exc}"
+            logger.warning("%s %s/%s: %s", cfg.name, mapper_name, dff_mode, status)
+            break
         new = front.new_points(k, pose_k, poses, points)
         cur_points = dict(points)
         cur_points.update({p.point_id: p.position_world for p in new})
@@ -250,7 +268,7 @@ def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str
         af_mm = _af_target_mm(session, k, roi)
         refocus = focus_mm is None or not (module.depth_of_field_mm(focus_mm)[0] <= af_mm
                                            <= module.depth_of_field_mm(focus_mm)[1])
-        if k >= 1 and refocus and (dff_mode == "refocus" or focus_mm is None):
+        if k >= 1 and math.isfinite(af_mm) and refocus and (dff_mode == "refocus" or focus_mm is None):
             u_mm, sigma_mm = _dff_reading_mm(af_mm, cfg.sigma_ticks, rng)
             sel = select_focused_points(keyframe_id=k, cam_from_world=pose_k, camera=cam, roi_px=roi,
                                         points_world={i: cur_points[i] for i in session.observations[k]
@@ -262,40 +280,47 @@ def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str
             if sel.ok:
                 metric = [sel.observation]
                 focus_mm = af_mm
-        state = mapper.add_keyframe(KeyframeData(k, k, float(times_s[k]), pose_k, session.observations[k]), new,
-                                    metric)
-        solved = mapper_name == "isam2" or (k + 1) % cfg.batch_solve_every == 0
+        try:
+            state = mapper.add_keyframe(KeyframeData(k, k, float(times_s[k]), pose_k, session.observations[k]),
+                                        new, metric)
+        except RuntimeError as exc:  # gtsam: indeterminate system
+            status = f"mapper failed at keyframe {k}: {str(exc).strip().splitlines()[0]}"
+            logger.warning("%s %s/%s: %s", cfg.name, mapper_name, dff_mode, status)
+            break
+        done = n_added
+        solved = mapper_name == "isam2" or n_added % cfg.batch_solve_every == 0
         if mapper_name == "batch" and init_k is None and mapper.is_metric and not solved:
             state = mapper.optimize()  # solve right after the DFF initialisation
             solved = True
         if solved:
-            update_times.append((k + 1, state.update_time_s))
+            update_times.append((n_added, state.update_time_s))
         poses, points = dict(state.cam_from_world), dict(state.points_world)
         if mapper.is_metric and solved:
             init_k = k if init_k is None else init_k
-            curve.append((k, float(times_s[k]), float(distance_m[k]), _local_scale_error(session, k, points)))
-    if mapper_name == "batch":
+            curve.append((k, float(times_s[k]), float(distance_m[k]), _local_scale_error(session, k, poses[k], points)))
+    if mapper_name == "batch" and status == "ok":
         state = mapper.optimize()
         poses, points = dict(state.cam_from_world), dict(state.points_world)
-    last = session.n_keyframes - 1
+    used = used[:done]
+    last = used[-1]
     err = np.array([c[3] for c in curve])
     dist = np.array([c[2] for c in curve])
     good = np.isfinite(err)
     slope = float(np.polyfit(dist[good], 100 * err[good], 1)[0]) if good.sum() >= 3 else math.nan
     k2 = [c for c in curve if c[1] - times_s[init_k] >= 2.0 - 1e-9] if init_k is not None else []
-    gt = Trajectory.from_matrices(times_s, np.linalg.inv(session.cam_from_world))
-    est = Trajectory.from_matrices(times_s, np.linalg.inv(np.array([poses[k] for k in range(session.n_keyframes)])))
+    gt = Trajectory.from_matrices(times_s[used], np.linalg.inv(session.cam_from_world[used]))
+    est = Trajectory.from_matrices(times_s[used], np.linalg.inv(np.array([poses[k] for k in used])))
     drift = scale_drift(gt, est, window=0.3)
     timing_k = min(update_times, key=lambda t: abs(t[0] - cfg.timing_keyframe)) if update_times else (0, math.nan)
     near = [t for n, t in update_times if abs(n - cfg.timing_keyframe) <= 5]
     return dict(
-        mapper=mapper_name, dff_mode=dff_mode,
-        init_keyframe=init_k, init_scale_error=float(curve[0][3]) if curve else math.nan,
+        mapper=mapper_name, dff_mode=dff_mode, status=status, n_keyframes=len(used),
+        two_view_keyframe=j, init_keyframe=init_k, init_scale_error=float(curve[0][3]) if curve else math.nan,
         scale_error_2s=float(k2[0][3]) if k2 else math.nan,
-        final_scale_error=_local_scale_error(session, last, points),
+        final_scale_error=_local_scale_error(session, last, poses[last], points),
         online_drift_percent_per_m=slope,
         final_map_drift_percent_per_m=drift.drift_percent_per_m,
-        distance_m=float(distance_m[-1]), duration_s=float(times_s[-1] - times_s[0]),
+        distance_m=float(distance_m[last]), duration_s=float(times_s[last] - times_s[0]),
         n_readings=len(readings), n_readings_ok=sum(r["ok"] for r in readings),
         n_readings_rejected=len(mapper.rejected_dff), n_points=len(points),
         update_time_s_at_timing_keyframe=float(np.mean(near)) if (near and mapper_name == "isam2") else

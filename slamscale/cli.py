@@ -100,6 +100,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("sequence", type=Path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
     p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
     p.add_argument("--out", type=Path, default=Path("slamscale-report"))
+    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default="sweep",
+                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position")
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+                   help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
+                        "from the real depth map through this simulated camera module")
+    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: all)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
@@ -109,6 +115,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=int, required=True)
     p.add_argument("--points", required=True, help="X1,Y1,X2,Y2 in pixels of that frame")
     p.add_argument("--follow", type=int, default=30, help="frames to follow the pair with pyramidal LK")
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+                   help="as for run: synthesize the focus reading from real depth")
+    p.add_argument("--json", type=Path, default=None, help="also write the measurements as JSON")
+    p.add_argument("--no-progress", action="store_true")
     _add_common(p)
     return parser
 
@@ -191,7 +201,123 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def _progress_bar(enabled: bool, desc: str):
+    """A tqdm-driven ``progress(done, total)`` callback, and a closer."""
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+
+    bar = tqdm(total=None, desc=desc, unit="frame", leave=False, file=sys.stderr)
+
+    def update(done: int, total: int) -> None:
+        if bar.total != total:
+            bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    return update, bar.close
+
+
+def _pipeline_config(args):
+    from slamscale.focus_events import LockObservationConfig
+    from tracker.pipeline import PipelineConfig, SyntheticFocusConfig
+
+    synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
+    return PipelineConfig(mapping=getattr(args, "mapping", "incremental"),
+                          dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
+                          synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
+
+
+def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str):
+    from tracker.pipeline import run_pipeline
+    from tracker.report import format_summary, write_report
+
+    progress, close = _progress_bar(show_progress, desc)
+    try:
+        result = run_pipeline(sequence, config, progress=progress)
+    finally:
+        close()
+    summary = write_report(out, result, sequence.groundtruth, sequence.name)
+    print(format_summary(summary))
+    print(f"report written to {out}/ (trajectory.txt, keyframes.txt, map.ply, summary.json, *.png)")
+    return result
+
+
+def cmd_run(args) -> int:
+    from slamscale.sequences import open_sequence
+
+    sequence = open_sequence(args.sequence)
+    _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, f"run {sequence.name}")
+    return 0
+
+
+def cmd_measure(args) -> int:
+    import numpy as np
+
+    from slamscale.metre import MeasureStatus, follow_pair, measure_distance
+    from slamscale.sequences import open_sequence
+    from tracker.pipeline import run_pipeline
+
+    try:
+        x1, y1, x2, y2 = (float(v) for v in args.points.split(","))
+    except ValueError:
+        raise CliError(f"--points must be X1,Y1,X2,Y2 in pixels, got {args.points!r}") from None
+    sequence = open_sequence(args.sequence)
+    if not 0 <= args.frame < len(sequence):
+        raise CliError(f"--frame {args.frame} is outside the sequence's {len(sequence)} frames")
+    last = min(len(sequence), args.frame + 1 + max(0, args.follow))
+    config = _pipeline_config(args)
+    from dataclasses import replace
+
+    config = replace(config, max_frames=last)
+    progress, close = _progress_bar(not args.no_progress, f"measure {sequence.name}")
+    try:
+        result = run_pipeline(sequence, config, progress=progress)
+    finally:
+        close()
+    if not result.is_metric:
+        raise CliError("the map never became metric (no usable DFF observation up to the measured frames): "
+                       "there is no scale to measure with")
+    used = [u for u in result.dff if u.status == "used"]
+    scale_rel_sigma = min(u.observation.relative_sigma for u in used)
+    traj = result.trajectory
+    poses = {float(t): np.linalg.inv(T) for t, T in zip(traj.timestamps_s, traj.world_from_cam())}
+    frames = list(range(args.frame, last))
+    images = [sequence.image(i, grey=True, undistort=True) for i in frames]
+    tracks = follow_pair(images, (x1, y1), (x2, y2))
+    rows = []
+    for k, i in enumerate(frames):
+        t = float(sequence.timestamps_s[i])
+        pose = poses.get(t)
+        if pose is None or not np.all(np.isfinite(tracks[k])):
+            if k == 0:
+                raise CliError(f"frame {i} has no tracked pose (the tracker initialised at frame "
+                               f"{result.init_frame}); pick a later --frame")
+            break
+        m = measure_distance(result.camera, pose, result.points_world, tracks[k, 0], tracks[k, 1],
+                             scale_relative_sigma=scale_rel_sigma)
+        if m.status is not MeasureStatus.OK and k == 0:
+            raise CliError(f"cannot measure at frame {i}: {m.reason}")
+        rows.append({"frame": i, "point_a_px": tracks[k, 0].tolist(), "point_b_px": tracks[k, 1].tolist(),
+                     "status": m.status.value, "distance_mm": m.distance_mm if m.status is MeasureStatus.OK else None,
+                     "sigma_mm": m.sigma_mm if m.status is MeasureStatus.OK else None})
+    first = rows[0]
+    print(f"distance at frame {first['frame']}: {first['distance_mm']:.1f} +- {first['sigma_mm']:.1f} mm "
+          f"(scale from {len(used)} DFF observation(s), relative sigma {100 * scale_rel_sigma:.1f} %)")
+    ok = [r["distance_mm"] for r in rows if r["distance_mm"] is not None]
+    if len(ok) > 1:
+        print(f"followed over {len(rows)} frames with pyramidal LK: {np.mean(ok):.1f} mm mean, "
+              f"{np.std(ok):.1f} mm std")
+    if args.json is not None:
+        from slamscale.io_utils import write_json_atomic
+
+        write_json_atomic(args.json, {"measurements": rows, "scale_relative_sigma": scale_rel_sigma})
+    return 0
+
+
 COMMANDS: dict[str, Callable] = {
+    "run": cmd_run,
+    "measure": cmd_measure,
     "simulate": cmd_simulate,
     "eval": cmd_eval,
     "calibrate": cmd_calibrate,

@@ -330,12 +330,23 @@ class EvaluationResult(_ToDict):
 def run_eval(gt_path: str | Path, est_path: str | Path, *, max_difference_s: float = 0.01,
              align: Literal["sim3", "se3"] = "sim3", scale_drift_window_m: float | None = None,
              duplicates: str = "error") -> EvaluationResult:
-    """Read two TUM files, associate, align and compute ATE, RPE (1 frame), scale error and scale drift.
+    """Read two TUM files, then :func:`evaluate` them.
 
-    ``duplicates`` is passed to Trajectory.read_tum ("error" or "keep_first"). The drift window defaults to a quarter of the matched ground truth's path length (step: half a window).
+    ``duplicates`` is passed to Trajectory.read_tum ("error" or "keep_first").
     """
     gt_all = Trajectory.read_tum(gt_path, duplicates=duplicates)
     est_all = Trajectory.read_tum(est_path, duplicates=duplicates)
+    return evaluate(gt_all, est_all, max_difference_s=max_difference_s, align=align,
+                    scale_drift_window_m=scale_drift_window_m, gt_name=str(gt_path), est_name=str(est_path))
+
+
+def evaluate(gt_all: Trajectory, est_all: Trajectory, *, max_difference_s: float = 0.01,
+             align: Literal["sim3", "se3"] = "sim3", scale_drift_window_m: float | None = None,
+             gt_name: str = "ground truth", est_name: str = "estimate") -> EvaluationResult:
+    """Associate, align and compute ATE, RPE (1 frame), scale error and scale drift.
+
+    The drift window defaults to a quarter of the matched ground truth's path length (step: half a window).
+    """
     gt, est = matched(gt_all, est_all, max_difference_s)
     alignment = _align(gt, est, align)
     sim3 = alignment if align == "sim3" else _align(gt, est, "sim3")
@@ -343,7 +354,7 @@ def run_eval(gt_path: str | Path, est_path: str | Path, *, max_difference_s: flo
     window = scale_drift_window_m if scale_drift_window_m is not None else max(gt.path_length_m() / 4.0, 1e-9)
     logger.info("matched %d of %d estimated poses", len(gt), len(est_all))
     return EvaluationResult(
-        str(gt_path), str(est_path), len(gt_all), len(est_all), len(gt), max_difference_s, align, alignment,
+        gt_name, est_name, len(gt_all), len(est_all), len(gt), max_difference_s, align, alignment,
         sim3.scale, sim3.scale - 1.0, ate(gt, est_aligned), rpe(gt, est_aligned, 1, "frames"),
         scale_drift(gt, est, window),
     )

@@ -113,11 +113,46 @@ class Map:
             self.remove_point(pid)
         return bad
 
-    def adopt(self, state: MapperState) -> None:
-        """Take the mapper's optimised keyframe poses and point positions (unknown ids are ignored)."""
-        for kf_id, T in state.cam_from_world.items():
-            if kf_id in self.keyframes:
-                self.keyframes[kf_id].cam_from_world = np.asarray(T, dtype=np.float64).copy()
+    def adopt(self, state: MapperState) -> float:
+        """Take the mapper's optimised keyframe poses and point positions (unknown ids are ignored).
+
+        When the update changes the map's scale (the first DFF observation makes a map-unit map metric), the points
+        the mapper does not hold yet are moved by the same similarity, so the whole map stays in one unit. Returns
+        that scale factor (new units per old unit; 1.0 when the keyframes did not change scale).
+        """
+        common = sorted(k for k in state.cam_from_world if k in self.keyframes)
+        old_poses = {k: self.keyframes[k].cam_from_world.copy() for k in common}
+        new_poses = {k: np.asarray(state.cam_from_world[k], dtype=np.float64) for k in common}
+        scale = _scale_change(old_poses, new_poses)
+        for kf_id in common:
+            self.keyframes[kf_id].cam_from_world = np.asarray(state.cam_from_world[kf_id], dtype=np.float64).copy()
+        updated = set()
         for pid, X in state.points_world.items():
             if pid in self.points:
                 self.points[pid].position_world = np.asarray(X, dtype=np.float64).copy()
+                updated.add(pid)
+        if abs(np.log(scale)) > 1e-3:
+            # old world -> new world through the first keyframe's camera frame, scaled: exact for that keyframe
+            k0 = common[0]
+            R0o, t0o = old_poses[k0][:3, :3], old_poses[k0][:3, 3]
+            R0n, t0n = new_poses[k0][:3, :3], new_poses[k0][:3, 3]
+            for pid, p in self.points.items():
+                if pid not in updated:
+                    p.position_world = R0n.T @ (scale * (R0o @ p.position_world + t0o) - t0n)
+            return float(scale)
+        return 1.0
+
+
+def _centre(cam_from_world: np.ndarray) -> np.ndarray:
+    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
+
+
+def _scale_change(old_poses: dict, new_poses: dict) -> float:
+    """Median ratio of new to old distances between consecutive keyframe centres (1.0 with fewer than two keyframes)."""
+    keys = sorted(old_poses)
+    ratios = []
+    for a, b in zip(keys[:-1], keys[1:]):
+        d_old = np.linalg.norm(_centre(old_poses[a]) - _centre(old_poses[b]))
+        if d_old > 1e-9:
+            ratios.append(np.linalg.norm(_centre(new_poses[a]) - _centre(new_poses[b])) / d_old)
+    return float(np.median(ratios)) if ratios else 1.0

@@ -183,6 +183,7 @@ class _MapperBase:
         self._solved_metric = False  # a solve has included DFF factors: the current estimate is metric
         self._rejected: list[DffRejection] = []
         self._n_accepted_readings = 0
+        self._flushed_dff: list[tuple[int, int, float]] = []  # (keyframe_id, point_id, depth_m) of the last ingest
         self._streak: list[DffMetricObservation] = []  # readings rejected in a row (re-admitted if the map gives way)
 
     @property
@@ -299,9 +300,11 @@ class _MapperBase:
             self._pending_dff.extend((o.keyframe_id, pid, metres_from_mm(o.distance_mm), sigma_m) for pid in o.point_ids)
         dff: list = []
         still = []
+        self._flushed_dff = []
         for item in self._pending_dff:
             okf, pid, depth_m, sigma_m = item
             if okf in self._keyframe_order and pid in self._points_in_graph:
+                self._flushed_dff.append((okf, pid, depth_m))
                 dff.append(focused_depth_factor(pose_key(okf), point_key(pid), depth_m, sigma_m,
                                                 self._cfg.dff_robust, self._cfg.dff_robust_k,
                                                 self._cfg.dff_kernel))
@@ -309,6 +312,30 @@ class _MapperBase:
                 still.append(item)
         self._pending_dff = still
         return factors, values, dff
+
+    def _metric_start(self, values: gtsam.Values) -> gtsam.Values:
+        """``values`` rescaled about the first camera centre by the closed-form scale of the DFF factors just
+        flushed (median of u / current depth), so that the first metric solve starts near its solution instead of
+        making the whole map travel (a large move can push points behind cameras: an indeterminate system)."""
+        ratios = []
+        for kf, pid, depth_m in self._flushed_dff:
+            if values.exists(pose_key(kf)) and values.exists(point_key(pid)):
+                z = float(values.atPose3(pose_key(kf)).transformTo(values.atPoint3(point_key(pid)))[2])
+                if z > 0:
+                    ratios.append(depth_m / z)
+        if not ratios:
+            return values
+        ratio = float(np.median(ratios))
+        anchor = values.atPose3(pose_key(self._keyframe_order[0])).translation()
+        logger.info("first DFF: rescaling the initial values by %.4f before the first metric solve", ratio)
+        out = gtsam.Values()
+        for key in values.keys():
+            if gtsam.Symbol(key).chr() == ord("x"):
+                pose = values.atPose3(key)
+                out.insert(key, gtsam.Pose3(pose.rotation(), anchor + ratio * (pose.translation() - anchor)))
+            else:
+                out.insert(key, anchor + ratio * (np.asarray(values.atPoint3(key)) - anchor))
+        return out
 
     def _maybe_baseline(self, merged: gtsam.Values) -> gtsam.NonlinearFactor | None:
         """The baseline gauge factor, once two poses exist and while the map is not metric."""
@@ -351,10 +378,13 @@ class BatchMapper(_MapperBase):
                      metric_observations: Sequence[object] = ()) -> MapperState:
         start = time.perf_counter()
         factors, values, dff = self._ingest(keyframe, new_points, metric_observations)
+        first_metric = bool(dff) and not self.is_metric
         self._factors.extend(factors)
         self._dff_factors.extend(dff)
         self._n_dff_factors += len(dff)
         self._estimate.insert(values)
+        if first_metric:
+            self._estimate = self._metric_start(self._estimate)
         baseline = self._maybe_baseline(self._estimate)
         if baseline is not None:
             self._baseline = baseline
@@ -397,6 +427,7 @@ class IncrementalMapper(_MapperBase):
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(positive_float("relinearize_threshold", config.relinearize_threshold))
         params.relinearizeSkip = int(config.relinearize_skip)
+        self._isam_params = params
         self._isam = gtsam.ISAM2(params)
         self._baseline_index: int | None = None
         self._pending_values = gtsam.Values()
@@ -430,11 +461,18 @@ class IncrementalMapper(_MapperBase):
         if baseline is not None:
             baseline_slot = graph.size()
             graph.add(baseline)
-        remove = []
-        if self.is_metric and not was_metric and self._baseline_index is not None:
-            remove = [self._baseline_index]
+        if self.is_metric and not was_metric:
+            # restart iSAM2 from the rescaled values with every factor but the baseline gauge (one batch step)
+            old = self._isam.getFactorsUnsafe()
+            for i in range(old.size()):
+                f = old.at(i)
+                if f is not None and i != self._baseline_index:
+                    graph.add(f)
             self._baseline_index = None
-        result = self._isam.update(graph, self._pending_values, remove)
+            self._isam = gtsam.ISAM2(self._isam_params)
+            result = self._isam.update(graph, self._metric_start(merged))
+        else:
+            result = self._isam.update(graph, self._pending_values)
         if baseline_slot is not None:
             self._baseline_index = int(result.getNewFactorsIndices()[baseline_slot])
         self._pending_values = gtsam.Values()

@@ -116,6 +116,12 @@ class Tracker:
         self._kf_id, self._kf_frame, self._kf_ts, self._n_at_kf = -1, 0, 0.0, 0
         self._ref: tuple | None = None  # (frame_index, t, image, reference pixels (N, 2))
         self._lost_frames = 0
+        self._keyframe_requested = False
+
+    def request_keyframe(self) -> None:
+        """Make the next successfully tracked frame a keyframe (e.g. the frame of an autofocus lock, so that its
+        DFF observation refers to a pose in the map)."""
+        self._keyframe_requested = True
 
     @property
     def state(self) -> TrackerState:
@@ -279,13 +285,15 @@ class Tracker:
         par = parallax_deg(X[est.inliers], camera_centre(kf.cam_from_world), camera_centre(pose))
         decision = decide_keyframe(est.n_inliers, self._n_at_kf, float(np.median(par)), ts - self._kf_ts,
                                    self._frame_index - self._kf_frame, self.config.keyframes)
-        if decision.create:
+        create = decision.create or self._keyframe_requested
+        if create:
+            self._keyframe_requested = False
             self._create_keyframe(img, ts, pose)
         self._trajectory.append((ts, self._kf_id, self._last_pose @ np.linalg.inv(
             self.map.keyframes[self._kf_id].cam_from_world)))
         self.map.cull_points(tcfg.cull_min_inlier_ratio, tcfg.cull_min_visible)
-        return dict(pose=self._last_pose, n_tracked=n_tracked, n_inliers=est.n_inliers, keyframe=decision.create,
-                    reason=decision.reason.value if decision.create else est.reason)
+        return dict(pose=self._last_pose, n_tracked=n_tracked, n_inliers=est.n_inliers, keyframe=create,
+                    reason=decision.reason.value if decision.create else "requested" if create else est.reason)
 
     def _create_keyframe(self, img, ts, pose) -> None:
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img, self.config.tracking.relocalisation_keyframes)
@@ -323,9 +331,15 @@ class Tracker:
         kf = self.map.keyframes[keyframe_id]
         data = KeyframeData(kf.keyframe_id, kf.frame_index, kf.timestamp_s, kf.cam_from_world.copy(),
                             dict(kf.observations))
-        state = self.mapper.add_keyframe(data, [MapPointData(p.point_id, p.position_world.copy())
-                                                for p in new_points])
-        self.map.adopt(state)
+        points = [MapPointData(p.point_id, p.position_world.copy(),
+                               {k: xy for k, xy in p.observations.items() if k != keyframe_id}) for p in new_points]
+        state = self.mapper.add_keyframe(data, points)
+        scale = self.map.adopt(state)
+        if scale != 1.0:
+            # the map changed unit (map units -> metres): keyframe-relative translations follow
+            logger.info("map rescaled by %.4g at keyframe %d", scale, keyframe_id)
+            self._trajectory = [(t, k, _scale_translation(rel, scale)) for t, k, rel in self._trajectory]
+            self._velocity = None
         self._kf_id, self._kf_frame, self._kf_ts = kf.keyframe_id, kf.frame_index, kf.timestamp_s
         self._last_pose = self.map.keyframes[keyframe_id].cam_from_world.copy()
         self._n_at_kf = int(np.sum(self._tracks.point_id >= 0))
@@ -373,3 +387,9 @@ class Tracker:
             self._state = TrackerState.WAITING
             return dict(self._wait(img, pyr, ts), reason="re-initialising after being lost")
         return dict(reason=f"lost for {self._lost_frames} frames; re-localisation failed")
+
+
+def _scale_translation(transform: np.ndarray, scale: float) -> np.ndarray:
+    out = transform.copy()
+    out[:3, 3] *= scale
+    return out

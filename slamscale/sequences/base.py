@@ -113,6 +113,12 @@ class Sequence(abc.ABC):
         self._check_index(index)
         return None
 
+    def focus_fom(self, index: int) -> float | None:
+        """The autofocus figure of merit of frame ``index`` (as libcamera's FocusFoM: higher = sharper, measured
+        in the recording's AF window), or None when the recording has none."""
+        self._check_index(index)
+        return None
+
     @property
     def groundtruth(self) -> Trajectory | None:
         """Ground-truth camera trajectory (world_from_cam, metres), or None."""

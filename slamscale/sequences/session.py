@@ -2,11 +2,13 @@
 
     SESSION/
       session.json     format, version, name, frame_count, camera (intrinsics + OpenCV distortion), lens or null,
-                       focus {unit, calibration_level, source}, depth_scale, video (null or a file name)
-      frames.csv       index,timestamp_s,image,lens_position,af_state   (one row per frame, index = 0, 1, ...)
+                       focus {unit, calibration_level, source}, depth_scale, video (null or a file name);
+                       optional: af_roi [x, y, w, h] (frame pixels), focus_calibration (a calibration model dict)
+      frames.csv       index,timestamp_s,image,lens_position,af_state[,focus_fom]   (one row per frame, 0, 1, ...)
       images/          000000.png ... (8-bit grey or BGR PNG); with "video", ``image`` is the video frame number
       groundtruth.txt  optional TUM trajectory (world_from_cam, metres) at frame timestamps
       depth/           optional 000000.png ... 16-bit PNG, metres = value / depth_scale, 0 = no reading
+      focus_truth.json optional ground truth of the focus (simulator): per AF lock and per frame
 
 A focus reading's timestamp is its frame's timestamp; ``lens_position`` and ``af_state`` are empty when a frame
 has no reading.
@@ -26,21 +28,28 @@ import cv2
 import numpy as np
 
 from slamscale._validate import finite_array, finite_float, positive_float
+from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
 from slamscale.errors import DataFormatError, InvalidInputError, SlamScaleError
+from slamscale.focus import Roi
 from slamscale.io_utils import write_json_atomic
+from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, parse_af_roi, parse_focus_calibration,
+                                               read_focus_truth)
 from slamscale.sequences.base import LensInfo, Sequence, read_image_file
 from slamscale.sequences.video import VideoSequence
 from slamscale.trajectory import Trajectory
 
-__all__ = ["FORMAT_NAME", "FRAMES_HEADER", "SessionSequence", "SessionWriter", "read_session"]
+__all__ = ["FORMAT_NAME", "FRAMES_HEADER", "FOM_COLUMN", "FocusTruth", "SessionSequence", "SessionWriter",
+           "read_session"]
 
 FORMAT_NAME = "slamscale-session"
 FORMAT_VERSION = 1
 FRAMES_HEADER = ["index", "timestamp_s", "image", "lens_position", "af_state"]
+FOM_COLUMN = "focus_fom"  # optional sixth column: the AF figure of merit (libcamera FocusFoM)
 _CAMERA_KEYS = {"width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "distortion"}
 _SESSION_KEYS = {"format", "version", "name", "frame_count", "camera", "lens", "focus", "depth_scale", "video"}
+_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration"}
 _FOCUS_UNITS = {"none": None, **{u.value: u for u in FocusUnit}}
 
 
@@ -55,11 +64,14 @@ class SessionWriter:
     by ``close()``: an interrupted or failed write leaves no folder that reads as a valid session.
 
     focus_unit: "dioptres", "motor_count", "normalized" or "none"; every reading must be in this unit (and share
-    the first reading's calibration level and source).
+    the first reading's calibration level and source). af_roi: the autofocus window in frame pixels (whose figure
+    of merit ``add_frame(focus_fom=...)`` records). focus_calibration: the module's lens-position model (e.g. the
+    published dioptre map), stored with ``to_dict()`` so readers can interpret ``lens_position``.
     """
 
     def __init__(self, out_dir: str | Path, camera: PinholeCamera, lens: LensInfo | None, focus_unit: str,
-                 depth_scale: float = 5000.0, *, name: str | None = None) -> None:
+                 depth_scale: float = 5000.0, *, name: str | None = None, af_roi: Roi | None = None,
+                 focus_calibration: LensPositionModel | None = None) -> None:
         self.out_dir = Path(out_dir)
         if self.out_dir.exists():
             raise InvalidInputError(f"session folder {self.out_dir} already exists; choose a new path or remove it")
@@ -68,6 +80,15 @@ class SessionWriter:
         self.camera, self.lens, self.focus_unit = camera, lens, focus_unit
         self.depth_scale = positive_float("depth_scale", depth_scale)
         self.name = name or self.out_dir.name
+        if af_roi is not None:
+            if not isinstance(af_roi, Roi):
+                raise InvalidInputError(f"af_roi must be a slamscale.focus.Roi, got {type(af_roi).__name__}")
+            af_roi.validate((camera.height_px, camera.width_px))
+        if focus_calibration is not None and not isinstance(focus_calibration, LensPositionModel):
+            raise InvalidInputError("focus_calibration must be a slamscale.calibration model, got "
+                                    f"{type(focus_calibration).__name__}")
+        self.af_roi, self.focus_calibration = af_roi, focus_calibration
+        self._focus_truth: FocusTruth | None = None
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.", suffix=".partial", dir=self.out_dir.parent))
         (self._tmp / "images").mkdir()
@@ -91,15 +112,18 @@ class SessionWriter:
         shutil.rmtree(self._tmp, ignore_errors=True)
 
     def add_frame(self, timestamp_s: float, image: np.ndarray, focus: FocusReading | None = None,
-                  world_from_cam: np.ndarray | None = None, depth_m: np.ndarray | None = None) -> int:
+                  world_from_cam: np.ndarray | None = None, depth_m: np.ndarray | None = None,
+                  focus_fom: float | None = None) -> int:
         """Add one frame; returns its index. image: (H, W) or (H, W, 3) uint8 at the camera's size;
-        world_from_cam: (4, 4) ground truth; depth_m: (H, W) metres, 0 = no reading."""
+        world_from_cam: (4, 4) ground truth; depth_m: (H, W) metres, 0 = no reading; focus_fom: the AF figure of
+        merit of this frame (finite, higher = sharper; None = not reported)."""
         if self._closed:
             raise InvalidInputError("SessionWriter is closed")
         t = finite_float("timestamp_s", timestamp_s)
         index = len(self._rows)
         if self._rows and t <= float(self._rows[-1][1]):
             raise InvalidInputError(f"timestamp_s {t!r} of frame {index} does not follow {self._rows[-1][1]}")
+        fom = "" if focus_fom is None else repr(finite_float("focus_fom", focus_fom))
         image = np.asarray(image)
         size = (self.camera.height_px, self.camera.width_px)
         if image.dtype != np.uint8 or image.shape[:2] != size or image.ndim not in (2, 3) or \
@@ -133,8 +157,14 @@ class SessionWriter:
             self._poses.append((t, m))
         image_name = f"images/{index:06d}.png"
         self._imwrite(self._tmp / image_name, image)
-        self._rows.append([str(index), repr(t), image_name, lens_position, af_state])
+        self._rows.append([str(index), repr(t), image_name, lens_position, af_state, fom])
         return index
+
+    def set_focus_truth(self, truth: FocusTruth) -> None:
+        """Ground truth of the focus (written as focus_truth.json on close); frames must exist by then."""
+        if not isinstance(truth, FocusTruth):
+            raise InvalidInputError(f"set_focus_truth needs a FocusTruth, got {type(truth).__name__}")
+        self._focus_truth = truth
 
     @staticmethod
     def _imwrite(path: Path, image: np.ndarray) -> None:
@@ -148,20 +178,29 @@ class SessionWriter:
         try:
             if not self._rows:
                 raise InvalidInputError("a session needs at least one frame")
+            with_fom = any(row[5] for row in self._rows)
             with open(self._tmp / "frames.csv", "w", newline="") as fh:
                 writer = csv.writer(fh, lineterminator="\n")
-                writer.writerow(FRAMES_HEADER)
-                writer.writerows(self._rows)
+                writer.writerow(FRAMES_HEADER + [FOM_COLUMN] if with_fom else FRAMES_HEADER)
+                writer.writerows(self._rows if with_fom else [row[:5] for row in self._rows])
+            if self._focus_truth is not None:
+                self._focus_truth.check_frames(len(self._rows))
+                write_json_atomic(self._tmp / FOCUS_TRUTH_FILE, self._focus_truth.to_mapping())
             if self._poses:
                 Trajectory.from_matrices(np.array([p[0] for p in self._poses]),
                                          np.stack([p[1] for p in self._poses])).write_tum(self._tmp / "groundtruth.txt")
             level, source = self._focus_meta or (CalibrationLevel.UNCALIBRATED, FocusSource.SIMULATOR)
-            write_json_atomic(self._tmp / "session.json", {
+            meta: dict[str, Any] = {
                 "format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name, "frame_count": len(self._rows),
                 "camera": _camera_mapping(self.camera), "lens": self.lens.to_mapping() if self.lens else None,
                 "focus": {"unit": self.focus_unit, "calibration_level": level.name, "source": source.value},
                 "depth_scale": self.depth_scale, "video": None,
-            })
+            }
+            if self.af_roi is not None:
+                meta["af_roi"] = list(self.af_roi.as_tuple())
+            if self.focus_calibration is not None:
+                meta["focus_calibration"] = self.focus_calibration.to_dict()
+            write_json_atomic(self._tmp / "session.json", meta)
             self._tmp.rename(self.out_dir)
         except BaseException:
             self.abort()
@@ -182,10 +221,10 @@ class SessionSequence(Sequence):
             raise DataFormatError("not a session folder: session.json missing", meta_path) from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
             raise DataFormatError(f"cannot parse session.json: {exc}", meta_path) from None
-        if not isinstance(meta, dict) or set(meta) != _SESSION_KEYS:
+        if not isinstance(meta, dict) or not _SESSION_KEYS <= set(meta) <= _SESSION_KEYS | _OPTIONAL_SESSION_KEYS:
             got = sorted(meta) if isinstance(meta, dict) else type(meta).__name__
-            raise DataFormatError(f"session.json must have exactly the keys {sorted(_SESSION_KEYS)}, got {got}",
-                                  meta_path)
+            raise DataFormatError(f"session.json must have exactly the keys {sorted(_SESSION_KEYS)} (optional: "
+                                  f"{sorted(_OPTIONAL_SESSION_KEYS)}), got {got}", meta_path)
         if meta["format"] != FORMAT_NAME or meta["version"] != FORMAT_VERSION:
             raise DataFormatError(f"unsupported format {meta['format']!r} version {meta['version']!r}", meta_path)
         self.name = str(meta["name"])
@@ -196,12 +235,16 @@ class SessionSequence(Sequence):
             self.depth_scale = positive_float("depth_scale", meta["depth_scale"])
         except InvalidInputError as exc:
             raise DataFormatError(str(exc), meta_path) from None
+        self.af_roi: Roi | None = parse_af_roi(meta.get("af_roi"), self.camera, meta_path)
+        self.focus_calibration: LensPositionModel | None = parse_focus_calibration(meta.get("focus_calibration"),
+                                                                                   meta_path)
         self._video = None
         if meta["video"] is not None:
             self._video = VideoSequence(self.path / str(meta["video"]), self.camera)
         self._read_frames(meta["frame_count"])
         gt_path = self.path / "groundtruth.txt"
         self._groundtruth = Trajectory.read_tum(gt_path) if gt_path.exists() else None
+        self.focus_truth: FocusTruth | None = read_focus_truth(self.path / FOCUS_TRUTH_FILE, len(self))
 
     @staticmethod
     def _parse_camera(data: Any, path: Path) -> PinholeCamera:
@@ -232,23 +275,26 @@ class SessionSequence(Sequence):
         except (OSError, UnicodeDecodeError) as exc:
             raise DataFormatError(f"cannot read frames index: {exc}", path) from None
         rows = list(csv.reader(text.splitlines()))
-        if not rows or rows[0] != FRAMES_HEADER:
-            raise DataFormatError(f"header must be {','.join(FRAMES_HEADER)}", path, 1)
-        times, images, focus = [], [], []
+        if not rows or rows[0] not in (FRAMES_HEADER, FRAMES_HEADER + [FOM_COLUMN]):
+            raise DataFormatError(f"header must be {','.join(FRAMES_HEADER)} (optionally ,{FOM_COLUMN})", path, 1)
+        n_columns = len(rows[0])
+        times, images, focus, foms = [], [], [], []
         for number, row in enumerate(rows[1:], start=2):
-            if len(row) != len(FRAMES_HEADER):
-                raise DataFormatError(f"expected {len(FRAMES_HEADER)} columns, got {len(row)} (truncated?)",
-                                      path, number)
-            index, t_text, image, lens_position, af_state = row
+            if len(row) != n_columns:
+                raise DataFormatError(f"expected {n_columns} columns, got {len(row)} (truncated?)", path, number)
+            index, t_text, image, lens_position, af_state = row[:5]
+            fom_text = row[5] if n_columns > 5 else ""
             if index != str(number - 2):
                 raise DataFormatError(f"index {index!r} out of order: expected {number - 2} (missing frame?)",
                                       path, number)
             try:
                 t = float(t_text)
                 position = float(lens_position) if lens_position else None
+                fom = float(fom_text) if fom_text else None
             except ValueError:
-                raise DataFormatError(f"non-numeric timestamp or lens position in {row}", path, number) from None
-            if not math.isfinite(t) or (position is not None and not math.isfinite(position)):
+                raise DataFormatError(f"non-numeric timestamp, lens position or focus_fom in {row}", path,
+                                      number) from None
+            if not all(math.isfinite(x) for x in (t, position, fom) if x is not None):
                 raise DataFormatError(f"NaN or infinite value in {row}", path, number)
             if times and t <= times[-1]:
                 raise DataFormatError(f"timestamp {t_text} does not follow {times[-1]!r}", path, number)
@@ -269,6 +315,7 @@ class SessionSequence(Sequence):
             times.append(t)
             images.append(image)
             focus.append(reading)
+            foms.append(fom)
         if frame_count != len(times) or not times:
             raise DataFormatError(f"session.json says frame_count {frame_count!r} but frames.csv has {len(times)} "
                                   "rows (truncated index?)", path)
@@ -276,7 +323,7 @@ class SessionSequence(Sequence):
             raise DataFormatError(f"video has {len(self._video)} frames, frames.csv {len(times)}", path)
         self._timestamps = np.asarray(times)
         self._timestamps.setflags(write=False)
-        self._images, self._focus = images, focus
+        self._images, self._focus, self._foms = images, focus, foms
 
     @property
     def timestamps_s(self) -> np.ndarray:
@@ -289,6 +336,9 @@ class SessionSequence(Sequence):
 
     def focus(self, index: int) -> FocusReading | None:
         return self._focus[self._check_index(index)]
+
+    def focus_fom(self, index: int) -> float | None:
+        return self._foms[self._check_index(index)]
 
     @property
     def groundtruth(self) -> Trajectory | None:

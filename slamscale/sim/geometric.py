@@ -154,7 +154,7 @@ class ExploringSceneConfig:
     """A table-top scene explored by a moving camera (world: metres, z up, table top at z = 0).
 
     Landmarks are created where the camera looks: each keyframe tops its tracked points up to
-    ``target_tracked_points`` (at most ``max_new_points_per_keyframe``) at random pixels, on the table (ray hits
+    ``target_tracked_points`` (at most ``max_new_points_per_keyframe`` after the first) at random pixels, on the table (ray hits
     z = 0) or, with probability ``clutter_fraction``, on an object above it (ray hits z = h, h uniform in
     ``clutter_height_m``). A track lasts a random ``track_length_keyframes`` (inclusive range) and ends for good when
     the point leaves the image (no re-detection, no loop closure), so the map explores and new points keep being
@@ -162,9 +162,9 @@ class ExploringSceneConfig:
     """
 
     pixel_sigma_px: float = 0.7
-    target_tracked_points: int = 60
-    max_new_points_per_keyframe: int = 30
-    track_length_keyframes: tuple[int, int] = (3, 10)
+    target_tracked_points: int = 150
+    max_new_points_per_keyframe: int = 80
+    track_length_keyframes: tuple[int, int] = (5, 20)
     clutter_fraction: float = 0.25
     clutter_height_m: tuple[float, float] = (0.01, 0.08)
     margin_px: float = 4.0
@@ -230,7 +230,8 @@ def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndar
                     keep.append(i)
                     obs[i] = tuple(p + rng.normal(0.0, config.pixel_sigma_px, 2)) if config.pixel_sigma_px else tuple(p)
             active = keep
-        n_new = min(int(config.max_new_points_per_keyframe), max(0, int(config.target_tracked_points) - len(active)))
+        cap = int(config.max_new_points_per_keyframe) if k else int(config.target_tracked_points)
+        n_new = min(cap, max(0, int(config.target_tracked_points) - len(active)))
         world_from_cam_r, centre = t[:3, :3].T, -t[:3, :3].T @ t[:3, 3]
         m = config.margin_px
         px_new = np.column_stack([rng.uniform(m, camera.width_px - 1 - m, n_new),
@@ -253,3 +254,4 @@ def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndar
         observations.append({i: (float(x), float(y)) for i, (x, y) in obs.items()})
     return ExploringSession(camera, np.array(landmarks).reshape(-1, 3), poses, tuple(observations), np.array(first),
                             np.array(clutter, dtype=bool), float(config.pixel_sigma_px))
+

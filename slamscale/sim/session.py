@@ -2,59 +2,70 @@
 
 Every frame of the session is rendered from its ground-truth pose with the defocus of the lens position the
 autofocus has at that frame (:mod:`slamscale.sim.scene_render`). The autofocus behaves like a phone's: at start it
-hunts (hill climb on the focus value of the centre ROI of the frames themselves, one AF step = one frame of the
-session, so the camera keeps moving during the hunt), then locks; while locked it watches the true scene distance at
-the centre (median depth in the ROI) and re-hunts, starting from the locked position, when that distance has left the
-depth of field of the locked focus distance (circle of confusion ``dof_coc_px`` pixels of the rendered image) for
-``refocus_after_frames`` consecutive frames.
+hunts (hill climb, one AF step = one frame of the session, so the camera keeps moving during the hunt), then locks;
+while locked it watches the true scene distance in the AF window (median depth) and re-hunts, starting from the
+locked position, when that distance has left the depth of field of the locked focus distance (circle of confusion
+``dof_coc_px`` pixels of the recorded frame) for ``refocus_after_frames`` consecutive frames.
 
-Precision limit (physical, not a bug): at 640 px wide the N900's blur grows by only ~1.1 px per dioptre of defocus,
-so blur under ~1 px (about +-0.5 D, e.g. 170-240 mm when focused at 200 mm) barely changes the image and a lock
-lands anywhere in that window (sensor noise decides). AF statistics at full sensor resolution are not simulated. Frames record the lens
-position (actuator units, uncalibrated motor counts) and the AF state (SCANNING / LOCKED / FAILED).
+AF statistics at full sensor resolution: like a phone's ISP, the AF does not measure on the binned video frame
+(where the N900's blur grows only ~1.1 px per dioptre, so the focus curve is flat over about +-0.5..1 D) but on a
+centre window of the sensor at its NATIVE pixel pitch (N900: 2.15 um, ~4.5 px of blur per dioptre): every frame,
+the window (``roi_fraction`` of the frame's width and height; 322x242 native pixels for the N900 at 1/8) is rendered
+through the same scene renderer with its own camera (:func:`af_window`, :func:`slamscale.sim.scene_render.
+sensor_window_camera`), the blur circle c = A |v_s - v_o| / v_o sized at the native pitch, and native-pixel sensor
+noise (``af_render``). Its focus value (``focus_measure``) drives the hill climb and is recorded per frame as the
+AF figure of merit (``focus_fom``, like libcamera's FocusFoM). Remaining limits: the scene's textures have a
+physical texel (``SceneConfig.table_texel_mm``), magnified several times in the native window at close range, and
+Gaussian blurs under ~1.5 px barely change an image, so the focus curve is flat within roughly +-0.3 D.
 
-The recorded image is 640 pixels wide (height: the module's sensor aspect, rounded to a multiple of 8; 480 for the
-N900): the module's sensor binned, pixel pitch = sensor width / 640. Intrinsics are those at infinity focus (focus
-breathing is not rendered). For real images with real depth (e.g. TUM RGB-D keyframes),
-:func:`synthesize_focus_at_keyframe` gives the focus reading (and optionally a focus sweep) a module would have
-produced.
+Recorded with the session: frames (lens position in actuator units = uncalibrated motor counts, AF state, FoM),
+the AF window (``af_roi``, frame pixels), the module's published first-order dioptre map (``focus_calibration``:
+``linear-dioptre``; the simulator's truth is the exact thin lens with a linear actuator, :mod:`slamscale.sim.cameras`,
+so the map is approximate, as on a real phone) and the focus ground truth (``focus_truth.json``: per lock and per
+frame, the distance the lens truly focuses at). The recorded image is 640 pixels wide (height: the module's sensor
+aspect, rounded to a multiple of 8; 480 for the N900): the module's sensor binned, pixel pitch = sensor width / 640.
+Intrinsics are those at infinity focus (focus breathing is not rendered). Focus readings for real frames with real
+depth: :mod:`slamscale.sim.keyframe_focus` (re-exported here).
 """
 
 from __future__ import annotations
 
-import enum
+import dataclasses
 import logging
 import math
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from slamscale._validate import positive_float
+from slamscale.calibration import LinearDioptreModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
 from slamscale.errors import InvalidInputError
 from slamscale.focus import Roi, focus_measure
 from slamscale.sequences.base import LensInfo
-from slamscale.sequences.session import SessionWriter
-from slamscale.sim.actuator import Actuator, ActuatorImperfections, ActuatorUnit, make_units
+from slamscale.sequences.session import FocusTruth, SessionWriter
+from slamscale.sim.actuator import Actuator, ActuatorImperfections, make_units
 from slamscale.sim.autofocus import HillClimbConfig, hill_climb_autofocus
-from slamscale.sim.cameras import CameraModule, nokia_n900, rpi_camera_module_3
+from slamscale.sim.cameras import CameraModule
+from slamscale.sim.keyframe_focus import (KeyframeFocus, KeyframeFocusStatus, resolve_module,
+                                          synthesize_focus_at_keyframe)
 from slamscale.sim.scene import SceneConfig, build_scene
-from slamscale.sim.scene_render import (DefocusConfig, NoiseConfig, RenderConfig, add_sensor_noise,
-                                        apply_layered_defocus, blur_diameter_px, render_frame, render_view)
+from slamscale.sim.scene_render import DefocusConfig, RenderConfig, render_frame, render_view, sensor_window_camera
 from slamscale.sim.trajectories import PlacementConfig, make_trajectory
 from slamscale.trajectory import Trajectory
 
-__all__ = ["SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "dof_window_mm",
-           "KeyframeFocusStatus", "KeyframeFocus", "synthesize_focus_at_keyframe"]
+__all__ = ["SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "af_window",
+           "published_focus_calibration", "dof_window_mm", "KeyframeFocusStatus", "KeyframeFocus",
+           "synthesize_focus_at_keyframe"]
 
 log = logging.getLogger(__name__)
 
-_MODULES = {"n900": nokia_n900, "nokia_n900": nokia_n900, "rpi3": rpi_camera_module_3,
-            "rpi_camera_module_3": rpi_camera_module_3}
+
+def _af_render_default() -> RenderConfig:
+    """Native-pitch AF window: blur diameters up to 64 px (~14 D of defocus for the N900)."""
+    return RenderConfig(defocus=DefocusConfig(n_levels=10, max_blur_px=64.0))
 
 
 @dataclass(frozen=True)
@@ -62,11 +73,12 @@ class SessionSimConfig:
     """Options of :func:`simulate_session` (load from TOML/JSON with slamscale.config.load_config)."""
 
     scene: SceneConfig = SceneConfig()
-    render: RenderConfig = RenderConfig()
+    render: RenderConfig = RenderConfig()                # the recorded (binned) frame
+    af_render: RenderConfig = _af_render_default()      # the AF window at the native pitch (noise per native pixel)
     placement: PlacementConfig = PlacementConfig()
     hill_climb: HillClimbConfig | None = None  # None: HillClimbConfig.from_dioptres(module spec), 1 D / 0.25 D
     image_width_px: int = 640
-    roi_fraction: float = 0.25          # centre ROI (fraction of width and height) for AF and refocus monitoring
+    roi_fraction: float = 0.125         # AF window (fraction of the frame's width and height): AF + monitoring
     focus_measure: str = "tenengrad"
     refocus_after_frames: int = 8       # consecutive out-of-DoF frames before a new hunt
     refocus_dof_factor: float = 1.0     # the DoF window is widened by this factor about the focus distance
@@ -103,17 +115,9 @@ class SessionSummary:
     lock_frames: tuple[int, ...]
     lock_positions: tuple[float, ...]
     lock_true_focus_distance_mm: tuple[float, ...]   # distance the actuator truly focuses at the lock
-    lock_centre_distance_mm: tuple[float, ...]       # true median scene distance in the ROI at the lock
-
-
-def resolve_module(module: str | CameraModule) -> CameraModule:
-    """A CameraModule from a name ("n900", "rpi3" or their full names) or an instance."""
-    if isinstance(module, CameraModule):
-        return module
-    try:
-        return _MODULES[str(module)]()
-    except KeyError:
-        raise InvalidInputError(f"unknown camera module {module!r}; choose one of {sorted(_MODULES)}") from None
+    lock_centre_distance_mm: tuple[float, ...]       # true median scene distance in the AF window at the lock
+    af_roi: Roi | None = None                        # the AF window in frame pixels
+    af_camera: PinholeCamera | None = None           # the AF window's camera at the native pixel pitch
 
 
 def module_camera(module: CameraModule, width_px: int = 640) -> tuple[PinholeCamera, float]:
@@ -126,15 +130,29 @@ def module_camera(module: CameraModule, width_px: int = 640) -> tuple[PinholeCam
     return camera, pitch_mm
 
 
+def af_window(module: CameraModule, camera: PinholeCamera, roi_fraction: float) -> tuple[Roi, PinholeCamera, float]:
+    """The AF window: its ROI in the frame ``camera``'s pixels (centred, ``roi_fraction`` of width and height), the
+    camera of that window at the module's native pixel pitch, and that pitch in mm.
+
+    The frame is the sensor binned to ``camera.width_px``: native pixels per frame pixel = sensor width (px) /
+    frame width (px) (4.025 for the N900 at 640 px), so e.g. an 80x60 frame ROI is a 322x242 native window.
+    """
+    roi = Roi.centered((camera.height_px, camera.width_px), roi_fraction)
+    native_pitch_mm = module.sensor.pixel_pitch_mm
+    scale = module.sensor.width_mm / camera.width_px / native_pitch_mm
+    return roi, sensor_window_camera(camera, roi, scale), native_pitch_mm
+
+
+def published_focus_calibration(module: CameraModule) -> LinearDioptreModel:
+    """The module's published first-order dioptre map as a calibration model (N900: dioptres = 0.0315 (ticks - 227),
+    over the AF search range 0..20 D). Approximate by construction: the truth is the exact thin lens."""
+    spec = module.actuator
+    return LinearDioptreModel(spec.gain_dioptres_per_unit, spec.position_at_zero_dioptres, spec.af_range)
+
+
 def _pitch_deg(world_from_cam: np.ndarray) -> float:
     """Elevation of the optical axis above the horizontal (world z up), degrees."""
     return math.degrees(math.asin(float(np.clip(world_from_cam[2, 2], -1.0, 1.0))))
-
-
-def _centre_distance_mm(depth_m: np.ndarray, roi: Roi) -> float:
-    d = roi.crop(depth_m)
-    valid = d[np.isfinite(d) & (d > 0)]
-    return float(np.median(valid)) * 1000.0 if valid.size else math.inf
 
 
 def dof_window_mm(module: CameraModule, focus_mm: float, coc_mm: float, factor: float = 1.0) -> tuple[float, float]:
@@ -156,43 +174,53 @@ class _Recorder:
     """Renders, writes and counts the frames of a session (the state shared by the AF loop and the lock loop)."""
 
     def __init__(self, writer: SessionWriter, traj: Trajectory, scene, camera, pitch_mm, module, actuator,
-                 rng, config: SessionSimConfig, roi: Roi, progress) -> None:
+                 rng, config: SessionSimConfig, af_camera: PinholeCamera, af_pitch_mm: float, progress) -> None:
         self.writer, self.scene, self.camera, self.pitch_mm = writer, scene, camera, pitch_mm
-        self.module, self.actuator, self.rng, self.config, self.roi = module, actuator, rng, config, roi
+        self.module, self.actuator, self.rng, self.config = module, actuator, rng, config
+        self.af_camera, self.af_pitch_mm = af_camera, af_pitch_mm
         self.times = traj.timestamps_s
         self.poses = traj.world_from_cam()
         self.index = 0
         self.progress = progress
-        self.last_depth_m: np.ndarray | None = None
+        self.last_centre_mm = math.nan           # true median depth in the AF window of the last frame
+        self.frame_focus_mm: list[float] = []    # true in-focus distance of every frame
+        self.frame_centre_mm: list[float] = []   # true median depth in the AF window of every frame
         self.n_scanning = 0
 
     @property
     def done(self) -> bool:
         return self.index >= len(self.times)
 
-    def frame(self, af_state: AfState, position: float | None = None) -> np.ndarray:
-        """Render and write the next frame with the lens at ``position`` (None: where it is)."""
+    def frame(self, af_state: AfState, position: float | None = None) -> float:
+        """Render and write the next frame with the lens at ``position`` (None: where it is); return its AF figure
+        of merit (the focus value of the native-pitch AF window)."""
         if self.done:
             raise _SessionEnded
         pose = self.poses[self.index]
         self.actuator.set_pitch_deg(_pitch_deg(pose))
         v_mm = self.actuator.move_to(position) if position is not None else self.actuator.image_distance_mm()
-        view = render_view(self.scene, self.camera, pose, self.config.render)
-        out = render_frame(self.scene, self.camera, pose, self.module.lens, v_mm, self.pitch_mm, self.rng,
-                           self.config.render, view=view)
+        lens, config = self.module.lens, self.config
+        view = render_view(self.scene, self.camera, pose, config.render)
+        out = render_frame(self.scene, self.camera, pose, lens, v_mm, self.pitch_mm, self.rng, config.render,
+                           view=view)
+        af = render_frame(self.scene, self.af_camera, pose, lens, v_mm, self.af_pitch_mm, self.rng, config.af_render)
+        fom = focus_measure(af.image, None, config.focus_measure)
         t = float(self.times[self.index])
         reading = FocusReading(self.actuator.commanded_position, FocusUnit.MOTOR_COUNT,
                                CalibrationLevel.UNCALIBRATED, FocusSource.SIMULATOR, t, af_state)
         depth = None
-        if self.config.save_depth:
+        if config.save_depth:
             depth = np.where(np.isfinite(view.depth_m), view.depth_m, 0.0)
-        self.writer.add_frame(t, out.image, reading, pose, depth)
-        self.last_depth_m = view.depth_m
+        self.writer.add_frame(t, out.image, reading, pose, depth, focus_fom=fom)
+        valid = af.depth_m[np.isfinite(af.depth_m) & (af.depth_m > 0)]
+        self.last_centre_mm = float(np.median(valid)) * 1000.0 if valid.size else math.inf
+        self.frame_focus_mm.append(self.actuator.in_focus_distance_mm())
+        self.frame_centre_mm.append(self.last_centre_mm)
         self.index += 1
         self.n_scanning += af_state is AfState.SCANNING
         if self.progress is not None:
             self.progress.update(1)
-        return out.image
+        return fom
 
 
 def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path | None = None,
@@ -203,8 +231,9 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
 
     trajectory: a Trajectory in scene coordinates, a TUM file (placed over the table with ``config.placement``),
     or a generated one by name ("orbit" (default), "rotation", "planar", "long"). duration_s: None = the whole
-    file / the generator's default. progress: show a tqdm bar (on stderr). Ground truth (poses, and depth when
-    ``config.save_depth``) is written with the frames.
+    file / the generator's default. progress: show a tqdm bar (on stderr). Ground truth (poses, depth when
+    ``config.save_depth``, and focus_truth.json) is written with the frames, and session.json carries the AF
+    window (``af_roi``) and the published dioptre map (``focus_calibration``).
     """
     config = config or SessionSimConfig()
     fps = positive_float("fps", fps)
@@ -216,7 +245,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     imperfections = None if config.realistic_actuator else ActuatorImperfections.ideal()
     unit = make_units(cam_module.actuator, 1, rng, imperfections)[0]
     actuator = Actuator(unit, rng, 0.0, focal_length_mm=cam_module.focal_length_mm)
-    roi = Roi.centered((camera.height_px, camera.width_px), config.roi_fraction)
+    roi, af_camera, af_pitch_mm = af_window(cam_module, camera, config.roi_fraction)
     af_range = cam_module.actuator.af_range
     first_hunt = config.hill_climb or HillClimbConfig.from_dioptres(cam_module.actuator)
     lens_info = LensInfo(cam_module.focal_length_mm, cam_module.lens.f_number, pitch_mm * 1000.0)
@@ -231,15 +260,17 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     lock_true: list[float] = []
     lock_centre: list[float] = []
     try:
-        with SessionWriter(out_dir, camera, lens_info, "motor_count") as writer:
-            rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, roi, bar)
+        with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi,
+                           focus_calibration=published_focus_calibration(cam_module)) as writer:
+            rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
+                            af_pitch_mm, bar)
             need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
             while not rec.done:
                 if need_hunt:
                     hunts += 1
 
                     def measure_at(position: float) -> float:
-                        return focus_measure(rec.frame(AfState.SCANNING, position), roi, config.focus_measure)
+                        return rec.frame(AfState.SCANNING, position)
 
                     hunt_config, start = first_hunt, None
                     if hunts > 1:  # a refocus starts where the lens is
@@ -258,8 +289,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
                         lock_frames.append(rec.index)
                         lock_positions.append(float(actuator.commanded_position))
                         lock_true.append(actuator.in_focus_distance_mm())
-                        lock_centre.append(_centre_distance_mm(rec.last_depth_m, roi)
-                                           if rec.last_depth_m is not None else math.nan)
+                        lock_centre.append(rec.last_centre_mm)
                     else:
                         failed += 1
                         state, wait = AfState.FAILED, config.retry_after_failure_frames
@@ -272,10 +302,12 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
                     continue
                 lo, hi = dof_window_mm(cam_module, actuator.in_focus_distance_mm(), config.dof_coc_px * pitch_mm,
                                        config.refocus_dof_factor)
-                centre_mm = _centre_distance_mm(rec.last_depth_m, roi)
-                out_of_dof = out_of_dof + 1 if not lo <= centre_mm <= hi else 0
+                out_of_dof = out_of_dof + 1 if not lo <= rec.last_centre_mm <= hi else 0
                 if out_of_dof >= config.refocus_after_frames:
                     need_hunt = True
+            writer.set_focus_truth(FocusTruth(tuple(lock_frames), tuple(lock_positions), tuple(lock_true),
+                                              tuple(lock_centre), tuple(rec.frame_focus_mm),
+                                              tuple(rec.frame_centre_mm)))
     finally:
         if bar is not None:
             bar.close()
@@ -286,104 +318,5 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
         n_scanning_frames=rec.n_scanning,
         lock_frames=tuple(lock_frames), lock_positions=tuple(lock_positions),
         lock_true_focus_distance_mm=tuple(lock_true), lock_centre_distance_mm=tuple(lock_centre),
+        af_roi=roi, af_camera=af_camera,
     )
-
-
-class KeyframeFocusStatus(enum.Enum):
-    OK = "ok"
-    NO_VALID_DEPTH = "no_valid_depth"      # no depth reading inside the ROI
-    OUT_OF_AF_RANGE = "out_of_af_range"    # the ROI distance needs a lens position outside the AF search range
-
-
-@dataclass(frozen=True, eq=False)
-class KeyframeFocus:
-    """The focus a module would report on a real frame. Distances in mm; positions in actuator units.
-
-    lens_position: the commanded position of an AF lock on the ROI (NaN unless OK). true_distance_mm: the median
-    valid depth in the ROI. sweep_positions / sweep_focus_values: (K,) the sweep (empty when not requested).
-    """
-
-    status: KeyframeFocusStatus
-    reason: str
-    lens_position: float
-    true_distance_mm: float
-    reading: FocusReading | None
-    sweep_positions: np.ndarray
-    sweep_focus_values: np.ndarray
-
-
-def synthesize_focus_at_keyframe(depth_m: np.ndarray, roi: Roi, module: str | CameraModule = "n900",
-                                 rng: np.random.Generator | None = None, *, image: np.ndarray | None = None,
-                                 unit: ActuatorUnit | None = None, pitch_deg: float = 0.0,
-                                 lock_noise_units: float = 1.0, sweep_positions: np.ndarray | None = None,
-                                 timestamp_s: float | None = None, focus_measure_name: str = "tenengrad",
-                                 defocus: DefocusConfig | None = None,
-                                 noise: NoiseConfig | None = None) -> KeyframeFocus:
-    """Focus reading (and optional sweep) for a real frame from its depth map ``depth_m`` (H, W) metres, 0/NaN =
-    no reading.
-
-    The in-focus lens position follows the actuator truth of ``unit`` (default: a realistic unit drawn from
-    ``rng``): the effective position focusing the ROI's median depth exactly, plus the hysteresis of an approach
-    from below, the gravity offset at ``pitch_deg`` and Gaussian AF-lock noise of ``lock_noise_units``, quantised
-    like the driver. With ``sweep_positions`` and ``image`` (H, W) grey or BGR uint8, the image is defocused by the
-    depth map for each lens position (blur for the module's sensor binned to the image width; invalid depth filled
-    with the median valid depth) and the focus value of the ROI measured; ``noise`` (default none: a real image is
-    already noisy) adds sensor noise to each sweep frame.
-    """
-    cam_module = resolve_module(module)
-    rng = rng if rng is not None else np.random.default_rng(0)
-    depth = np.asarray(depth_m, dtype=np.float64)
-    if depth.ndim != 2:
-        raise InvalidInputError(f"depth_m must be (H, W), got shape {depth.shape}")
-    roi.validate(depth.shape)
-    if unit is None:
-        unit = make_units(cam_module.actuator, 1, rng)[0]
-    empty = np.zeros(0)
-    roi_depth = roi.crop(depth)
-    valid = roi_depth[np.isfinite(roi_depth) & (roi_depth > 0)]
-    if valid.size == 0:
-        return KeyframeFocus(KeyframeFocusStatus.NO_VALID_DEPTH, f"no valid depth in ROI {roi.as_tuple()}",
-                             math.nan, math.nan, None, empty, empty)
-    distance_mm = float(np.median(valid)) * 1000.0
-    f_mm = cam_module.focal_length_mm
-    imp = unit.imperfections
-    effective = unit.static_position_for_distance_mm(distance_mm, f_mm)
-    position = (effective + imp.hysteresis_units + imp.gravity_offset_units * math.sin(math.radians(pitch_deg))
-                + lock_noise_units * float(rng.standard_normal()))
-    if imp.quantisation:
-        position = float(np.floor(position + 0.5))
-    lo, hi = cam_module.actuator.af_range
-    positions, values = empty, empty
-    if sweep_positions is not None:
-        if image is None:
-            raise InvalidInputError("a sweep needs the real image: pass image=")
-        positions, values = _sweep_real_image(image, depth, roi, cam_module, unit, rng, pitch_deg,
-                                              np.asarray(sweep_positions, float), focus_measure_name,
-                                              defocus or DefocusConfig(), noise)
-    if not lo <= position <= hi:
-        return KeyframeFocus(KeyframeFocusStatus.OUT_OF_AF_RANGE,
-                             f"distance {distance_mm:.0f} mm needs position {position:.1f}, outside the AF range "
-                             f"[{lo:.0f}, {hi:.0f}]", math.nan, distance_mm, None, positions, values)
-    reading = FocusReading(position, FocusUnit.MOTOR_COUNT, CalibrationLevel.UNCALIBRATED, FocusSource.SIMULATOR,
-                           timestamp_s, AfState.LOCKED)
-    return KeyframeFocus(KeyframeFocusStatus.OK, "", position, distance_mm, reading, positions, values)
-
-
-def _sweep_real_image(image, depth, roi, module, unit, rng, pitch_deg, positions, measure, defocus, noise):
-    grey = np.asarray(image)
-    if grey.dtype != np.uint8 or grey.shape[:2] != depth.shape or grey.ndim not in (2, 3):
-        raise InvalidInputError(f"image must be uint8 of the depth map's size {depth.shape}, got {grey.dtype} "
-                                f"{grey.shape}")
-    if grey.ndim == 3:
-        grey = cv2.cvtColor(grey, cv2.COLOR_BGR2GRAY)
-    ok = np.isfinite(depth) & (depth > 0)
-    filled = np.where(ok, depth, np.median(depth[ok])).astype(np.float32)
-    pitch_mm = module.sensor.width_mm / depth.shape[1]
-    actuator = Actuator(unit, rng, pitch_deg, focal_length_mm=module.focal_length_mm)
-    values = []
-    for p in positions:
-        v_mm = actuator.move_to(float(p))
-        blurred = apply_layered_defocus(grey, blur_diameter_px(filled, module.lens, v_mm, pitch_mm), defocus)
-        frame = add_sensor_noise(blurred, rng, noise if noise is not None else NoiseConfig(enabled=False))
-        values.append(focus_measure(frame, roi, measure))
-    return positions.copy(), np.asarray(values)

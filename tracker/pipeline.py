@@ -1,0 +1,321 @@
+"""Run a recorded sequence through the whole system: tracker -> GTSAM mapping -> DFF metric scale -> trajectory.
+
+Data flow per frame: the sequence gives an undistorted grey frame and, if recorded, its focus reading (lens position,
+AF state) and AF figure of merit. An AF hunt that ends in a lock becomes a DffObservation (slamscale.focus_events);
+the tracker is asked to make the lock frame a keyframe, and when that keyframe reaches the mapper the map points
+inside the AF window on the focused plane (slamscale.focused_plane) are tied to the DFF distance by depth factors.
+The gauge is fixed by a prior on the first pose only, so the metric scale comes from DFF and nowhere else.
+
+Sequences without focus readings but with real depth (TUM RGB-D) can get a focus reading synthesized from the real
+depth map at a keyframe through a simulated camera module (``synthetic_focus``): the results then say so.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from slamscale.camera import PinholeCamera
+from slamscale.dff import DffObservation, DffSource, DffStatus, observation_from_af_lock
+from slamscale.errors import InvalidInputError
+from slamscale.focus_events import AfLockDetector, LockObservationConfig, observation_from_lock_event
+from slamscale.focused_plane import select_focused_points
+from slamscale.lens import ThinLens
+from slamscale.trajectory import Trajectory
+from tracker.interfaces import KeyframeData, MapperState, MapPointData
+from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig
+from tracker.tracker import Tracker, TrackerConfig, TrackerState
+
+log = logging.getLogger(__name__)
+
+MAPPING_MODES = ("incremental", "batch")
+
+
+@dataclass(frozen=True)
+class SyntheticFocusConfig:
+    """Synthesize a focus reading from real depth (for sequences without focus readings, e.g. TUM RGB-D).
+
+    keyframe: which keyframe (0 = the first after initialisation) gets the reading; module: simulated camera module
+    whose actuator and published calibration are used; roi_fraction: centre AF window (fraction of width/height).
+    A phone module resolves distance best below ~0.3 m (one driver unit is u * 3 % of depth at u metres for the
+    N900), so on a desk scene at ~1 m the reading is coarse: the results say what it was.
+    """
+
+    enabled: bool = False
+    keyframe: int = 0
+    module: str = "n900"
+    roi_fraction: float = 0.25
+    lock_noise_units: float = 1.0
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    tracker: TrackerConfig = TrackerConfig()
+    mapping: str = "incremental"
+    incremental: IncrementalMapperConfig = IncrementalMapperConfig()
+    batch: BatchMapperConfig = BatchMapperConfig()
+    dff: LockObservationConfig = LockObservationConfig()
+    synthetic_focus: SyntheticFocusConfig = SyntheticFocusConfig()
+    min_focused_points: int = 3
+    max_frames: int = 0  # 0 = all
+
+    def __post_init__(self) -> None:
+        if self.mapping not in MAPPING_MODES:
+            raise InvalidInputError(f"mapping must be one of {MAPPING_MODES}, got {self.mapping!r}")
+
+
+@dataclass(frozen=True)
+class DffUse:
+    """What became of one DFF observation in the pipeline."""
+
+    frame_index: int
+    observation: DffObservation
+    how: str
+    keyframe_id: int | None = None
+    n_points: int = 0
+    status: str = "pending"  # used | rejected | skipped
+    reason: str = ""
+    curve: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (positions, foms) of the hunt
+
+
+@dataclass(frozen=True, eq=False)
+class ScaleSample:
+    """The map's state after one keyframe update."""
+
+    timestamp_s: float
+    keyframe_id: int
+    n_keyframes: int
+    is_metric: bool
+    update_time_s: float
+    centres_world: np.ndarray  # (K, 3) keyframe camera centres after this update (map units until metric)
+
+
+@dataclass(frozen=True, eq=False)
+class PipelineResult:
+    camera: PinholeCamera
+    trajectory: Trajectory | None  # every tracked frame, world_from_cam; metric when ``is_metric``
+    keyframes: Trajectory | None
+    points_world: np.ndarray  # (N, 3)
+    is_metric: bool
+    dff: tuple[DffUse, ...]
+    scale_history: tuple[ScaleSample, ...]
+    n_frames: int
+    n_tracked: int
+    init_frame: int | None
+    frame_times_ms: np.ndarray
+    mapping: str
+    elapsed_s: float
+    notes: tuple[str, ...] = field(default_factory=tuple)
+
+
+class _DffMapper:
+    """Wraps a mapper: a DFF observation waiting for keyframe ``frame_index`` becomes a metric observation of the map
+    points that keyframe sees on the focused plane."""
+
+    def __init__(self, inner, camera: PinholeCamera, lens: ThinLens | None, coc_mm: float, roi_px, min_points: int):
+        self.inner, self.camera, self.lens, self.coc_mm, self.roi_px = inner, camera, lens, coc_mm, roi_px
+        self.min_points = min_points
+        self.pending: dict[int, DffUse] = {}
+        self.done: list[DffUse] = []
+        self.history: list[ScaleSample] = []
+        self.points_of: Callable[[], dict] = dict
+
+    def add_keyframe(self, keyframe: KeyframeData, new_points=(), metric_observations=()) -> MapperState:
+        metric = list(metric_observations)
+        use = self.pending.pop(keyframe.frame_index, None)
+        if use is not None:
+            metric += self._attach(use, keyframe, new_points)
+        state = self.inner.add_keyframe(keyframe, new_points, metric)
+        poses = [state.cam_from_world[k] for k in sorted(state.cam_from_world)]
+        centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in poses]).reshape(-1, 3)
+        self.history.append(ScaleSample(keyframe.timestamp_s, keyframe.keyframe_id, len(poses),
+                                        bool(getattr(self.inner, "is_metric", False)), state.update_time_s, centres))
+        return state
+
+    def _attach(self, use: DffUse, keyframe: KeyframeData, new_points) -> list:
+        obs = use.observation
+        points = self.points_of()
+        points.update({p.point_id: p.position_world for p in new_points})
+        seen = {pid: points[pid] for pid in keyframe.observations if pid in points}
+        if self.lens is not None:
+            dof = self.lens.depth_of_field_mm(obs.distance_mm, self.coc_mm)
+        else:
+            dof = (obs.distance_mm * 0.9, obs.distance_mm * 1.1)
+        sel = select_focused_points(keyframe_id=keyframe.keyframe_id, cam_from_world=keyframe.cam_from_world,
+                                    points_world=seen, camera=self.camera, roi_px=self.roi_px,
+                                    distance_mm=obs.distance_mm, sigma_mm=obs.sigma_mm, depth_of_field_mm=dof,
+                                    min_points=self.min_points)
+        if sel.observation is None:
+            self.done.append(_replace(use, keyframe_id=keyframe.keyframe_id, status="rejected",
+                                      reason=f"{sel.status.name.lower()}: {sel.reason}"))
+            return []
+        self.done.append(_replace(use, keyframe_id=keyframe.keyframe_id, status="used",
+                                  n_points=len(sel.observation.point_ids)))
+        return [sel.observation]
+
+    def expire(self, before_frame: int) -> None:
+        for frame in [f for f in self.pending if f < before_frame]:
+            use = self.pending.pop(frame)
+            self.done.append(_replace(use, status="skipped", reason="the lock frame was not tracked (the map was "
+                                      "not initialised yet or tracking was lost), so the reading has no pose"))
+
+    def state(self) -> MapperState:
+        return self.inner.state()
+
+
+def _replace(use: DffUse, **kw) -> DffUse:
+    from dataclasses import replace
+
+    return replace(use, **kw)
+
+
+def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibration=None, lens: ThinLens | None = None,
+                 coc_mm: float | None = None, progress: Callable[[int, int], None] | None = None) -> PipelineResult:
+    """Track, map and scale ``sequence`` (a slamscale.sequences.Sequence).
+
+    calibration: the lens-position model for the sequence's focus readings (default: the one the sequence records);
+    lens: the thin lens (default: the sequence's LensInfo); coc_mm: circle of confusion for the depth of field
+    (default: two pixels of the recorded image's pitch).
+    """
+    t_start = time.perf_counter()
+    camera = sequence.camera.without_distortion()
+    n = len(sequence) if config.max_frames <= 0 else min(len(sequence), config.max_frames)
+    if n == 0:
+        raise InvalidInputError(f"the sequence {getattr(sequence, 'name', '')!r} has no frames")
+    info = getattr(sequence, "lens", None)
+    if lens is None and info is not None:
+        lens = ThinLens(info.focal_length_mm, info.f_number)
+    if coc_mm is None and info is not None:
+        coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
+    if calibration is None:
+        calibration = getattr(sequence, "focus_calibration", None)
+    roi_px = _af_roi(sequence, camera)
+    notes: list[str] = []
+
+    if config.mapping == "batch":
+        inner = BatchMapper(camera, config.batch)
+    else:
+        inner = IncrementalMapper(camera, config.incremental)
+    mapper = _DffMapper(inner, camera, lens, coc_mm or 0.005, roi_px, config.min_focused_points)
+    tracker = Tracker(camera, config.tracker, mapper=mapper)
+    mapper.points_of = lambda: {pid: p.position_world for pid, p in tracker.map.points.items()}
+
+    detector = AfLockDetector()
+    has_focus = calibration is not None
+    synth = config.synthetic_focus
+    if synth.enabled:
+        notes.append(f"focus readings synthesized from the real depth map through a simulated {synth.module} module")
+    elif not has_focus:
+        notes.append("no focus calibration for this sequence: no DFF observation, the map stays up to scale")
+    synth_done = False
+    times, n_tracked, init_frame, kf_count = [], 0, None, 0
+    for i in range(n):
+        image = sequence.image(i, grey=True, undistort=True)
+        t = float(sequence.timestamps_s[i])
+        if has_focus and not synth.enabled:
+            fom = sequence.focus_fom(i) if hasattr(sequence, "focus_fom") else None
+            event = detector.feed(i, t, sequence.focus(i), fom)
+            if event is not None:
+                obs, how = observation_from_lock_event(event, calibration, config.dff)
+                use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()))
+                if obs.status is DffStatus.OK:
+                    if tracker.state is TrackerState.TRACKING:
+                        mapper.pending[i] = use
+                        tracker.request_keyframe()
+                    else:
+                        mapper.done.append(_replace(use, status="skipped", reason=(
+                            f"AF locked at frame {i} while the tracker was {tracker.state.value}: the reading has "
+                            "no pose in the map")))
+                else:
+                    mapper.done.append(_replace(use, status="rejected", reason=obs.reason))
+        if synth.enabled and not synth_done and tracker.state is TrackerState.TRACKING and kf_count > synth.keyframe:
+            use = _synthetic_reading(sequence, i, camera, synth)
+            if use is not None:
+                if use.observation.ok:
+                    mapper.pending[i] = use
+                    tracker.request_keyframe()
+                else:
+                    mapper.done.append(_replace(use, status="rejected", reason=use.observation.reason))
+                synth_done = True
+        result = tracker.process(image, t)
+        mapper.expire(i + 1)
+        times.append(result.timing_ms)
+        if result.cam_from_world is not None:
+            n_tracked += 1
+            if init_frame is None:
+                init_frame = i
+        if result.keyframe_created:
+            kf_count += 1
+        if progress is not None:
+            progress(i + 1, n)
+    mapper.expire(n + 1)
+
+    if config.mapping == "batch":
+        state = inner.optimize()
+        tracker.map.adopt(state)
+    ts, cam_from_world = tracker.trajectory()
+    trajectory = None if len(ts) == 0 else Trajectory.from_matrices(ts, np.linalg.inv(cam_from_world))
+    kf_ids = sorted(tracker.map.keyframes)
+    keyframes = None
+    if kf_ids:
+        kts = np.array([tracker.map.keyframes[k].timestamp_s for k in kf_ids])
+        kposes = np.stack([np.linalg.inv(tracker.map.keyframes[k].cam_from_world) for k in kf_ids])
+        keyframes = Trajectory.from_matrices(kts, kposes)
+    _, points = tracker.map.points_array()
+    return PipelineResult(
+        camera=camera, trajectory=trajectory, keyframes=keyframes, points_world=points,
+        is_metric=bool(getattr(inner, "is_metric", False)), dff=tuple(mapper.done),
+        scale_history=tuple(mapper.history), n_frames=n, n_tracked=n_tracked, init_frame=init_frame,
+        frame_times_ms=np.asarray(times), mapping=config.mapping, elapsed_s=time.perf_counter() - t_start,
+        notes=tuple(notes),
+    )
+
+
+def _af_roi(sequence, camera: PinholeCamera) -> tuple[float, float, float, float]:
+    roi = getattr(sequence, "af_roi", None)
+    if roi is not None:
+        if hasattr(roi, "x"):
+            return (roi.x, roi.y, roi.width, roi.height)
+        return tuple(float(v) for v in roi)
+    w, h = camera.width_px, camera.height_px
+    return (w * 0.375, h * 0.375, w * 0.25, h * 0.25)
+
+
+def _synthetic_reading(sequence, frame_index: int, camera: PinholeCamera, cfg: SyntheticFocusConfig) -> DffUse | None:
+    """An AF-lock reading at ``frame_index`` made from the sequence's real depth map through a simulated module.
+
+    The module is taken as calibrated (an ideal actuator unit whose truth its published dioptre map describes to
+    first order) with a Gaussian lock noise of ``cfg.lock_noise_units`` driver units, quantised to whole units.
+    """
+    from slamscale.calibration import LinearDioptreModel
+    from slamscale.focus import Roi
+    from slamscale.sim.actuator import ActuatorImperfections, make_units
+    from slamscale.sim.keyframe_focus import resolve_module, synthesize_focus_at_keyframe
+
+    depth = sequence.depth_m(frame_index)
+    if depth is None:
+        return None
+    module = resolve_module(cfg.module)
+    w, h = camera.width_px, camera.height_px
+    rw, rh = int(w * cfg.roi_fraction), int(h * cfg.roi_fraction)
+    roi = Roi((w - rw) // 2, (h - rh) // 2, rw, rh)
+    rng = np.random.default_rng(cfg.seed)
+    unit = make_units(module.actuator, 1, rng, imperfections=ActuatorImperfections.ideal())[0]
+    focus = synthesize_focus_at_keyframe(depth, roi, module, rng, unit=unit, lock_noise_units=cfg.lock_noise_units)
+    spec = module.actuator
+    model = LinearDioptreModel(spec.gain_dioptres_per_unit, spec.position_at_zero_dioptres,
+                               (spec.position_at_zero_dioptres, spec.position_max))
+    how = f"AF lock synthesized from the real depth map ({module.name}, true ROI depth {focus.true_distance_mm:.0f} mm)"
+    if focus.status.name != "OK":
+        obs = DffObservation(DffStatus.REJECTED, f"{focus.status.name.lower()}: {focus.reason}", math.nan, math.nan,
+                             math.nan, math.nan, DffSource.AF_LOCK)
+        return DffUse(frame_index, obs, how)
+    sigma = math.hypot(cfg.lock_noise_units, 0.5)  # lock noise and the whole-unit quantisation
+    obs = observation_from_af_lock(focus.lens_position, model, lens_position_sigma=sigma, roi=roi.as_tuple())
+    return DffUse(frame_index, obs, how)

@@ -1,0 +1,234 @@
+"""The report of a pipeline run: metric trajectory (TUM), keyframes (TUM), map (PLY), plots and a JSON summary,
+written into a folder whole or not at all (built in a temporary sibling folder, then renamed into place)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
+from slamscale.trajectory import Trajectory
+from tracker.pipeline import PipelineResult
+
+log = logging.getLogger(__name__)
+
+
+def evaluate_result(result: PipelineResult, groundtruth: Trajectory | None) -> dict | None:
+    """Sim(3) and SE(3) evaluation of the run against ground truth (None without ground truth or trajectory)."""
+    if groundtruth is None or result.trajectory is None or len(result.trajectory) < 3:
+        return None
+    sim3: EvaluationResult = evaluate(groundtruth, result.trajectory, align="sim3", max_difference_s=0.02)
+    se3: EvaluationResult = evaluate(groundtruth, result.trajectory, align="se3", max_difference_s=0.02)
+    return {
+        "matched_poses": sim3.n_matched,
+        "sim3_scale": sim3.sim3_scale,
+        "scale_error": sim3.scale_error,
+        "ate_sim3_mm": 1000.0 * sim3.ate_m.rmse,
+        "ate_se3_mm": 1000.0 * se3.ate_m.rmse,
+        "note": "scale_error = Sim(3) scale - 1: +0.05 means the estimate is about 5 % too small",
+    }
+
+
+def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None) -> list[dict]:
+    """Per keyframe update: the Sim(3) scale of the keyframe centres so far against the ground truth."""
+    if groundtruth is None:
+        return []
+    from slamscale.sequences.base import nearest_indices
+
+    out = []
+    kf_times = {}
+    if result.keyframes is not None:
+        for t in result.keyframes.timestamps_s:
+            kf_times[len(kf_times)] = float(t)
+    for sample in result.scale_history:
+        k = len(sample.centres_world)
+        if k < 3 or not sample.is_metric:
+            continue
+        times = np.array([kf_times.get(i, math.nan) for i in range(k)])
+        if not np.all(np.isfinite(times)):
+            continue
+        idx = nearest_indices(groundtruth.timestamps_s, times)
+        gt_c = groundtruth.positions_m[idx]
+        if np.linalg.norm(gt_c - gt_c.mean(0)) < 1e-6:
+            continue
+        try:
+            _, _, s = umeyama_alignment(sample.centres_world, gt_c, with_scale=True)
+        except Exception:  # noqa: BLE001 - degenerate early geometry: skip the sample
+            continue
+        out.append({"timestamp_s": sample.timestamp_s, "n_keyframes": k, "scale_error": float(s - 1.0)})
+    return out
+
+
+def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history: list[dict], sequence_name: str) -> dict:
+    times = result.frame_times_ms[np.isfinite(result.frame_times_ms)] if len(result.frame_times_ms) else np.zeros(1)
+    used = [u for u in result.dff if u.status == "used"]
+    return {
+        "sequence": sequence_name,
+        "frames": result.n_frames,
+        "tracked_frames": result.n_tracked,
+        "initialised_at_frame": result.init_frame,
+        "keyframes": 0 if result.keyframes is None else len(result.keyframes),
+        "map_points": int(len(result.points_world)),
+        "mapping": result.mapping,
+        "metric": result.is_metric,
+        "scale_source": [
+            {
+                "frame": u.frame_index,
+                "status": u.status,
+                "how": u.how,
+                "distance_mm": None if not u.observation.ok else u.observation.distance_mm,
+                "sigma_mm": None if not u.observation.ok else u.observation.sigma_mm,
+                "keyframe_id": u.keyframe_id,
+                "points": u.n_points,
+                **({"reason": u.reason} if u.reason else {}),
+            }
+            for u in result.dff
+        ],
+        "dff_observations_used": len(used),
+        "evaluation": evaluation,
+        "scale_over_time": scale_history,
+        "timing": {
+            "total_s": result.elapsed_s,
+            "tracking_median_ms": float(np.median(times)),
+            "tracking_p95_ms": float(np.percentile(times, 95)),
+        },
+        "notes": list(result.notes),
+    }
+
+
+def format_summary(summary: dict) -> str:
+    """The one-screen summary the CLI prints."""
+    ev = summary.get("evaluation")
+    lines = [
+        f"sequence            {summary['sequence']}",
+        f"frames              {summary['frames']} ({summary['tracked_frames']} tracked, initialised at frame "
+        f"{summary['initialised_at_frame']})",
+        f"map                 {summary['keyframes']} keyframes, {summary['map_points']} points, "
+        f"{summary['mapping']} mapping, {'METRIC' if summary['metric'] else 'up to scale (no DFF used)'}",
+    ]
+    for s in summary["scale_source"]:
+        if s["status"] == "used":
+            lines.append(f"scale from          DFF at frame {s['frame']}: {s['distance_mm']:.1f} +- {s['sigma_mm']:.1f} mm"
+                         f" on {s['points']} map points ({s['how']})")
+        else:
+            lines.append(f"                    DFF at frame {s['frame']} {s['status']}: {s.get('reason', '')}")
+    if ev:
+        lines.append(f"metric scale error  {100 * ev['scale_error']:+.2f} %  (Sim(3) scale {ev['sim3_scale']:.4f} "
+                     f"over {ev['matched_poses']} poses)")
+        lines.append(f"ATE                 {ev['ate_se3_mm']:.1f} mm with SE(3) alignment (metric), "
+                     f"{ev['ate_sim3_mm']:.1f} mm with Sim(3)")
+    t = summary["timing"]
+    lines.append(f"time                {t['total_s']:.1f} s (tracking median {t['tracking_median_ms']:.1f} ms, "
+                 f"p95 {t['tracking_p95_ms']:.1f} ms per frame)")
+    for note in summary.get("notes", []):
+        lines.append(f"note                {note}")
+    return "\n".join(lines)
+
+
+def write_ply(path: Path, points_world: np.ndarray) -> None:
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    header = ("ply\nformat ascii 1.0\n" f"element vertex {len(pts)}\n"
+              "property float x\nproperty float y\nproperty float z\nend_header\n")
+    body = "".join(f"{x:.6f} {y:.6f} {z:.6f}\n" for x, y, z in pts)
+    path.write_text(header + body)
+
+
+# --- plots (each takes an ax; matplotlib only imported by write_report) ---------------------------------------------
+def plot_trajectory_xy(ax, estimate: Trajectory | None, groundtruth: Trajectory | None) -> None:
+    """Top view of the metric estimate (SE(3)-aligned to the ground truth when given) and the ground truth."""
+    if groundtruth is not None and estimate is not None and len(estimate) >= 3:
+        from slamscale.evaluation import align, matched
+
+        gt_m, est_m = matched(groundtruth, estimate, 0.02)
+        est_plot = align(gt_m, est_m, "se3").apply(estimate)
+        ax.plot(gt_m.positions_m[:, 0], gt_m.positions_m[:, 1], "k-", lw=2, label="ground truth")
+        ax.plot(est_plot.positions_m[:, 0], est_plot.positions_m[:, 1], "r.-", ms=3, lw=1,
+                label="slamscale (metric, SE(3)-aligned)")
+    elif estimate is not None:
+        ax.plot(estimate.positions_m[:, 0], estimate.positions_m[:, 1], "r.-", ms=3, label="estimate")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("trajectory (top view)")
+
+
+def plot_focus_curve(ax, result: PipelineResult) -> None:
+    """The AF figure of merit over the lens positions of the first used hunt, with the DFF peak."""
+    uses = [u for u in result.dff if u.curve is not None and len(u.curve[1]) > 0]
+    if not uses:
+        ax.text(0.5, 0.5, "no recorded focus curve", ha="center", va="center", transform=ax.transAxes)
+        return
+    use = next((u for u in uses if u.status == "used"), uses[0])
+    pos, fom = np.asarray(use.curve[0]), np.asarray(use.curve[1])
+    order = np.argsort(pos)
+    ax.plot(pos[order], fom[order], "o-", ms=4, label=f"AF hunt, frame {use.frame_index}")
+    if use.observation.ok:
+        ax.axvline(use.observation.lens_position, color="r", ls="--",
+                   label=f"peak {use.observation.lens_position:.1f} -> {use.observation.distance_mm:.0f} mm")
+    ax.set_xlabel("lens position [driver units]")
+    ax.set_ylabel("focus figure of merit")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("focus curve and its peak")
+
+
+def plot_scale_history(ax, scale_history: list[dict]) -> None:
+    if not scale_history:
+        ax.text(0.5, 0.5, "no ground truth or no metric map", ha="center", va="center", transform=ax.transAxes)
+        return
+    t = np.array([s["timestamp_s"] for s in scale_history])
+    e = np.array([100.0 * s["scale_error"] for s in scale_history])
+    ax.plot(t - t[0], e, "o-", ms=3)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("time since the first metric keyframe [s]")
+    ax.set_ylabel("scale error [%]")
+    ax.set_title("metric scale over time")
+
+
+def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Trajectory | None,
+                 sequence_name: str) -> dict:
+    """Write the report folder; returns the summary dict. An existing folder is replaced only on success."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    evaluation = evaluate_result(result, groundtruth)
+    history = scale_over_time(result, groundtruth)
+    summary = summary_dict(result, evaluation, history, sequence_name)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        if result.trajectory is not None:
+            result.trajectory.write_tum(tmp / "trajectory.txt")
+        if result.keyframes is not None:
+            result.keyframes.write_tum(tmp / "keyframes.txt")
+        write_ply(tmp / "map.ply", result.points_world)
+        for name, draw in (("trajectory.png", lambda ax: plot_trajectory_xy(ax, result.trajectory, groundtruth)),
+                           ("focus_curve.png", lambda ax: plot_focus_curve(ax, result)),
+                           ("scale.png", lambda ax: plot_scale_history(ax, history))):
+            fig, ax = plt.subplots(figsize=(6, 4.5))
+            draw(ax)
+            fig.tight_layout()
+            fig.savefig(tmp / name, dpi=110)
+            plt.close(fig)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
+            old.rmdir()
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return summary
