@@ -15,8 +15,10 @@ from slamscale.focus import Roi
 from slamscale.sequences.session import read_session
 from slamscale.sim.actuator import ActuatorImperfections, ActuatorUnit
 from slamscale.sim.cameras import nokia_n900
+from slamscale.calibration import LinearDioptreModel
 from slamscale.sim.session import (
-    KeyframeFocusStatus, SessionSimConfig, dof_window_mm, module_camera, simulate_session, synthesize_focus_at_keyframe,
+    KeyframeFocusStatus, SessionSimConfig, af_window, dof_window_mm, module_camera, published_focus_calibration,
+    simulate_session, synthesize_focus_at_keyframe,
 )
 from slamscale.trajectory import Trajectory
 
@@ -41,6 +43,30 @@ def test_n900_camera_is_640x480():
     assert camera.fx_px == pytest.approx(5.2 / pitch_mm)
 
 
+def test_af_window_is_the_native_pitch_crop_behind_the_roi():
+    module = nokia_n900()
+    camera, pitch_mm = module_camera(module)
+    roi, win, native_pitch_mm = af_window(module, camera, 0.25)
+    assert roi.as_tuple() == (240, 180, 160, 120)
+    scale = module.sensor.width_px / 640
+    assert native_pitch_mm == pytest.approx(module.sensor.pixel_pitch_mm) == pytest.approx(pitch_mm / scale)
+    assert (win.width_px, win.height_px) == (round(160 * scale), round(120 * scale))
+    assert win.fx_px == pytest.approx(camera.fx_px * scale) and win.fy_px == pytest.approx(camera.fy_px * scale)
+    # the ray through the frame's centre lands on the window's centre; the ROI's edges on the window's edges
+    ray = camera.unproject(np.array([[camera.cx_px, camera.cy_px]]), 0.3)
+    np.testing.assert_allclose(win.project(ray)[0], [(win.width_px - 1) / 2, (win.height_px - 1) / 2], atol=1e-9)
+    corner = camera.unproject(np.array([[roi.x - 0.5, roi.y - 0.5]]), 0.3)
+    np.testing.assert_allclose(win.project(corner)[0], [-0.5, -0.5], atol=0.3)  # sizes rounded to whole pixels
+    far = camera.unproject(np.array([[roi.x + roi.width - 0.5, roi.y + roi.height - 0.5]]), 0.3)
+    np.testing.assert_allclose(win.project(far)[0], [win.width_px - 0.5, win.height_px - 0.5], atol=0.3)
+
+
+def test_published_calibration_is_the_fcam_map():
+    model = published_focus_calibration(nokia_n900())
+    assert model == LinearDioptreModel.fcam_n900()
+    assert model.dioptres(227.0 + 100.0) == pytest.approx(3.15)
+
+
 def test_session_reads_back_with_ground_truth(tmp_path):
     out = tmp_path / "s"
     summary = simulate_session(out, trajectory="orbit", duration_s=2.0, seed=2)
@@ -63,6 +89,22 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     assert seq.focus(0).unit is FocusUnit.MOTOR_COUNT
     assert summary.n_scanning_frames == states.count(AfState.SCANNING)
     assert seq.lens is not None and seq.lens.focal_length_mm == pytest.approx(5.2)
+    # AF statistics: a figure of merit every frame, the window, the published map and the focus truth
+    foms = [seq.focus_fom(i) for i in range(len(seq))]
+    assert all(f is not None and f > 0 for f in foms)
+    assert seq.af_roi == summary.af_roi and seq.af_roi.as_tuple() == (240, 180, 160, 120)
+    assert seq.focus_calibration == LinearDioptreModel.fcam_n900()
+    truth = seq.focus_truth
+    assert truth.lock_frames == summary.lock_frames and truth.lock_positions == summary.lock_positions
+    np.testing.assert_allclose(truth.lock_true_focus_distance_mm, summary.lock_true_focus_distance_mm)
+    np.testing.assert_allclose(truth.lock_centre_distance_mm, summary.lock_centre_distance_mm)
+    assert len(truth.frame_true_focus_distance_mm) == len(truth.frame_centre_distance_mm) == 61
+    k = summary.lock_frames[0]
+    assert truth.frame_true_focus_distance_mm[k] == pytest.approx(summary.lock_true_focus_distance_mm[0])
+    assert seq.focus(k).value == summary.lock_positions[0] and seq.focus(k).af_state is AfState.LOCKED
+    # the centre distance agrees with the recorded depth map's median in the AF window
+    np.testing.assert_allclose(np.median(seq.af_roi.crop(seq.depth_m(30))) * 1000.0,
+                               truth.frame_centre_distance_mm[30], rtol=0.01)
 
 
 def test_af_locks_near_the_centre_depth(tmp_path):
@@ -71,8 +113,9 @@ def test_af_locks_near_the_centre_depth(tmp_path):
     assert summary.n_hunts == 1 and len(summary.lock_positions) == 1
     u = summary.lock_true_focus_distance_mm[0]
     assert summary.lock_centre_distance_mm[0] == pytest.approx(200.0, abs=0.5)
-    # within the depth of field of the rendered image (1 px blur circle): ~170-242 mm
-    near, far = dof_window_mm(nokia_n900(), 200.0, module_camera(nokia_n900())[1])
+    # AF statistics at the native pitch: within the module's DoF (2 native pixels: 184-219 mm), not just the
+    # 640-px frame's (~170-242 mm)
+    near, far = nokia_n900().depth_of_field_mm(200.0)
     assert near <= u <= far, (u, near, far)
 
 
@@ -82,12 +125,23 @@ def test_refocus_when_the_distance_changes(tmp_path):
     assert summary.n_hunts == 2 and len(summary.lock_positions) == 2
     assert summary.lock_frames[1] > 45  # after the step at frame 45
     u2 = summary.lock_true_focus_distance_mm[1]
-    near, far = dof_window_mm(nokia_n900(), 120.0, module_camera(nokia_n900())[1])
+    near, far = nokia_n900().depth_of_field_mm(120.0)
     assert near <= u2 <= far, (u2, near, far)
     assert summary.lock_positions[1] > summary.lock_positions[0]  # closer focus = larger VCM code
     seq = read_session(tmp_path / "s")
     states = [seq.focus(i).af_state for i in range(len(seq))]
     assert AfState.SCANNING in states[46:]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_af_lock_within_the_module_dof_on_a_planar_session(tmp_path, seed):
+    """Fronto-parallel table at ~0.2 m, the realistic actuator, the camera swaying during the hunt."""
+    summary = simulate_session(tmp_path / "s", trajectory="planar", duration_s=1.0, seed=seed)
+    assert len(summary.lock_true_focus_distance_mm) >= 1
+    for u, centre in zip(summary.lock_true_focus_distance_mm, summary.lock_centre_distance_mm):
+        assert 190.0 < centre < 215.0
+        near, far = nokia_n900().depth_of_field_mm(centre)
+        assert near <= u <= far, (u, centre, near, far)
 
 
 def test_session_rejects_bad_input(tmp_path):

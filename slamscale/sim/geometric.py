@@ -164,7 +164,7 @@ class ExploringSceneConfig:
     pixel_sigma_px: float = 0.7
     target_tracked_points: int = 150
     max_new_points_per_keyframe: int = 80
-    track_length_keyframes: tuple[int, int] = (5, 20)
+    track_length_keyframes: tuple[int, int] = (4, 15)
     clutter_fraction: float = 0.25
     clutter_height_m: tuple[float, float] = (0.01, 0.08)
     margin_px: float = 4.0

@@ -10,13 +10,15 @@ locked position, when that distance has left the depth of field of the locked fo
 AF statistics at full sensor resolution: like a phone's ISP, the AF does not measure on the binned video frame
 (where the N900's blur grows only ~1.1 px per dioptre, so the focus curve is flat over about +-0.5..1 D) but on a
 centre window of the sensor at its NATIVE pixel pitch (N900: 2.15 um, ~4.5 px of blur per dioptre): every frame,
-the window (``roi_fraction`` of the frame's width and height; 322x242 native pixels for the N900 at 1/8) is rendered
+the window (``roi_fraction`` of the frame's width and height; 644x483 native pixels for the N900 at 1/4) is rendered
 through the same scene renderer with its own camera (:func:`af_window`, :func:`slamscale.sim.scene_render.
 sensor_window_camera`), the blur circle c = A |v_s - v_o| / v_o sized at the native pitch, and native-pixel sensor
 noise (``af_render``). Its focus value (``focus_measure``) drives the hill climb and is recorded per frame as the
 AF figure of merit (``focus_fom``, like libcamera's FocusFoM). Remaining limits: the scene's textures have a
 physical texel (``SceneConfig.table_texel_mm``), magnified several times in the native window at close range, and
-Gaussian blurs under ~1.5 px barely change an image, so the focus curve is flat within roughly +-0.3 D.
+Gaussian blurs under ~1.5 px barely change an image, so the focus curve is flat within roughly +-0.3 D; with a
+moving camera the window's content changes the FoM by a few % per frame, comparable to the defocus signal of
++-0.5 D, which biases hunts during motion (a smaller window makes this worse: at 1/8 hunts failed grossly).
 
 Recorded with the session: frames (lens position in actuator units = uncalibrated motor counts, AF state, FoM),
 the AF window (``af_roi``, frame pixels), the module's published first-order dioptre map (``focus_calibration``:
@@ -78,7 +80,7 @@ class SessionSimConfig:
     placement: PlacementConfig = PlacementConfig()
     hill_climb: HillClimbConfig | None = None  # None: HillClimbConfig.from_dioptres(module spec), 1 D / 0.25 D
     image_width_px: int = 640
-    roi_fraction: float = 0.125         # AF window (fraction of the frame's width and height): AF + monitoring
+    roi_fraction: float = 0.25          # AF window (fraction of the frame's width and height): AF + monitoring
     focus_measure: str = "tenengrad"
     refocus_after_frames: int = 8       # consecutive out-of-DoF frames before a new hunt
     refocus_dof_factor: float = 1.0     # the DoF window is widened by this factor about the focus distance

@@ -1,0 +1,80 @@
+"""Metric scale on the REAL TUM fr1/xyz frames with a DFF observation SYNTHESIZED from the real depth map.
+
+The frames, the tracker, the mapping and the ground truth are real; the focus reading is simulated: an AF lock of a
+calibrated N900 module (ideal actuator, published FCam dioptre map, Gaussian lock noise quantised to whole ticks) on
+the centre AF window's median real depth. Repeated over seeds (lock noise draws), for both mappings.
+
+    python -m benchmarks.tum_metric_scale          # writes benchmarks/results/tum_metric_scale.json
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slamscale.sequences import read_tum_rgbd
+from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from tracker.report import evaluate_result
+
+ROOT = Path(__file__).resolve().parent.parent
+DATA = ROOT.parent / "shared" / "data" / "tum_fr1_xyz_37"
+OUT = ROOT / "benchmarks" / "results" / "tum_metric_scale.json"
+
+
+def main(seeds: int = 20) -> dict:
+    seq = read_tum_rgbd(DATA)
+    rows = []
+    for mapping in ("incremental", "batch"):
+        for seed in range(seeds):
+            t0 = time.perf_counter()
+            result = run_pipeline(seq, PipelineConfig(mapping=mapping,
+                                                      synthetic_focus=SyntheticFocusConfig(enabled=True, seed=seed)))
+            ev = evaluate_result(result, seq.groundtruth)
+            used = [u for u in result.dff if u.status == "used"]
+            true_mm = None
+            if used and "true ROI depth" in used[0].how:
+                true_mm = float(used[0].how.split("true ROI depth ")[1].split(" mm")[0])
+            dff_mm = used[0].observation.distance_mm if used else None
+            rows.append({
+                "mapping": mapping, "seed": seed, "metric": result.is_metric,
+                "dff_distance_mm": dff_mm, "true_roi_depth_mm": true_mm,
+                "dff_error": None if not used or true_mm is None else dff_mm / true_mm - 1.0,
+                "scale_error": ev["scale_error"], "ate_se3_mm": ev["ate_se3_mm"], "ate_sim3_mm": ev["ate_sim3_mm"],
+                "points_on_focused_plane": used[0].n_points if used else 0,
+                "time_s": time.perf_counter() - t0,
+            })
+    summary = {}
+    for mapping in ("incremental", "batch"):
+        errs = np.array([abs(r["scale_error"]) for r in rows if r["mapping"] == mapping and r["metric"]])
+        dff = np.array([abs(r["dff_error"]) for r in rows if r["mapping"] == mapping and r["dff_error"] is not None])
+        summary[mapping] = {
+            "runs": int(sum(r["mapping"] == mapping for r in rows)),
+            "metric_runs": int(errs.size),
+            "median_abs_scale_error": float(np.median(errs)),
+            "max_abs_scale_error": float(np.max(errs)),
+            "fraction_within_3_percent": float(np.mean(errs <= 0.03)),
+            "median_abs_dff_error": float(np.median(dff)),
+            "median_ate_se3_mm": float(np.median([r["ate_se3_mm"] for r in rows if r["mapping"] == mapping])),
+        }
+    out = {
+        "benchmark": "tum_metric_scale",
+        "note": "real TUM fr1/xyz frames (37), real tracker + GTSAM mapping; the focus reading is SIMULATED from the "
+                "real depth map (calibrated N900 module, 1 tick lock noise); target: scale error <= 3 %",
+        "target_abs_scale_error": 0.03,
+        "summary": summary,
+        "runs": rows,
+    }
+    OUT.parent.mkdir(parents=True, exist_ok=True)
+    OUT.write_text(json.dumps(out, indent=2) + "\n")
+    for mapping, s in summary.items():
+        print(f"{mapping:12s} median |scale err| {100 * s['median_abs_scale_error']:.2f} %  max "
+              f"{100 * s['max_abs_scale_error']:.2f} %  within 3 %: {100 * s['fraction_within_3_percent']:.0f} %  "
+              f"median |DFF err| {100 * s['median_abs_dff_error']:.2f} %  ATE(SE3) {s['median_ate_se3_mm']:.1f} mm")
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,117 @@
+"""The whole pipeline on the real TUM frames (focus synthesized from real depth), the report, and `slamscale run`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from slamscale.cli import main
+from slamscale.sequences import read_tum_rgbd
+from tests.conftest import shared_path
+from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from tracker.report import evaluate_result, write_report
+
+
+@pytest.fixture(scope="module")
+def tum():
+    return read_tum_rgbd(shared_path("tum_fr1_xyz_37"))
+
+
+@pytest.fixture(scope="module")
+def metric_run(tum):
+    return run_pipeline(tum, PipelineConfig(synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
+
+
+def test_synthesized_dff_makes_the_real_map_metric(tum, metric_run):
+    r = metric_run
+    assert r.is_metric
+    used = [u for u in r.dff if u.status == "used"]
+    assert len(used) == 1 and used[0].n_points >= 3
+    assert "synthesized" in used[0].how and r.notes
+    ev = evaluate_result(r, tum.groundtruth)
+    # loose correctness tier; the accuracy over many seeds is measured by benchmarks/tum_metric_scale.py
+    assert abs(ev["scale_error"]) < 0.10
+    assert ev["ate_se3_mm"] < 20.0
+
+
+def test_without_focus_the_map_stays_up_to_scale(tum):
+    r = run_pipeline(tum, PipelineConfig())
+    assert not r.is_metric
+    assert any("up to scale" in n for n in r.notes)
+    ev = evaluate_result(r, tum.groundtruth)
+    # the initialisation normalises the median depth to 1: the real scene is ~1.2 m away, so it is not metric
+    assert abs(ev["scale_error"]) > 0.10
+
+
+def test_batch_and_incremental_agree_on_the_scale(tum, metric_run):
+    batch = run_pipeline(tum, PipelineConfig(mapping="batch",
+                                             synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
+    assert batch.is_metric
+    s_inc = evaluate_result(metric_run, tum.groundtruth)["sim3_scale"]
+    s_batch = evaluate_result(batch, tum.groundtruth)["sim3_scale"]
+    assert s_batch == pytest.approx(s_inc, rel=0.03)
+
+
+def test_report_is_written_whole(tmp_path, tum, metric_run):
+    out = tmp_path / "report"
+    summary = write_report(out, metric_run, tum.groundtruth, tum.name)
+    for name in ("trajectory.txt", "keyframes.txt", "map.ply", "summary.json", "trajectory.png", "focus_curve.png",
+                 "scale.png"):
+        assert (out / name).is_file(), name
+    on_disk = json.loads((out / "summary.json").read_text())
+    assert on_disk["metric"] is True and on_disk["evaluation"]["matched_poses"] == summary["evaluation"]["matched_poses"]
+    ply = (out / "map.ply").read_text().splitlines()
+    assert ply[0] == "ply" and f"element vertex {len(metric_run.points_world)}" in ply
+
+
+def test_interrupted_report_leaves_nothing(tmp_path, tum, metric_run, monkeypatch):
+    import tracker.report as report
+
+    def broken(*_a, **_k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(report, "write_ply", broken)
+    with pytest.raises(RuntimeError):
+        write_report(tmp_path / "report", metric_run, tum.groundtruth, tum.name)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_run_on_tum(tmp_path, capsys):
+    out = tmp_path / "rep"
+    code = main(["run", str(shared_path("tum_fr1_xyz_37")), "--synthetic-focus", "n900", "--out", str(out),
+                 "--no-progress"])
+    stdout = capsys.readouterr().out
+    assert code == 0
+    assert "METRIC" in stdout and "metric scale error" in stdout
+    assert (out / "summary.json").is_file()
+
+
+def test_cli_measure_on_tum(tmp_path, capsys):
+    code = main(["measure", str(shared_path("tum_fr1_xyz_37")), "--synthetic-focus", "n900", "--frame", "15",
+                 "--points", "300,200,400,260", "--follow", "5", "--no-progress", "--json", str(tmp_path / "m.json")])
+    out = capsys.readouterr().out
+    assert code == 0 and "distance at frame 15" in out
+    rows = json.loads((tmp_path / "m.json").read_text())["measurements"]
+    assert len(rows) == 6 and rows[0]["distance_mm"] > 0
+
+
+@pytest.mark.parametrize("argv, expect", [
+    (["run", "/nonexistent/sequence"], "no such"),
+    (["measure", "/nonexistent/sequence", "--frame", "3", "--points", "1,2,3,4"], "no such"),
+])
+def test_cli_bad_sequences_are_one_line_errors(capsys, argv, expect):
+    code = main(argv + ["--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 1 and expect in err.lower() and len(err.strip().splitlines()) == 1
+
+
+def test_cli_measure_bad_points_and_frame(capsys):
+    seq = str(shared_path("tum_fr1_xyz_37"))
+    assert main(["measure", seq, "--frame", "3", "--points", "1,2,3", "--no-progress"]) == 1
+    assert "X1,Y1,X2,Y2" in capsys.readouterr().err
+    assert main(["measure", seq, "--frame", "999", "--points", "1,2,3,4", "--no-progress"]) == 1
+    assert "outside" in capsys.readouterr().err
+    assert main(["measure", seq, "--frame", "15", "--points", "1,2,3,4", "--no-progress"]) == 1
+    assert "metric" in capsys.readouterr().err  # no focus readings: no scale to measure with
