@@ -65,10 +65,12 @@ class SessionConfig:
     sigma_ticks: float = 0.75
     roi_fraction: float = 0.4
     map_scale: float = 0.37
-    mappers: tuple[str, ...] = ("isam2", "batch")
+    mappers: tuple[str, ...] = ("isam2", "batch")  # iSAM2 always runs (it drives the front end)
     dff_modes: tuple[str, ...] = ("init", "refocus")
-    batch_solve_every: int = 25
-    min_parallax_deg: float = 1.0
+    batch_solve_every: int = 50
+    batch_relative_error_tol: float = 1e-6  # LM stops when the error changes by less (mapper default 1e-9)
+    min_parallax_deg: float = 1.0  # a new point is triangulated once its rays are this far apart
+    init_parallax_deg: float = 4.0  # median parallax the two-view initialisation waits for
     min_focused_points: int = 12  # the tracker uses a reading once its map has this many focused-plane points
     timing_keyframe: int = 150
     scene: ExploringSceneConfig = field(default_factory=ExploringSceneConfig)
@@ -190,9 +192,10 @@ def parallax_cos(camera: PinholeCamera, cam1_from_world: np.ndarray, cam2_from_w
     return float(r1 @ r2 / (np.linalg.norm(r1) * np.linalg.norm(r2)))
 
 
-def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points: int = 20) -> int | None:
+def init_keyframe(session: ExploringSession, init_parallax_deg: float, min_points: int = 20) -> int | None:
     """The first keyframe that forms a two-view initialisation with keyframe 0: at least ``min_points`` shared
-    tracks whose median true parallax is >= 2 * ``min_parallax_deg`` (the tracker waits for it)."""
+    tracks whose median true parallax is >= ``init_parallax_deg`` (the tracker waits for it; with less, the
+    two-view map is distorted along its weakly observed directions)."""
     obs0 = session.observations[0]
     for k in range(1, session.n_keyframes):
         shared = [i for i in session.observations[k] if i in obs0]
@@ -200,7 +203,7 @@ def init_keyframe(session: ExploringSession, min_parallax_deg: float, min_points
             continue
         cos = [parallax_cos(session.camera, session.cam_from_world[0], session.cam_from_world[k], obs0[i],
                             session.observations[k][i]) for i in shared]
-        if math.degrees(math.acos(min(1.0, float(np.median(cos))))) >= 2 * min_parallax_deg:
+        if math.degrees(math.acos(min(1.0, float(np.median(cos))))) >= init_parallax_deg:
             return k
     return None
 
@@ -234,41 +237,39 @@ def _dff_reading_mm(u_true_mm: float, sigma_ticks: float, rng: np.random.Generat
     return u_mm, u_mm * u_mm / 1000.0 * act.gain_dioptres_per_unit * sigma_ticks
 
 
-def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str, dff_mode: str,
-                 distance_m: np.ndarray, times_s: np.ndarray) -> dict:
-    rng = np.random.default_rng([cfg.seed, 7])  # same front-end and DFF noise for every variant
-    cam = session.camera
-    module = nokia_n900()
-    w, h = cfg.roi_fraction * cam.width_px, cfg.roi_fraction * cam.width_px
-    roi = ((cam.width_px - w) / 2, (cam.height_px - h) / 2, w, h)
-    if mapper_name == "isam2":
-        mapper = IncrementalMapper(cam)
-    else:
-        mapper = BatchMapper(cam, BatchMapperConfig(solve_every_n_keyframes=cfg.batch_solve_every))
+def _roi(cfg: SessionConfig, cam: PinholeCamera) -> tuple[float, float, float, float]:
+    w = cfg.roi_fraction * cam.width_px
+    return ((cam.width_px - w) / 2, (cam.height_px - w) / 2, w, w)
+
+
+def _run_online(cfg: SessionConfig, session: ExploringSession, dff_mode: str, times_s: np.ndarray
+                ) -> tuple[dict, list, list[tuple[int, float]]]:
+    """The tracker front end with iSAM2 as its mapper. Returns (partial result, the keyframe stream fed to the
+    mapper (for the batch replay), the scale-error curve as (keyframe, error))."""
+    rng = np.random.default_rng([cfg.seed, 7])  # the same front-end and DFF noise for both DFF modes
+    cam, module, roi = session.camera, nokia_n900(), _roi(cfg, session.camera)
+    mapper = IncrementalMapper(cam)
     front = _FrontEnd(session, cfg.map_scale, rng, cfg.min_parallax_deg)
-    j = init_keyframe(session, cfg.min_parallax_deg)
+    j = init_keyframe(session, cfg.init_parallax_deg)
     if j is None:
         raise RuntimeError(f"{cfg.name}: no keyframe gives a two-view initialisation with keyframe 0")
-    used = [0] + list(range(j, session.n_keyframes))
     poses: dict[int, np.ndarray] = {}
     points: dict[int, np.ndarray] = {}
-    curve, update_times, readings = [], [], []
-    focus_mm, init_k = None, None
-    status, done = "ok", 0
-    for n_added, k in enumerate(used, start=1):
+    stream, curve, update_times, readings = [], [], [], []
+    focus_mm, status = None, "ok"
+    for n_added, k in enumerate([0] + list(range(j, session.n_keyframes)), start=1):
         try:
             pose_k = front.pose(k, poses, points)
         except _TrackingLost as exc:
             status = f"tracking lost: {exc}"
-            logger.warning("%s %s/%s: %s", cfg.name, mapper_name, dff_mode, status)
             break
         new = front.new_points(k, pose_k, poses, points)
         cur_points = dict(points)
         cur_points.update({p.point_id: p.position_world for p in new})
         metric = []
         af_mm = _af_target_mm(session, k, roi)
-        refocus = focus_mm is None or not (module.depth_of_field_mm(focus_mm)[0] <= af_mm
-                                           <= module.depth_of_field_mm(focus_mm)[1])
+        dof = module.depth_of_field_mm(focus_mm) if focus_mm is not None else (math.inf, -math.inf)
+        refocus = not dof[0] <= af_mm <= dof[1]
         if k >= 1 and math.isfinite(af_mm) and refocus and (dff_mode == "refocus" or focus_mm is None):
             u_mm, sigma_mm = _dff_reading_mm(af_mm, cfg.sigma_ticks, rng)
             sel = select_focused_points(keyframe_id=k, cam_from_world=pose_k, camera=cam, roi_px=roi,
@@ -282,85 +283,130 @@ def _run_variant(cfg: SessionConfig, session: ExploringSession, mapper_name: str
             if sel.ok:
                 metric = [sel.observation]
                 focus_mm = af_mm
+        keyframe = KeyframeData(k, k, float(times_s[k]), pose_k, session.observations[k])
         try:
-            state = mapper.add_keyframe(KeyframeData(k, k, float(times_s[k]), pose_k, session.observations[k]),
-                                        new, metric)
+            state = mapper.add_keyframe(keyframe, new, metric)
         except RuntimeError as exc:  # gtsam: indeterminate system
             status = f"mapper failed at keyframe {k}: {str(exc).strip().splitlines()[0]}"
-            logger.warning("%s %s/%s: %s", cfg.name, mapper_name, dff_mode, status)
             break
-        done = n_added
-        solved = mapper_name == "isam2" or n_added % cfg.batch_solve_every == 0
-        if mapper_name == "batch" and init_k is None and mapper.is_metric and not solved:
-            state = mapper.optimize()  # solve right after the DFF initialisation
-            solved = True
+        stream.append((keyframe, new, metric))
+        update_times.append((n_added, state.update_time_s))
+        poses, points = dict(state.cam_from_world), dict(state.points_world)
+        if mapper.is_metric:
+            curve.append((k, _local_scale_error(session, k, poses[k], points)))
+    if status != "ok":
+        logger.warning("%s isam2/%s: %s", cfg.name, dff_mode, status)
+    near = [t for n, t in update_times if abs(n - cfg.timing_keyframe) <= 5]
+    partial = dict(status=status, two_view_keyframe=j, readings=readings, n_readings=len(readings),
+                   n_readings_ok=sum(r["ok"] for r in readings), n_readings_rejected=len(mapper.rejected_dff),
+                   update_time_s_at_timing_keyframe=float(np.mean(near)) if near else math.nan,
+                   timing_keyframe=cfg.timing_keyframe if near else 0, poses=poses, points=points,
+                   update_times=update_times)
+    return partial, stream, curve
+
+
+def _run_batch(cfg: SessionConfig, session: ExploringSession, stream: list) -> tuple[dict, list[tuple[int, float]]]:
+    """Batch LM on exactly the keyframe stream the online run produced (same initial values, points, DFF)."""
+    mapper = BatchMapper(session.camera, BatchMapperConfig(solve_every_n_keyframes=cfg.batch_solve_every,
+                                                           relative_error_tol=cfg.batch_relative_error_tol))
+    curve, update_times, status, solved = [], [], "ok", False
+    state = mapper.state()
+    for n_added, (keyframe, new, metric) in enumerate(stream, start=1):
+        was_metric = mapper.is_metric
+        try:
+            state = mapper.add_keyframe(keyframe, new, metric)
+            solved = n_added % cfg.batch_solve_every == 0
+            if mapper.is_metric and not was_metric and not solved:
+                state, solved = mapper.optimize(), True  # solve right after the DFF initialisation
+        except RuntimeError as exc:
+            status = f"mapper failed at keyframe {keyframe.keyframe_id}: {str(exc).strip().splitlines()[0]}"
+            break
         if solved:
             update_times.append((n_added, state.update_time_s))
-        poses, points = dict(state.cam_from_world), dict(state.points_world)
-        if mapper.is_metric and solved:
-            init_k = k if init_k is None else init_k
-            curve.append((k, float(times_s[k]), float(distance_m[k]), _local_scale_error(session, k, poses[k], points)))
-    if mapper_name == "batch" and status == "ok":
+            if mapper.is_metric:
+                k = keyframe.keyframe_id
+                curve.append((k, _local_scale_error(session, k, state.cam_from_world[k], state.points_world)))
+    if status == "ok" and stream and not solved:
         state = mapper.optimize()
-        poses, points = dict(state.cam_from_world), dict(state.points_world)
-    used = used[:done]
+    else:
+        logger.warning("%s batch: %s", cfg.name, status)
+    timing = min(update_times, key=lambda t: abs(t[0] - cfg.timing_keyframe)) if update_times else (0, math.nan)
+    partial = dict(status=status, readings=[], n_readings=None, n_readings_ok=None,
+                   n_readings_rejected=len(mapper.rejected_dff), update_time_s_at_timing_keyframe=float(timing[1]),
+                   timing_keyframe=int(timing[0]), poses=dict(state.cam_from_world),
+                   points=dict(state.points_world), update_times=update_times)
+    return partial, curve
+
+
+def _finish(cfg: SessionConfig, session: ExploringSession, mapper_name: str, dff_mode: str, partial: dict,
+            curve: list[tuple[int, float]], distance_m: np.ndarray, times_s: np.ndarray) -> dict:
+    """Scale-error metrics of a run from its final poses/points and its curve."""
+    poses, points = partial.pop("poses"), partial.pop("points")
+    used = sorted(poses)
     last = used[-1]
-    err = np.array([c[3] for c in curve])
-    dist = np.array([c[2] for c in curve])
+    ks = np.array([c[0] for c in curve], dtype=int)
+    err = np.array([c[1] for c in curve])
     good = np.isfinite(err)
-    slope = float(np.polyfit(dist[good], 100 * err[good], 1)[0]) if good.sum() >= 3 else math.nan
-    k2 = [c for c in curve if c[1] - times_s[init_k] >= 2.0 - 1e-9] if init_k is not None else []
+    slope = float(np.polyfit(distance_m[ks[good]], 100 * err[good], 1)[0]) if good.sum() >= 3 else math.nan
+    init_k = int(ks[0]) if ks.size else None
+    k2 = [e for k, e in curve if times_s[k] - times_s[init_k] >= 2.0 - 1e-9] if init_k is not None else []
     gt = Trajectory.from_matrices(times_s[used], np.linalg.inv(session.cam_from_world[used]))
     est = Trajectory.from_matrices(times_s[used], np.linalg.inv(np.array([poses[k] for k in used])))
     drift = scale_drift(gt, est, window=0.3)
-    timing_k = min(update_times, key=lambda t: abs(t[0] - cfg.timing_keyframe)) if update_times else (0, math.nan)
-    near = [t for n, t in update_times if abs(n - cfg.timing_keyframe) <= 5]
+    update_times = partial.pop("update_times")
     return dict(
-        mapper=mapper_name, dff_mode=dff_mode, status=status, n_keyframes=len(used),
-        two_view_keyframe=j, init_keyframe=init_k, init_scale_error=float(curve[0][3]) if curve else math.nan,
-        scale_error_2s=float(k2[0][3]) if k2 else math.nan,
+        mapper=mapper_name, dff_mode=dff_mode, n_keyframes=len(used), init_keyframe=init_k,
+        init_time_s=float(times_s[init_k]) if init_k is not None else math.nan,
+        init_scale_error=float(err[0]) if err.size else math.nan,
+        scale_error_2s=float(k2[0]) if k2 else math.nan,
         final_scale_error=_local_scale_error(session, last, poses[last], points),
-        online_drift_percent_per_m=slope,
-        final_map_drift_percent_per_m=drift.drift_percent_per_m,
-        distance_m=float(distance_m[last]), duration_s=float(times_s[last] - times_s[0]),
-        n_readings=len(readings), n_readings_ok=sum(r["ok"] for r in readings),
-        n_readings_rejected=len(mapper.rejected_dff), n_points=len(points),
-        update_time_s_at_timing_keyframe=float(np.mean(near)) if (near and mapper_name == "isam2") else
-        float(timing_k[1]), timing_keyframe=int(timing_k[0]),
-        curve=[dict(keyframe=c[0], time_s=c[1], distance_m=c[2], scale_error=c[3]) for c in curve],
+        online_drift_percent_per_m=slope, final_map_drift_percent_per_m=drift.drift_percent_per_m,
+        distance_m=float(distance_m[last]), duration_s=float(times_s[last] - times_s[0]), n_points=len(points),
+        curve=[dict(keyframe=int(k), time_s=float(times_s[k]), distance_m=float(distance_m[k]), scale_error=float(e))
+               for k, e in curve],
         update_times=[dict(n_keyframes=n, seconds=t) for n, t in update_times],
-        readings=readings,
+        **partial,
     )
 
 
 def run_session(cfg: SessionConfig) -> dict:
-    """Simulate one session and run every (mapper, DFF mode) of ``cfg``; JSON-able dict with one entry per variant."""
+    """Simulate one session and run every DFF mode of ``cfg`` online (front end + iSAM2), then batch LM on the
+    same keyframe stream if "batch" is in ``cfg.mappers``. JSON-able dict with one entry per "mapper/mode"."""
     fine = session_trajectory(cfg)
     step = max(1, int(round(cfg.keyframe_interval_s * 30.0)))
     idx = np.arange(0, len(fine), step)
     kf = fine.take(idx)
     distance = fine.cumulative_distance_m()[idx]
+    times = kf.timestamps_s
     session = simulate_exploring_session(np.random.default_rng(cfg.seed), kf.cam_from_world(), n900_tracking_camera(),
                                          cfg.scene)
+    n_obs = sum(len(o) for o in session.observations)
     out = dict(config=asdict(cfg), n_keyframes=session.n_keyframes, n_landmarks=len(session.landmarks_world),
-               mean_track_length=float(np.mean([len(o) for o in session.observations]) * session.n_keyframes /
-                                       max(1, len(session.landmarks_world))), variants={})
-    for m in cfg.mappers:
-        for d in cfg.dff_modes:
+               mean_track_length=n_obs / max(1, len(session.landmarks_world)),
+               mean_tracked_per_keyframe=n_obs / session.n_keyframes, variants={})
+    for mode in cfg.dff_modes:
+        start = time.perf_counter()
+        partial, stream, curve = _run_online(cfg, session, mode, times)
+        out["variants"][f"isam2/{mode}"] = _finish(cfg, session, "isam2", mode, partial, curve, distance, times)
+        out["variants"][f"isam2/{mode}"]["wall_time_s"] = time.perf_counter() - start
+        if "batch" in cfg.mappers:
             start = time.perf_counter()
-            out["variants"][f"{m}/{d}"] = _run_variant(cfg, session, m, d, distance, kf.timestamps_s)
-            out["variants"][f"{m}/{d}"]["wall_time_s"] = time.perf_counter() - start
-            logger.info("%s %s/%s: %.1f s", cfg.name, m, d, time.perf_counter() - start)
+            partial, curve = _run_batch(cfg, session, stream)
+            out["variants"][f"batch/{mode}"] = _finish(cfg, session, "batch", mode, partial, curve, distance, times)
+            out["variants"][f"batch/{mode}"]["wall_time_s"] = time.perf_counter() - start
+        logger.info("%s %s: %s", cfg.name, mode, ", ".join(f"{k} {v['wall_time_s']:.1f} s"
+                                                          for k, v in out["variants"].items() if k.endswith(mode)))
     return out
 
 
 def default_sessions(quick: bool = False) -> list[SessionConfig]:
-    """The benchmark's 20 sessions (>= 60 s each): fr1/xyz forth and back (keyframes every 0.3 s: it is fast),
+    """The benchmark's 20 sessions (>= 60 s each): fr1/xyz forth and back (keyframes every 0.25 s: its motion is
+    the fastest, at 0.3 s the simulated tracker loses 2 of 4 sessions),
     fr2/desk windows and the whole 99 s, generated orbits (60 s) and long sessions (90 s)."""
     if quick:
         return [SessionConfig("orbit_q", "orbit", seed=1, duration_s=20.0),
                 SessionConfig("fr2_desk_q", "fr2_desk", seed=2, duration_s=20.0)]
-    out = [SessionConfig(f"fr1_xyz_pingpong_{i}", "fr1_xyz_pingpong", seed=100 + i, keyframe_interval_s=0.3)
+    out = [SessionConfig(f"fr1_xyz_pingpong_{i}", "fr1_xyz_pingpong", seed=100 + i, keyframe_interval_s=0.25)
            for i in range(4)]
     out += [SessionConfig(f"fr2_desk_{int(s)}s", "fr2_desk", seed=200 + i, start_s=s)
             for i, s in enumerate((0.0, 10.0, 20.0, 30.0, 39.0))]
@@ -392,7 +438,8 @@ def summarise(results: list[dict]) -> dict:
             online_drift_percent_per_m=_stats(x["online_drift_percent_per_m"] for x in ok),
             final_map_drift_percent_per_m=_stats(x["final_map_drift_percent_per_m"] for x in ok),
             update_time_s_at_150=_stats(x["update_time_s_at_timing_keyframe"] for x in ok),
-            readings_per_session=float(np.mean([x["n_readings_ok"] for x in ok])) if ok else math.nan,
+            readings_per_session=float(np.mean([x["n_readings_ok"] for x in ok]))
+            if ok and ok[0]["n_readings_ok"] is not None else None,
             rejected_readings=int(sum(x["n_readings_rejected"] for x in ok)),
         )
     compare = {}
@@ -482,8 +529,10 @@ def main(argv: list[str] | None = None) -> int:
     results = [run_session(c) for c in default_sessions(args.quick)]
     summary = summarise(results)
     doc = dict(benchmark="scale_drift", wall_time_s=time.perf_counter() - start, summary=summary,
-               method=dict(batch=f"LM solve every {SessionConfig.batch_solve_every} keyframes, once right after the "
-                           "DFF initialisation and once at the end; its update time is that solve at ~150 keyframes",
+               method=dict(batch=f"LM (relative tolerance {SessionConfig.batch_relative_error_tol:g}) on the same "
+                           f"keyframe stream as iSAM2, solved every {SessionConfig.batch_solve_every} keyframes, once "
+                           "right after the DFF initialisation and at the end; its update time is the solve at 150 "
+                           "keyframes",
                            isam2="one update per keyframe; update time = mean over keyframes 145-155",
                            scale_error="median over the points seen in a keyframe of true depth / estimated depth - 1",
                            drift="online: slope of the scale error (%) against distance travelled (linear fit); "

@@ -49,6 +49,9 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale demo --out slamscale-report")
     p.add_argument("--out", type=Path, default=Path("slamscale-report"), help="report folder (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default: %(default)s)")
+    p.add_argument("--duration-s", type=float, default=6.0, help="length of the simulated session")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_common(p)
 
@@ -228,7 +231,7 @@ def _pipeline_config(args):
                           synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
 
 
-def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str):
+def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str, name: str | None = None):
     from tracker.pipeline import run_pipeline
     from tracker.report import format_summary, write_report
 
@@ -237,10 +240,39 @@ def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str)
         result = run_pipeline(sequence, config, progress=progress)
     finally:
         close()
-    summary = write_report(out, result, sequence.groundtruth, sequence.name)
+    summary = write_report(out, result, sequence.groundtruth, name or sequence.name)
     print(format_summary(summary))
     print(f"report written to {out}/ (trajectory.txt, keyframes.txt, map.ply, summary.json, *.png)")
     return result
+
+
+def cmd_demo(args) -> int:
+    import shutil
+    import tempfile
+    import time
+
+    from slamscale.sequences import read_session
+    from slamscale.sim.session import simulate_session
+
+    t0 = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="slamscale-demo-"))
+    try:
+        session_dir = work / "session"
+        print(f"simulating a {args.duration_s:g} s hand-held AR session (Nokia N900 camera model, 640x480, 30 fps)...",
+              file=sys.stderr)
+        simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
+                         progress=not args.no_progress)
+        sequence = read_session(session_dir)
+        args.synthetic_focus = None
+        args.dff_method = "sweep"
+        _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, "tracking + mapping",
+                        name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)")
+        if args.keep_session:
+            shutil.copytree(session_dir, Path(args.out) / "session")
+        print(f"demo finished in {time.perf_counter() - t0:.1f} s")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    return 0
 
 
 def cmd_run(args) -> int:
@@ -316,6 +348,7 @@ def cmd_measure(args) -> int:
 
 
 COMMANDS: dict[str, Callable] = {
+    "demo": cmd_demo,
     "run": cmd_run,
     "measure": cmd_measure,
     "simulate": cmd_simulate,

@@ -201,3 +201,114 @@ def test_session_with_video(tmp_path, rng):
     seq = read_session(path)
     assert abs(float(seq.image(3, undistort=False).mean()) - 90) < 3
     assert seq.focus(4).value == 4.0 and seq.focus(4).source is FocusSource.CAMERA2
+
+
+# --- optional AF statistics and focus metadata --------------------------------------------------------------------
+
+def _write_with_af(path, rng, n=4, truth=None):
+    from slamscale.calibration import LinearDioptreModel
+    from slamscale.focus import Roi
+
+    foms = [0.0125, None, 3.5e-3, 7.0][:n]
+    with SessionWriter(path, CAM, LENS, "motor_count", af_roi=Roi(16, 12, 32, 24),
+                       focus_calibration=LinearDioptreModel.fcam_n900()) as writer:
+        for i in range(n):
+            writer.add_frame(0.1 * i, rng.integers(0, 256, size=(48, 64), dtype=np.uint8),
+                             FocusReading.from_v4l2_focus_absolute(300 + i), focus_fom=foms[i])
+        if truth is not None:
+            writer.set_focus_truth(truth)
+    return foms
+
+
+def test_focus_fom_af_roi_and_calibration_round_trip(tmp_path, rng):
+    from slamscale.calibration import LinearDioptreModel
+    from slamscale.focus import Roi
+
+    foms = _write_with_af(tmp_path / "s", rng)
+    seq = read_session(tmp_path / "s")
+    assert [seq.focus_fom(i) for i in range(4)] == foms  # exact: written with repr
+    assert (tmp_path / "s" / "frames.csv").read_text().splitlines()[0].endswith(",focus_fom")
+    assert seq.af_roi == Roi(16, 12, 32, 24)
+    model = seq.focus_calibration
+    assert model == LinearDioptreModel.fcam_n900()
+    assert model.object_distance_mm(227 + 100) == pytest.approx(1000 / 3.15)
+    assert seq.focus_truth is None
+    with pytest.raises(InvalidInputError):
+        seq.focus_fom(4)
+
+
+def test_old_sessions_without_af_fields_read_as_none(tmp_path, rng):
+    _write(tmp_path / "s", rng, n=2, depth=False)
+    text = (tmp_path / "s" / "frames.csv").read_text()
+    assert text.splitlines()[0] == "index,timestamp_s,image,lens_position,af_state"  # unchanged format
+    seq = read_session(tmp_path / "s")
+    assert seq.focus_fom(0) is None and seq.af_roi is None and seq.focus_calibration is None
+    assert seq.focus_truth is None
+    meta = json.loads((tmp_path / "s" / "session.json").read_text())
+    assert "af_roi" not in meta and "focus_calibration" not in meta
+
+
+def test_focus_truth_round_trip(tmp_path, rng):
+    import math
+
+    from slamscale.sequences.session import FocusTruth
+
+    truth = FocusTruth((2,), (387.0,), (201.5,), (202.6,), (math.inf, 950.0, 201.5, 201.5), (202.0, 202.1, 202.6, 203.0))
+    _write_with_af(tmp_path / "s", rng, truth=truth)
+    assert read_session(tmp_path / "s").focus_truth == truth
+    data = json.loads((tmp_path / "s" / "focus_truth.json").read_text())
+    assert data["frame_true_focus_distance_mm"][0] is None  # infinity as null (strict JSON)
+    with pytest.raises(InvalidInputError, match="entries for 4 frames"):
+        _write_with_af(tmp_path / "t", rng, truth=FocusTruth((1,), (1.0,), (2.0,), (3.0,), (1.0, 2.0)))
+    assert not (tmp_path / "t").exists()
+    with pytest.raises(InvalidInputError, match="one entry per lock"):
+        FocusTruth((1, 2), (1.0,), (2.0,), (3.0,))
+    with pytest.raises(InvalidInputError, match="distances >= 0"):
+        FocusTruth((1,), (1.0,), (float("nan"),), (3.0,))
+
+
+def test_writer_rejects_bad_af_fields(tmp_path):
+    from slamscale.focus import Roi
+
+    with pytest.raises(InvalidInputError, match="outside"):
+        SessionWriter(tmp_path / "a", CAM, None, "none", af_roi=Roi(40, 0, 32, 24))
+    with pytest.raises(InvalidInputError, match="Roi"):
+        SessionWriter(tmp_path / "b", CAM, None, "none", af_roi=(0, 0, 8, 8))
+    with pytest.raises(InvalidInputError, match="calibration"):
+        SessionWriter(tmp_path / "c", CAM, None, "none", focus_calibration={"model": "linear-dioptre"})
+    writer = SessionWriter(tmp_path / "d", CAM, None, "none")
+    with pytest.raises(InvalidInputError, match="focus_fom"):
+        writer.add_frame(0.0, np.zeros((48, 64), np.uint8), focus_fom=float("nan"))
+    writer.abort()
+
+
+@pytest.mark.parametrize("edit, match", [
+    (lambda m: m.update(af_roi=[40, 0, 32, 24]), "af_roi"),
+    (lambda m: m.update(af_roi=[0, 0, 8]), "af_roi"),
+    (lambda m: m.update(af_roi=[0.5, 0, 8, 8]), "af_roi"),
+    (lambda m: m.update(focus_calibration={"model": "linear-dioptre", "gain_dioptres_per_position": 0.03}),
+     "focus_calibration"),
+    (lambda m: m.update(focus_calibration={"model": "astrology"}), "focus_calibration"),
+])
+def test_malformed_af_metadata(tmp_path, rng, edit, match):
+    _write_with_af(tmp_path / "s", rng)
+    _edit_meta(tmp_path / "s", edit)
+    with pytest.raises(DataFormatError, match=match):
+        read_session(tmp_path / "s")
+
+
+@pytest.mark.parametrize("corrupt, match", [
+    (lambda p: _edit_rows(p, lambda r: r[:2] + [r[2][:5] + ["nan"]] + r[3:]), "NaN"),
+    (lambda p: _edit_rows(p, lambda r: r[:2] + [r[2][:5] + ["sharp"]] + r[3:]), "non-numeric"),
+    (lambda p: _edit_rows(p, lambda r: r[:2] + [r[2][:5]] + r[3:]), "columns"),
+    (lambda p: (p / "focus_truth.json").write_text('{"locks": []}'), "focus truth"),
+    (lambda p: (p / "focus_truth.json").write_text("{"), "cannot parse"),
+    (lambda p: (p / "focus_truth.json").write_text(json.dumps(
+        {"locks": [{"frame": 9, "lens_position": 1, "true_focus_distance_mm": 1, "centre_distance_mm": 1}],
+         "frame_true_focus_distance_mm": [], "frame_centre_distance_mm": []})), "outside"),
+])
+def test_malformed_af_files(tmp_path, rng, corrupt, match):
+    _write_with_af(tmp_path / "s", rng)
+    corrupt(tmp_path / "s")
+    with pytest.raises(DataFormatError, match=match):
+        read_session(tmp_path / "s")

@@ -17,7 +17,7 @@ from slamscale.sim.actuator import ActuatorImperfections, ActuatorUnit
 from slamscale.sim.cameras import nokia_n900
 from slamscale.calibration import LinearDioptreModel
 from slamscale.sim.session import (
-    KeyframeFocusStatus, SessionSimConfig, af_window, dof_window_mm, module_camera, published_focus_calibration,
+    KeyframeFocusStatus, SessionSimConfig, af_window, module_camera, published_focus_calibration,
     simulate_session, synthesize_focus_at_keyframe,
 )
 from slamscale.trajectory import Trajectory

@@ -42,12 +42,17 @@ class SweepDesign:
     ``step_ticks`` over ``lock - half_width_ticks .. lock + half_width_ticks`` (one approach direction, so the
     actuator hysteresis is the same in calibration and use), focus measure ``focus_measure`` on the full-resolution
     centre ROI; if the sampled maximum is within ``edge_margin_samples`` of an end the sweep is repeated once,
-    centred on it. ``peak_window_half_width``: samples each side of the maximum in the Gaussian peak fit."""
+    centred on it. ``peak_window_half_width``: samples each side of the maximum in the Gaussian peak fit.
+
+    ``focus_measure="auto"``: every measure in ``candidate_measures`` is computed on the CALIBRATION sweeps and the
+    one with the fewest rejected calibration sweeps is used, ties broken by the largest 5th-percentile curve
+    contrast (max/median - 1: the margin against a FLAT rejection); never chosen on test data."""
 
     step_ticks: float = 2.0
     half_width_ticks: float = 16.0
     approach_ticks: float = 6.0
-    focus_measure: str = DEFAULT_FOCUS_MEASURE
+    focus_measure: str = "auto"
+    candidate_measures: tuple[str, ...] = tuple(FOCUS_MEASURES)
     peak_window_half_width: int = 5
     peak_model: str = "gaussian"
     edge_margin_samples: int = 2
@@ -59,9 +64,19 @@ class SweepDesign:
             raise InvalidInputError(f"half_width_ticks must be >= 3 step_ticks, got {self.half_width_ticks!r}")
         if not self.approach_ticks > 0:
             raise InvalidInputError(f"approach_ticks must be > 0, got {self.approach_ticks!r}")
-        if self.focus_measure not in FOCUS_MEASURES:
-            raise InvalidInputError(f"unknown focus measure {self.focus_measure!r}; choose one of "
-                                    f"{sorted(FOCUS_MEASURES)}")
+        for name in (self.focus_measure, *self.candidate_measures):
+            if name != "auto" and name not in FOCUS_MEASURES:
+                raise InvalidInputError(f"unknown focus measure {name!r}; choose 'auto' or one of "
+                                        f"{sorted(FOCUS_MEASURES)}")
+        if not self.candidate_measures or "auto" in self.candidate_measures:
+            raise InvalidInputError("candidate_measures must name at least one focus measure (not 'auto')")
+
+    @property
+    def calibration_measures(self) -> tuple[str, ...]:
+        """The measures computed on the calibration sweeps (the first one steers the sweep)."""
+        if self.focus_measure == "auto":
+            return tuple(dict.fromkeys((DEFAULT_FOCUS_MEASURE, *self.candidate_measures)))
+        return (self.focus_measure,)
 
     @property
     def n_samples(self) -> int:

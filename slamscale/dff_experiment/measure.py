@@ -45,6 +45,7 @@ class Measurement:
     sweep_status: str
     sweep_frames: int
     truth_up_position: float
+    sweep_by_measure: dict | None = None  # measure -> (position, sigma, status, contrast) when several were computed
 
 
 @dataclass
@@ -72,8 +73,9 @@ def make_roi(module: CameraModule, config: DffExperimentConfig) -> tuple[int, in
 
 
 def _sweep(rig: PhoneRig, render: Callable[[], np.ndarray], center: float, design: SweepDesign,
-           quantised: bool) -> tuple[FocusCurve, int]:
-    """One upward sweep around ``center``: pre-position below, then step up; returns the curve and frame count."""
+           quantised: bool, measures: tuple[str, ...]) -> tuple[dict[str, FocusCurve], int]:
+    """One upward sweep around ``center``: pre-position below, then step up; returns a curve per focus measure
+    (all on the same frames) and the frame count."""
     lo, hi = rig.module.actuator.af_range
     start = center - design.half_width_ticks
     if quantised:
@@ -81,19 +83,23 @@ def _sweep(rig: PhoneRig, render: Callable[[], np.ndarray], center: float, desig
     positions = start + design.step_ticks * np.arange(design.n_samples)
     positions = positions[(positions >= lo) & (positions <= hi)]
     rig.actuator.move_to(max(float(positions[0]) - design.approach_ticks, rig.module.actuator.position_min))
-    values = np.empty(len(positions))
+    values = np.empty((len(measures), len(positions)))
     for i, p in enumerate(positions):
         rig.actuator.move_to(float(p))
-        values[i] = focus_measure(render(), None, design.focus_measure)
-    return FocusCurve.from_samples(positions, values), len(positions)
+        img = render()
+        for k, name in enumerate(measures):
+            values[k, i] = focus_measure(img, None, name)
+    return {name: FocusCurve.from_samples(positions, values[k]) for k, name in enumerate(measures)}, len(positions)
 
 
 def measure_once(rig: PhoneRig, distance_mm: float, repetition: int, config: DffExperimentConfig,
-                 rng: np.random.Generator, *, af: bool = True, sweep: bool = True) -> Measurement:
+                 rng: np.random.Generator, *, af: bool = True, sweep: bool = True,
+                 measures: tuple[str, ...] = ()) -> Measurement:
     """Pre-focus at a random lens position, draw pitch and aim, then take the AF lock and/or our sweep.
 
-    Without ``af`` the sweep centres on the module's nominal position for ``distance_mm`` would be cheating, so the
-    sweep always starts from an AF lock (taken but, with ``af=False``, not reported).
+    The sweep always starts from an AF lock (with ``af=False`` taken but not reported). ``measures``: the focus
+    measures of the sweep (default: the design's); the first steers the sweep and fills the main fields, all of them
+    are in ``sweep_by_measure`` when there are several.
     """
     module, act = rig.module, rig.actuator
     spec = module.actuator
@@ -114,25 +120,32 @@ def measure_once(rig: PhoneRig, distance_mm: float, repetition: int, config: Dff
 
     out = hill_climb_autofocus(measure_at, spec.af_range, rig.af_config, start_position=act.commanded_position)
     af_pos = float(out.locked_position) if out.success else math.nan
-    sweep_pos, sweep_sigma, status, n_sweep = math.nan, math.nan, "not_taken", 0
+    sweep_pos, sweep_sigma, status, n_sweep, by_measure = math.nan, math.nan, "not_taken", 0, None
     if sweep:
         design = config.sweep
-        center = float(out.locked_position)
-        curve, n = _sweep(rig, render, center, design, config.imperfections.quantisation)
+        measures = measures or (design.focus_measure,)
+        q = config.imperfections.quantisation
+        curves, n = _sweep(rig, render, float(out.locked_position), design, q, measures)
         n_sweep += n
-        i_max = int(np.argmax(curve.focus_values))
-        if i_max < design.edge_margin_samples or i_max > len(curve) - 1 - design.edge_margin_samples:
-            curve, n = _sweep(rig, render, float(curve.lens_positions[i_max]), design,
-                              config.imperfections.quantisation)
+        steer = curves[measures[0]]
+        i_max = int(np.argmax(steer.focus_values))
+        if i_max < design.edge_margin_samples or i_max > len(steer) - 1 - design.edge_margin_samples:
+            curves, n = _sweep(rig, render, float(steer.lens_positions[i_max]), design, q, measures)
             n_sweep += n
-        peak = find_peak(curve, PeakFitConfig(window_half_width=design.peak_window_half_width,
-                                              model=design.peak_model))
-        status = peak.status.value
-        if peak.ok:
-            sweep_pos, sweep_sigma = float(peak.peak_position), float(peak.peak_sigma)
+        fit_cfg = PeakFitConfig(window_half_width=design.peak_window_half_width, model=design.peak_model)
+        by_measure = {}
+        for name, curve in curves.items():
+            peak = find_peak(curve, fit_cfg)
+            v = curve.focus_values
+            contrast = float(v.max() / np.median(v) - 1.0) if np.median(v) > 0 else math.inf
+            by_measure[name] = ((float(peak.peak_position), float(peak.peak_sigma)) if peak.ok
+                                else (math.nan, math.nan)) + (peak.status.value, contrast)
+        sweep_pos, sweep_sigma, status, _ = by_measure[measures[0]]
+        if len(measures) == 1:
+            by_measure = None
     imp = rig.actuator.unit.imperfections
     truth = (rig.actuator.unit.static_position_for_distance_mm(distance_mm, module.focal_length_mm)
              + imp.hysteresis_units + imp.gravity_offset_units * math.sin(math.radians(pitch)))
     return Measurement(rig.index, float(distance_mm), int(repetition), pitch, af_pos if af else math.nan,
                        bool(out.success) if af else False, int(out.n_frames), sweep_pos, sweep_sigma, status,
-                       n_sweep, float(truth))
+                       n_sweep, float(truth), by_measure)
