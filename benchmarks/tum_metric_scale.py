@@ -2,7 +2,7 @@
 
 The frames, the tracker, the mapping and the ground truth are real; the focus reading is simulated: an AF lock of a
 calibrated N900 module (ideal actuator, published FCam dioptre map, Gaussian lock noise quantised to whole ticks) on
-the centre AF window's median real depth. Repeated over seeds (lock noise draws), for both mappings.
+the centre AF window's contrast-weighted real depth (what a contrast-detect AF focuses on). Repeated over seeds (lock noise draws), for both mappings.
 
     python -m benchmarks.tum_metric_scale          # writes benchmarks/results/tum_metric_scale.json
 """
@@ -35,8 +35,8 @@ def main(seeds: int = 20) -> dict:
             ev = evaluate_result(result, seq.groundtruth)
             used = [u for u in result.dff if u.status == "used"]
             true_mm = None
-            if used and "true ROI depth" in used[0].how:
-                true_mm = float(used[0].how.split("true ROI depth ")[1].split(" mm")[0])
+            if used and "ROI depth " in used[0].how:
+                true_mm = float(used[0].how.split("ROI depth ")[1].split(" mm")[0])
             dff_mm = used[0].observation.distance_mm if used else None
             rows.append({
                 "mapping": mapping, "seed": seed, "metric": result.is_metric,

@@ -20,14 +20,11 @@ Local windowing (PTAM's local BA) is not needed with iSAM2: it only re-linearise
 ``relinearize_threshold`` and only re-eliminates the affected part of the Bayes tree, so the cost per keyframe stays
 local except when the scale changes (the first DFF observation moves every variable).
 
-Reading-level consistency check. Once the map is metric (a solve has included DFF factors), each new DFF reading is
-compared with the current map before its factors enter the graph: its implied scale ratio r = u / median(depth of its
-points in the current estimate) should be 1. With sigma_r = hypot(sigma_u / u, 1.2533 * DoF spread / (u sqrt(n)),
-``dff_map_scale_rel_sigma``) (DFF error, median of n points spread over the depth of field, and the scale the map may
-have drifted since the last reading), a reading with |ln r| > ``dff_consistency_k`` * sigma_r is rejected as a whole
-(a wrong autofocus lock), logged with its reason and listed in ``rejected_dff``; the per-point Huber kernel only
-bounds each point's pull. After ``dff_max_consecutive_rejections`` rejections in a row the next reading is accepted
-anyway (logged): then the map, not the autofocus, is the likely culprit.
+Reading-level consistency check: once the map is metric, each new DFF reading is compared with the current map
+before its factors enter the graph and rejected as a whole when its implied scale disagrees by more than
+``dff_consistency_k`` sigma (``tracker.dff_gate``; logged, listed in ``rejected_dff``, counted in ``MappingState``); the
+per-point Huber kernel only bounds each point's pull. The first DFF reading rescales the initial values before the
+first metric solve (``_metric_start``), so the solver does not have to move the whole map.
 """
 
 from __future__ import annotations
@@ -51,6 +48,7 @@ from slamscale.factors import (
     metres_from_mm,
     pose3_from_cam_from_world,
 )
+from tracker.dff_gate import DffRejection, DffReadingGate, rescaled_values
 from tracker.interfaces import KeyframeData, MapperState, MapPointData
 
 logger = logging.getLogger(__name__)
@@ -92,18 +90,6 @@ class MapperConfig:
         if int(self.dff_max_consecutive_rejections) < 1:
             raise InvalidInputError(
                 f"dff_max_consecutive_rejections must be >= 1, got {self.dff_max_consecutive_rejections}")
-
-
-@dataclass(frozen=True)
-class DffRejection:
-    """A DFF reading rejected by the reading-level consistency check. implied_ratio = u / median map depth."""
-
-    keyframe_id: int
-    distance_mm: float
-    implied_ratio: float
-    threshold_log: float
-    reason: str
-    observation: DffMetricObservation | None = field(default=None, repr=False, compare=False)
 
 
 @dataclass(frozen=True)
@@ -181,10 +167,10 @@ class _MapperBase:
         self._estimate = gtsam.Values()
         self._update_time_s = 0.0
         self._solved_metric = False  # a solve has included DFF factors: the current estimate is metric
-        self._rejected: list[DffRejection] = []
+        self._gate = DffReadingGate(config.dff_consistency_k, config.dff_map_scale_rel_sigma,
+                                    config.dff_max_consecutive_rejections)
         self._n_accepted_readings = 0
         self._flushed_dff: list[tuple[int, int, float]] = []  # (keyframe_id, point_id, depth_m) of the last ingest
-        self._streak: list[DffMetricObservation] = []  # readings rejected in a row (re-admitted if the map gives way)
 
     @property
     def is_metric(self) -> bool:
@@ -198,7 +184,7 @@ class _MapperBase:
     @property
     def rejected_dff(self) -> tuple[DffRejection, ...]:
         """The DFF readings rejected by the reading-level consistency check, in arrival order."""
-        return tuple(self._rejected)
+        return self._gate.rejected
 
     def _point_value(self, pid: int, new_values: gtsam.Values) -> np.ndarray | None:
         for vals in (new_values, self._current_values()):
@@ -207,10 +193,9 @@ class _MapperBase:
         return self._point_init.get(pid)
 
     def _check_reading(self, o: DffMetricObservation, new_values: gtsam.Values) -> list[DffMetricObservation]:
-        """Reading-level consistency check (module docstring). Returns the readings to accept now: [] (rejected),
-        [o], or, when the map gives way after repeated rejections, the rejected streak followed by o."""
-        cfg = self._cfg
-        if not (cfg.dff_consistency_check and self._solved_metric):
+        """The reading-level gate (``tracker.dff_gate``), once the current estimate is metric. Returns the readings
+        to accept now."""
+        if not (self._cfg.dff_consistency_check and self._solved_metric):
             return [o]
         key = pose_key(o.keyframe_id)
         vals = new_values if new_values.exists(key) else self._current_values()
@@ -225,29 +210,7 @@ class _MapperBase:
             logger.info("DFF reading of keyframe %d not checked: %d of its points have a depth in the map",
                         o.keyframe_id, depths.size)
             return [o]
-        ratio = metres_from_mm(o.distance_mm) / float(np.median(depths))
-        sigma = math.sqrt((o.sigma_mm / o.distance_mm) ** 2
-                          + (1.2533 * o.dof_spread_mm / (o.distance_mm * math.sqrt(depths.size))) ** 2
-                          + cfg.dff_map_scale_rel_sigma ** 2)
-        threshold = cfg.dff_consistency_k * sigma
-        if abs(math.log(ratio)) <= threshold:
-            self._streak = []
-            return [o]
-        if len(self._streak) >= int(cfg.dff_max_consecutive_rejections):
-            logger.warning("DFF reading of keyframe %d disagrees with the map (ratio %.4f) after %d rejections in a "
-                           "row: accepting it and re-admitting them (the map is the likely culprit)", o.keyframe_id,
-                           ratio, len(self._streak))
-            readmit, self._streak = self._streak, []
-            readmitted = {id(r) for r in readmit}
-            self._rejected = [r for r in self._rejected if id(r.observation) not in readmitted]
-            return readmit + [o]
-        self._streak.append(o)
-        reason = (f"implied scale ratio {ratio:.4f} (u {o.distance_mm:.1f} mm vs the map's median depth) is "
-                  f"{abs(math.log(ratio)) / sigma:.1f} sigma from 1 (limit {cfg.dff_consistency_k:g}, "
-                  f"relative sigma {sigma:.4f})")
-        logger.warning("DFF reading of keyframe %d rejected: %s", o.keyframe_id, reason)
-        self._rejected.append(DffRejection(o.keyframe_id, float(o.distance_mm), ratio, threshold, reason, o))
-        return []
+        return self._gate.judge(o, depths)
 
     def _projection(self, kf_id: int, pid: int, px: tuple[float, float]) -> gtsam.NonlinearFactor:
         return gtsam.GenericProjectionFactorCal3_S2(np.asarray(px, dtype=np.float64), self._pixel_noise,
@@ -326,16 +289,8 @@ class _MapperBase:
         if not ratios:
             return values
         ratio = float(np.median(ratios))
-        anchor = values.atPose3(pose_key(self._keyframe_order[0])).translation()
         logger.info("first DFF: rescaling the initial values by %.4f before the first metric solve", ratio)
-        out = gtsam.Values()
-        for key in values.keys():
-            if gtsam.Symbol(key).chr() == ord("x"):
-                pose = values.atPose3(key)
-                out.insert(key, gtsam.Pose3(pose.rotation(), anchor + ratio * (pose.translation() - anchor)))
-            else:
-                out.insert(key, anchor + ratio * (np.asarray(values.atPoint3(key)) - anchor))
-        return out
+        return rescaled_values(values, ratio, values.atPose3(pose_key(self._keyframe_order[0])).translation())
 
     def _maybe_baseline(self, merged: gtsam.Values) -> gtsam.NonlinearFactor | None:
         """The baseline gauge factor, once two poses exist and while the map is not metric."""
@@ -360,7 +315,7 @@ class _MapperBase:
         points = {pid: np.asarray(est.atPoint3(point_key(pid)), dtype=np.float64)
                   for pid in sorted(self._points_in_graph) if est.exists(point_key(pid))}
         return MappingState(poses, points, self._update_time_s, self.is_metric, self._n_dff_factors,
-                            self._n_accepted_readings, len(self._rejected))
+                            self._n_accepted_readings, len(self._gate.rejected))
 
 
 class BatchMapper(_MapperBase):

@@ -307,11 +307,13 @@ def _synthetic_reading(sequence, frame_index: int, camera: PinholeCamera, cfg: S
     roi = Roi((w - rw) // 2, (h - rh) // 2, rw, rh)
     rng = np.random.default_rng(cfg.seed)
     unit = make_units(module.actuator, 1, rng, imperfections=ActuatorImperfections.ideal())[0]
-    focus = synthesize_focus_at_keyframe(depth, roi, module, rng, unit=unit, lock_noise_units=cfg.lock_noise_units)
+    image = sequence.image(frame_index, grey=True, undistort=True)
+    focus = synthesize_focus_at_keyframe(depth, roi, module, rng, unit=unit, image=image,
+                                         lock_noise_units=cfg.lock_noise_units)
     spec = module.actuator
     model = LinearDioptreModel(spec.gain_dioptres_per_unit, spec.position_at_zero_dioptres,
                                (spec.position_at_zero_dioptres, spec.position_max))
-    how = f"AF lock synthesized from the real depth map ({module.name}, true ROI depth {focus.true_distance_mm:.0f} mm)"
+    how = f"AF lock synthesized from the real depth map ({module.name}, true contrast-weighted ROI depth {focus.true_distance_mm:.0f} mm)"
     if focus.status.name != "OK":
         obs = DffObservation(DffStatus.REJECTED, f"{focus.status.name.lower()}: {focus.reason}", math.nan, math.nan,
                              math.nan, math.nan, DffSource.AF_LOCK)

@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from slamscale.dff_experiment.config import DffExperimentConfig, SweepDesign
+from slamscale.errors import InvalidInputError
 from slamscale.focus import focus_measure
 from slamscale.sim.actuator import Actuator
 from slamscale.sim.autofocus import HillClimbConfig, hill_climb_autofocus, laplacian_variance
@@ -124,6 +125,8 @@ def measure_once(rig: PhoneRig, distance_mm: float, repetition: int, config: Dff
     if sweep:
         design = config.sweep
         measures = measures or (design.focus_measure,)
+        if "auto" in measures:
+            raise InvalidInputError('focus_measure "auto" is resolved on the calibration sweeps; pass measures=')
         q = config.imperfections.quantisation
         curves, n = _sweep(rig, render, float(out.locked_position), design, q, measures)
         n_sweep += n

@@ -30,8 +30,9 @@ from slamscale.calibration import (
 from slamscale.dff import observation_from_position
 from slamscale.dff_experiment.config import DffExperimentConfig
 from slamscale.dff_experiment.measure import Measurement
+from slamscale.errors import InvalidInputError
 
-__all__ = ["MethodReadout", "METHOD_LABELS", "read_all_methods"]
+__all__ = ["MethodReadout", "METHOD_LABELS", "read_all_methods", "select_focus_measure", "with_measure"]
 
 METHOD_LABELS: dict[str, str] = {
     "paper_mode1": "paper mode 1 (2-point thin lens, AF lock)",
@@ -60,6 +61,32 @@ class MethodReadout:
     sigmas_mm: np.ndarray
     models: tuple[dict, ...]
     notes: tuple[str, ...] = ()
+
+
+def select_focus_measure(cal_sweeps: list[Measurement]) -> tuple[str, dict]:
+    """The focus measure for the test session, chosen on the calibration sweeps only: fewest rejected sweeps, then
+    the largest 5th-percentile curve contrast (max/median - 1). Returns (name, per-measure statistics)."""
+    names = list(cal_sweeps[0].sweep_by_measure or {})
+    if not names:
+        raise InvalidInputError("the calibration sweeps carry no per-measure results to choose from")
+    stats = {}
+    for name in names:
+        rows = [m.sweep_by_measure[name] for m in cal_sweeps]
+        contrast = np.array([r[3] for r in rows], float)
+        stats[name] = {"rejected": int(sum(r[2] != "ok" for r in rows)),
+                       "contrast_p5": round(float(np.percentile(contrast, 5)), 5),
+                       "contrast_median": round(float(np.median(contrast)), 5)}
+    best = min(names, key=lambda k: (stats[k]["rejected"], -stats[k]["contrast_p5"]))
+    return best, stats
+
+
+def with_measure(ms: list[Measurement], name: str) -> list[Measurement]:
+    """The measurements with their main sweep fields taken from focus measure ``name``."""
+    out = []
+    for m in ms:
+        pos, sig, status, _ = m.sweep_by_measure[name]
+        out.append(dataclasses.replace(m, sweep_position=pos, sweep_sigma=sig, sweep_status=status))
+    return out
 
 
 def _arrays(ms: list[Measurement], field: str) -> np.ndarray:

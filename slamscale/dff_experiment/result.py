@@ -87,6 +87,8 @@ def summarise_method(readout, u: np.ndarray, phones: np.ndarray, n_phones: int, 
                  "median_abs_rel_error_pct": _pct(_stat(absr[sel], np.median)),
                  "p95_abs_rel_error_pct": _pct(_stat(absr[sel], lambda x: np.percentile(x, 95))),
                  "max_phone_mean_abs_rel_error_pct": max(phone_means) if phone_means else None,
+                 "per_phone_max_abs_rel_error_pct": [_pct(_stat(absr[sel & (phones == ph)], np.max))
+                                                     for ph in range(n_phones)],
                  "scale_unit_breathing_corrected": {
                      "max_abs_rel_error_pct": _pct(_stat(np.abs(s_corr[sel]), np.max)),
                      "median_abs_rel_error_pct": _pct(_stat(np.abs(s_corr[sel]), np.median))},

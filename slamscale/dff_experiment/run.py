@@ -13,7 +13,7 @@ import numpy as np
 from slamscale.calibration import LensPositionModel
 from slamscale.dff_experiment.config import DffExperimentConfig
 from slamscale.dff_experiment.measure import Measurement, PhoneRig, make_af_config, make_roi, measure_once
-from slamscale.dff_experiment.methods import read_all_methods
+from slamscale.dff_experiment.methods import read_all_methods, select_focus_measure, with_measure
 from slamscale.dff_experiment.result import DffExperimentResult, breathing_table, summarise_method
 from slamscale.errors import InvalidInputError, OutOfRangeError
 from slamscale.sim.actuator import Actuator, make_units
@@ -28,11 +28,12 @@ Progress = Callable[[str, int, int], None]
 
 
 def _session(rigs: list[PhoneRig], plan: list[tuple[float, int, int]], config: DffExperimentConfig,
-             rng: np.random.Generator, name: str, progress: Progress | None, *, sweep: bool) -> list[Measurement]:
+             rng: np.random.Generator, name: str, progress: Progress | None, *, sweep: bool,
+             measures: tuple[str, ...] = ()) -> list[Measurement]:
     """``plan``: (distance_mm, phone, repetition) in the order they are taken."""
     out = []
     for i, (u, ph, rep) in enumerate(plan):
-        out.append(measure_once(rigs[ph], u, rep, config, rng, sweep=sweep))
+        out.append(measure_once(rigs[ph], u, rep, config, rng, sweep=sweep, measures=measures))
         if progress is not None:
             progress(name, i + 1, len(plan))
     return out
@@ -90,12 +91,20 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
                        "calibration reference", progress, sweep=False)
     plan_sw = [(u, ph, r) for u in config.sweep_calibration_distances_mm for ph in range(n)
                for r in range(config.sweep_calibration_repetitions)]
-    cal_sweep = _session(cal_rigs, plan_sw, config, cal_rng, "calibration sweeps", progress, sweep=True)
+    cal_measures = config.sweep.calibration_measures
+    cal_sweep = _session(cal_rigs, plan_sw, config, cal_rng, "calibration sweeps", progress, sweep=True,
+                         measures=cal_measures)
+    if config.sweep.focus_measure == "auto":
+        chosen, measure_stats = select_focus_measure(cal_sweep)
+        cal_sweep = with_measure(cal_sweep, chosen)
+        logger.info("focus measure chosen on the calibration sweeps: %s", chosen)
+    else:
+        chosen, measure_stats = config.sweep.focus_measure, {}
     t_cal = time.perf_counter() - t0
 
     test_rigs = rigs(test_rng, config.poster_seed)
     plan_test = [(u, ph, r) for u in config.distances_mm for ph in range(n) for r in range(reps)]
-    test = _session(test_rigs, plan_test, config, test_rng, "test", progress, sweep=True)
+    test = _session(test_rigs, plan_test, config, test_rng, "test", progress, sweep=True, measures=(chosen,))
     t_test = time.perf_counter() - t0 - t_cal
 
     readouts = read_all_methods(config, f_mm, cal_af, cal_ref, cal_sweep, test)
@@ -124,6 +133,9 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
         "frames_calibration": int(sum(m.af_frames + m.sweep_frames for m in cal_af + cal_ref + cal_sweep)),
         "frames_test_af": int(sum(m.af_frames for m in test)),
         "frames_test_sweep": int(sum(m.sweep_frames for m in test)),
+        "focus_measure": {"chosen": chosen, "rule": "fewest rejected calibration sweeps, then the largest "
+                          "5th-percentile curve contrast, on the calibration sweeps only",
+                          "calibration_statistics": measure_stats},
         "test_af_failures": int(sum(not m.af_ok for m in test)),
         "test_sweep_status": dict(Counter(m.sweep_status for m in test)),
         "calibration_sweep_status": dict(Counter(m.sweep_status for m in cal_sweep)),

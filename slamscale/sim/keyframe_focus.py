@@ -48,7 +48,8 @@ class KeyframeFocus:
     """The focus a module would report on a real frame. Distances in mm; positions in actuator units.
 
     lens_position: the commanded position of an AF lock on the ROI (NaN unless OK). true_distance_mm: the median
-    valid depth in the ROI. sweep_positions / sweep_focus_values: (K,) the sweep (empty when not requested).
+    valid depth in the ROI, or with ``image`` its contrast-weighted depth (what a contrast AF focuses on).
+    sweep_positions / sweep_focus_values: (K,) the sweep (empty when not requested).
     """
 
     status: KeyframeFocusStatus
@@ -58,6 +59,25 @@ class KeyframeFocus:
     reading: FocusReading | None
     sweep_positions: np.ndarray
     sweep_focus_values: np.ndarray
+
+
+def contrast_weighted_distance_mm(image: np.ndarray, depth_m: np.ndarray, roi: Roi, fallback_mm: float) -> float:
+    """The distance a contrast-detect AF focuses on in ``roi``: the median, in dioptres, of the valid depths weighted
+    by the local image gradient energy (a contrast AF maximises the summed gradient energy, which each pixel
+    contributes most of at its own depth). Falls back to ``fallback_mm`` when the ROI has no texture."""
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    g = grey.astype(np.float32)
+    energy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) ** 2 + cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) ** 2
+    w = roi.crop(energy).ravel().astype(np.float64)
+    d = roi.crop(depth_m).ravel()
+    ok = np.isfinite(d) & (d > 0) & (w > 0)
+    if ok.sum() < 10:
+        return fallback_mm
+    dioptres = 1.0 / d[ok]
+    order = np.argsort(dioptres)
+    cum = np.cumsum(w[ok][order])
+    median_d = float(dioptres[order][np.searchsorted(cum, 0.5 * cum[-1])])
+    return 1000.0 / median_d
 
 
 def synthesize_focus_at_keyframe(depth_m: np.ndarray, roi: Roi, module: str | CameraModule = "n900",
@@ -93,6 +113,8 @@ def synthesize_focus_at_keyframe(depth_m: np.ndarray, roi: Roi, module: str | Ca
         return KeyframeFocus(KeyframeFocusStatus.NO_VALID_DEPTH, f"no valid depth in ROI {roi.as_tuple()}",
                              math.nan, math.nan, None, empty, empty)
     distance_mm = float(np.median(valid)) * 1000.0
+    if image is not None:
+        distance_mm = contrast_weighted_distance_mm(image, depth, roi, fallback_mm=distance_mm)
     f_mm = cam_module.focal_length_mm
     imp = unit.imperfections
     effective = unit.static_position_for_distance_mm(distance_mm, f_mm)
