@@ -17,53 +17,15 @@ import platform
 from pathlib import Path
 
 from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
-from slamscale.io_utils import atomic_path, write_json_atomic
-from slamscale.plots import plot_lens_position_curves, plot_max_error_by_method, plot_relative_depth_error
+from slamscale.io_utils import write_json_atomic
+from slamscale.plots import save_experiment_figures
 
 logger = logging.getLogger("benchmarks.dff_accuracy")
 RESULTS = Path(__file__).resolve().parent / "results"
 
 
-def _save(fig, path: Path) -> None:
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-
-
 def write_plots(result, stem: str) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    paths = []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
-    plot_lens_position_curves(axes[0], result, reading="af_lock")
-    plot_lens_position_curves(axes[1], result, reading="sweep")
-    fig.tight_layout()
-    paths.append(RESULTS / f"{stem}_fig2.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
-
-    keys = [m.key for m in result.methods]
-    cols = 3
-    rows = (len(keys) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.8 * rows), squeeze=False)
-    for ax, key in zip(axes.flat, keys):
-        plot_relative_depth_error(ax, result, key)
-    for ax in list(axes.flat)[len(keys):]:
-        ax.set_visible(False)
-    fig.tight_layout()
-    paths.append(RESULTS / f"{stem}_fig3.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
-
-    fig, ax = plt.subplots(figsize=(7, 4.5))
-    plot_max_error_by_method(ax, result)
-    fig.tight_layout()
-    paths.append(RESULTS / f"{stem}_max_error.png")
-    _save(fig, paths[-1])
-    plt.close(fig)
-    return paths
+    return save_experiment_figures(result, RESULTS, stem)
 
 
 def main(quick: bool = False) -> dict:

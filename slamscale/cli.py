@@ -34,6 +34,7 @@ def _parser() -> argparse.ArgumentParser:
         epilog=textwrap.dedent("""\
             examples:
               slamscale demo                                  # simulated session end to end, report in ./slamscale-report
+              slamscale study                                 # the paper's N900 DFF study (quick preset)
               slamscale calibrate samples.csv --model thin-lens-actuator --focal-length-mm 5.2 --out cal.json
               slamscale dff SWEEP_DIR --calibration cal.json --roi 960,728,640,480
               slamscale eval groundtruth.txt estimate.txt
@@ -53,6 +54,14 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_common(p)
+
+    p = sub.add_parser("study", formatter_class=fmt, help="the reference paper's N900 DFF study in simulation",
+                       epilog="example:\n  slamscale study --out study/          # quick preset, ~30 s\n"
+                              "  slamscale study --full --out study/   # 4 phones x 20 reps x 14 distances, ~6 min")
+    p.add_argument("--full", action="store_true", help="the full study instead of the quick preset")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON and the figures into this folder")
+    p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("calibrate", formatter_class=fmt, help="fit a lens-position model to distance samples",
@@ -275,6 +284,40 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_study(args) -> int:
+    from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
+
+    config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
+    bar, close = (None, lambda: None)
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        state: dict = {}
+
+        def bar(stage: str, done: int, total: int) -> None:
+            if state.get("stage") != stage:
+                if "bar" in state:
+                    state["bar"].close()
+                state["stage"], state["bar"] = stage, tqdm(total=total, desc=stage, leave=False, file=sys.stderr)
+            state["bar"].n = done
+            state["bar"].refresh()
+
+        close = lambda: state["bar"].close() if "bar" in state else None  # noqa: E731
+    try:
+        result = run_dff_experiment(config, progress=bar)
+    finally:
+        close()
+    print(result.table())
+    if args.out is not None:
+        from slamscale.io_utils import write_json_atomic
+        from slamscale.plots import save_experiment_figures
+
+        write_json_atomic(Path(args.out) / "dff_study.json", result.to_dict())
+        paths = save_experiment_figures(result, args.out, "dff_study")
+        print(f"wrote {Path(args.out) / 'dff_study.json'} and {len(paths)} figures")
+    return 0
+
+
 def cmd_run(args) -> int:
     from slamscale.sequences import open_sequence
 
@@ -348,6 +391,7 @@ def cmd_measure(args) -> int:
 
 
 COMMANDS: dict[str, Callable] = {
+    "study": cmd_study,
     "demo": cmd_demo,
     "run": cmd_run,
     "measure": cmd_measure,

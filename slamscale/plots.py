@@ -84,3 +84,53 @@ def plot_max_error_by_method(ax: Any, result) -> Any:
     ax.grid(True, alpha=0.3, which="both")
     ax.legend(fontsize=6)
     return ax
+
+
+def _save(fig, path) -> None:
+    from slamscale.io_utils import atomic_path
+
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+
+
+def save_experiment_figures(result, out_dir, stem: str = "dff_accuracy") -> list:
+    """Write the study's three figures (paper Figure 2 and 3 style, max error per method) as PNG into ``out_dir``;
+    each file whole or not at all. Returns their paths."""
+    from pathlib import Path
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    plot_lens_position_curves(axes[0], result, reading="af_lock")
+    plot_lens_position_curves(axes[1], result, reading="sweep")
+    fig.tight_layout()
+    paths.append(out_dir / f"{stem}_fig2.png")
+    _save(fig, paths[-1])
+    plt.close(fig)
+
+    keys = [m.key for m in result.methods]
+    cols = 3
+    rows = (len(keys) + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.8 * rows), squeeze=False)
+    for ax, key in zip(axes.flat, keys):
+        plot_relative_depth_error(ax, result, key)
+    for ax in list(axes.flat)[len(keys):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    paths.append(out_dir / f"{stem}_fig3.png")
+    _save(fig, paths[-1])
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plot_max_error_by_method(ax, result)
+    fig.tight_layout()
+    paths.append(out_dir / f"{stem}_max_error.png")
+    _save(fig, paths[-1])
+    plt.close(fig)
+    return paths
