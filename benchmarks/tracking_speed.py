@@ -17,8 +17,9 @@ import cv2
 import numpy as np
 
 from slamscale.io_utils import write_json_atomic
-from tests._tum_helpers import (associate, ate_rmse_sim3, camera_positions, load_frames, read_groundtruth,
-                                read_rgb_list)
+from slamscale.evaluation import align, matched
+from slamscale.sequences import read_tum_rgbd
+from slamscale.trajectory import Trajectory
 from tracker.tracker import Tracker, TrackerState
 from tracker.two_view import InitStatus
 
@@ -27,9 +28,24 @@ REPO = Path(__file__).resolve().parent.parent
 DATA = REPO.parent / "shared" / "data" / "tum_fr1_xyz_37"
 
 
+def load_frames(folder: Path):
+    """(undistorted camera, [(timestamp_s, undistorted grey frame)], ground truth Trajectory)."""
+    seq = read_tum_rgbd(folder)
+    frames = [(float(seq.timestamps_s[i]), seq.image(i, grey=True, undistort=True)) for i in range(len(seq))]
+    return seq.camera.without_distortion(), frames, seq.groundtruth
+
+
+def ate_sim3(gt: Trajectory, timestamps_s, cam_from_world) -> tuple[float, float, int]:
+    """(ATE RMSE in metres after Sim(3) alignment, the scale, matched poses) within 10 ms."""
+    est = Trajectory.from_matrices(np.asarray(timestamps_s), np.linalg.inv(np.asarray(cam_from_world)))
+    gt_m, est_m = matched(gt, est, 0.01)
+    a = align(gt_m, est_m, "sim3")
+    err = a.apply(est_m).positions_m - gt_m.positions_m
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), float(a.scale), len(gt_m)
+
+
 def run_tracker(folder: Path, repeats: int) -> dict:
-    cam, frames = load_frames(folder)
-    tg, pg = read_groundtruth(folder)
+    cam, frames, gt = load_frames(folder)
     times, out = [], {}
     for rep in range(repeats):
         cv2.setRNGSeed(0)
@@ -42,8 +58,7 @@ def run_tracker(folder: Path, repeats: int) -> dict:
             results.append(r)
         if rep == 0:
             ts, poses = tracker.trajectory()
-            i, j = associate(ts, tg, 0.01)
-            rmse, scale = ate_rmse_sim3(camera_positions(poses[i]), pg[j])
+            rmse, scale, n_eval = ate_sim3(gt, ts, poses)
             init = [r.frame_index for r in results if r.init_status is InitStatus.OK]
             per_frame = [round(r.timing_ms, 2) for r in results]
             out = dict(
@@ -51,7 +66,7 @@ def run_tracker(folder: Path, repeats: int) -> dict:
                 frames_tracking_after_init=sum(r.state is TrackerState.TRACKING for r in results[init[0]:])
                 if init else 0,
                 frames_after_init=len(results) - init[0] if init else 0,
-                n_poses_evaluated=int(len(i)), ate_rmse_m=rmse, sim3_scale_m_per_unit=scale,
+                n_poses_evaluated=n_eval, ate_rmse_m=rmse, sim3_scale_m_per_unit=scale,
                 n_keyframes=len(tracker.map.keyframes), n_points=len(tracker.map.points),
                 per_frame_ms_run0=per_frame,
                 per_frame_state_run0=[r.state.value for r in results],
@@ -66,7 +81,7 @@ def run_tracker(folder: Path, repeats: int) -> dict:
 def run_pycolmap(folder: Path) -> dict:
     import pycolmap
 
-    cam, frames = load_frames(folder)  # the same undistorted frames the tracker sees
+    cam, frames, gt = load_frames(folder)  # the same undistorted frames the tracker sees
     names = [p.name for _, p in read_rgb_list(folder)]
     ts_by_name = {p.name: t for t, p in read_rgb_list(folder)}
     with tempfile.TemporaryDirectory() as tmp:
@@ -108,15 +123,14 @@ def run_pycolmap(folder: Path) -> dict:
     if not recs:
         return dict(timing, total_s=sum(timing.values()), status="no reconstruction")
     rec = max(recs.values(), key=lambda r: r.num_reg_images())
-    ts, centres = [], []
+    ts, poses = [], []
     for img in rec.images.values():
         ts.append(ts_by_name[img.name])
-        centres.append(np.asarray(img.projection_center()))
+        T = np.eye(4)
+        T[:3, :] = img.cam_from_world().matrix()
+        poses.append(T)
     order = np.argsort(ts)
-    ts, centres = np.array(ts)[order], np.array(centres)[order]
-    tg, pg = read_groundtruth(folder)
-    i, j = associate(ts, tg, 0.01)
-    rmse, scale = ate_rmse_sim3(centres[i], pg[j])
+    rmse, scale, n_eval = ate_sim3(gt, np.array(ts)[order], np.array(poses)[order])
     total = sum(timing.values())
     return dict(timing, total_s=total, per_frame_ms=total / len(names) * 1e3, n_registered=int(rec.num_reg_images()),
                 n_points=int(rec.num_points3D()), n_models=len(recs), ate_rmse_m=rmse, sim3_scale=scale,

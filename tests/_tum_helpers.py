@@ -1,56 +1,32 @@
-"""Test helpers for the TUM fr1/xyz excerpt: camera.yaml, undistorted grey frames, ground truth, Sim(3) ATE.
-
-Deliberately independent of slamscale.sequences (written concurrently); the benchmark imports these too.
-"""
+"""Test helpers for the TUM fr1/xyz excerpt, on top of slamscale.sequences and slamscale.evaluation."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from slamscale.camera import PinholeCamera
+from slamscale.evaluation import umeyama_alignment
+from slamscale.sequences import read_tum_rgbd
 
 
 def read_camera_yaml(path: Path) -> PinholeCamera:
-    """The few keys of camera.yaml we need (flat `key: value` lines, `distortion: [..]`)."""
-    vals: dict[str, str] = {}
-    for line in Path(path).read_text().splitlines():
-        line = line.split("#", 1)[0].strip()
-        if ":" in line:
-            k, v = line.split(":", 1)
-            vals[k.strip()] = v.strip()
-    dist = tuple(float(x) for x in vals["distortion"].strip("[]").split(","))
-    return PinholeCamera(int(vals["width"]), int(vals["height"]), float(vals["fx"]), float(vals["fy"]),
-                         float(vals["cx"]), float(vals["cy"]), dist)
-
-
-def read_rgb_list(folder: Path) -> list[tuple[float, Path]]:
-    out = []
-    for line in (Path(folder) / "rgb.txt").read_text().splitlines():
-        if line.strip() and not line.startswith("#"):
-            t, name = line.split()[:2]
-            out.append((float(t), Path(folder) / name))
-    return out
+    """The distorted camera of the folder holding ``path`` (camera.yaml)."""
+    return read_tum_rgbd(Path(path).parent).camera
 
 
 def load_frames(folder: Path) -> tuple[PinholeCamera, list[tuple[float, np.ndarray]]]:
     """(undistorted camera, [(timestamp_s, (480, 640) uint8 undistorted grey)])."""
-    cam = read_camera_yaml(Path(folder) / "camera.yaml")
-    frames = []
-    for t, path in read_rgb_list(folder):
-        grey = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        frames.append((t, cv2.undistort(grey, cam.K, cam.dist_coeffs)))
-    return cam.without_distortion(), frames
+    seq = read_tum_rgbd(folder)
+    frames = [(float(seq.timestamps_s[i]), seq.image(i, grey=True, undistort=True)) for i in range(len(seq))]
+    return seq.camera.without_distortion(), frames
 
 
 def read_groundtruth(folder: Path) -> tuple[np.ndarray, np.ndarray]:
     """timestamps (M,), world_from_cam positions (M, 3) in metres."""
-    rows = [list(map(float, l.split())) for l in (Path(folder) / "groundtruth.txt").read_text().splitlines()
-            if l.strip() and not l.startswith("#")]
-    a = np.array(rows)
-    return a[:, 0], a[:, 1:4]
+    gt = read_tum_rgbd(folder).groundtruth
+    return gt.timestamps_s, gt.positions_m
 
 
 def associate(t_query: np.ndarray, t_ref: np.ndarray, max_dt_s: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
@@ -61,22 +37,11 @@ def associate(t_query: np.ndarray, t_ref: np.ndarray, max_dt_s: float = 0.01) ->
     return np.flatnonzero(ok), j[ok]
 
 
-def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """s, R, t minimising |dst - (s R src + t)|^2 for (N, 3) point sets (Umeyama 1991)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(b.T @ a / len(src))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / np.mean(np.sum(a**2, axis=1)))
-    return s, R, mu_d - s * R @ mu_s
-
-
 def ate_rmse_sim3(positions_est: np.ndarray, positions_gt: np.ndarray) -> tuple[float, float]:
     """(RMSE of the Sim(3)-aligned positions in gt units, the scale s)."""
-    s, R, t = umeyama_sim3(positions_est, positions_gt)
+    R, t, s = umeyama_alignment(positions_est, positions_gt, with_scale=True)
     aligned = positions_est @ R.T * s + t
-    return float(np.sqrt(np.mean(np.sum((aligned - positions_gt) ** 2, axis=1)))), s
+    return float(np.sqrt(np.mean(np.sum((aligned - positions_gt) ** 2, axis=1)))), float(s)
 
 
 def camera_positions(cam_from_world: np.ndarray) -> np.ndarray:

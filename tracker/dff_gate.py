@@ -96,3 +96,60 @@ def rescaled_values(values: gtsam.Values, ratio: float, anchor_world: np.ndarray
         else:
             out.insert(key, anchor + ratio * (np.asarray(values.atPoint3(key)) - anchor))
     return out
+
+
+def _sqrt_loss(e: np.ndarray, kernel: str | None, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sign(e) sqrt(2 rho(e)), its derivative) per component of the whitened error e: least squares on this
+    vector minimises sum rho(e_i), the m-estimator cost (kernel None: rho = e^2 / 2, plain least squares)."""
+    if kernel is None:
+        return e, np.ones_like(e)
+    a = np.abs(e)
+    if kernel == "huber":
+        rho = np.where(a <= k, 0.5 * e * e, k * a - 0.5 * k * k)
+        drho_abs = np.where(a <= k, a, k)  # sign(e) rho'(e)
+    else:  # cauchy
+        rho = 0.5 * k * k * np.log1p((e / k) ** 2)
+        drho_abs = a / (1.0 + (e / k) ** 2)
+    s = np.sqrt(2.0 * rho)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        deriv = np.where(s > 1e-12, drho_abs / s, 1.0)
+    return np.sign(e) * s, deriv
+
+
+def reading_depth_factor(pose_key: int, point_keys: list[int], depth_m: float, sigma_m: float,
+                         kernel: str | None = "huber", robust_k: float = 1.345) -> gtsam.CustomFactor:
+    """One factor for all points of a DFF reading: the depth of each Point3 in the Pose3 (world_from_cam) equals
+    ``depth_m`` with 1-sigma ``sigma_m``, each point with its own m-estimator (``kernel`` "huber"/"cauchy"/None) in
+    square-root-loss form, so the cost is the same as one ``slamscale.factors.focused_depth_factor`` per point.
+
+    Why: GTSAM's optimisers hand every Python CustomFactor a copy of the whole Values, so N per-point factors cost
+    O(N * variables) per iteration; one factor per reading divides that by the number of points."""
+    from slamscale.factors import focused_depth_error
+
+    if not (math.isfinite(depth_m) and depth_m > 0 and math.isfinite(sigma_m) and sigma_m > 0):
+        raise ValueError(f"depth_m and sigma_m must be finite and > 0, got {depth_m}, {sigma_m}")
+    keys = [pose_key] + list(point_keys)
+    n = len(point_keys)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(keys[0])
+        raw = np.empty(n)
+        jac_pose = np.empty((n, 6)) if jacobians is not None else None
+        jac_points = []
+        for i, key in enumerate(keys[1:]):
+            jac = [None, None] if jacobians is not None else None
+            raw[i] = focused_depth_error(pose, values.atPoint3(key), depth_m, jac)[0]
+            if jac is not None:
+                jac_pose[i] = jac[0][0]
+                jac_points.append(jac[1][0])
+        out, deriv = _sqrt_loss(raw / sigma_m, kernel, robust_k)
+        if jacobians is not None:
+            scale = deriv / sigma_m
+            jacobians[0] = jac_pose * scale[:, None]
+            for i in range(n):
+                block = np.zeros((n, 3))
+                block[i] = jac_points[i] * scale[i]
+                jacobians[i + 1] = block
+        return out
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), keys, error)

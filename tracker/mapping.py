@@ -44,11 +44,10 @@ from slamscale.errors import InvalidInputError
 from slamscale.factors import (
     DffMetricObservation,
     cam_from_world_from_pose3,
-    focused_depth_factor,
     metres_from_mm,
     pose3_from_cam_from_world,
 )
-from tracker.dff_gate import DffRejection, DffReadingGate, rescaled_values
+from tracker.dff_gate import DffRejection, DffReadingGate, reading_depth_factor, rescaled_values
 from tracker.interfaces import KeyframeData, MapperState, MapPointData
 
 logger = logging.getLogger(__name__)
@@ -161,7 +160,8 @@ class _MapperBase:
         self._point_init: dict[int, np.ndarray] = {}
         self._point_obs: dict[int, dict[int, tuple[float, float]]] = {}
         self._points_in_graph: set[int] = set()
-        self._pending_dff: list[tuple[int, int, float, float]] = []  # (keyframe_id, point_id, depth_m, sigma_m)
+        # (reading number, keyframe_id, point_id, depth_m, sigma_m) waiting for their pose / point to be in the graph
+        self._pending_dff: list[tuple[int, int, int, float, float]] = []
         self._n_dff_factors = 0
         self._baseline_added = False
         self._estimate = gtsam.Values()
@@ -260,20 +260,22 @@ class _MapperBase:
         for o in accepted:
             self._n_accepted_readings += 1
             sigma_m = metres_from_mm(o.factor_sigma_mm)
-            self._pending_dff.extend((o.keyframe_id, pid, metres_from_mm(o.distance_mm), sigma_m) for pid in o.point_ids)
-        dff: list = []
+            self._pending_dff.extend((self._n_accepted_readings, o.keyframe_id, pid, metres_from_mm(o.distance_mm),
+                                      sigma_m) for pid in o.point_ids)
+        ready: dict[int, list] = {}
         still = []
         self._flushed_dff = []
         for item in self._pending_dff:
-            okf, pid, depth_m, sigma_m = item
+            reading, okf, pid, depth_m, sigma_m = item
             if okf in self._keyframe_order and pid in self._points_in_graph:
                 self._flushed_dff.append((okf, pid, depth_m))
-                dff.append(focused_depth_factor(pose_key(okf), point_key(pid), depth_m, sigma_m,
-                                                self._cfg.dff_robust, self._cfg.dff_robust_k,
-                                                self._cfg.dff_kernel))
+                ready.setdefault(reading, []).append(item)
             else:
                 still.append(item)
         self._pending_dff = still
+        kernel = self._cfg.dff_kernel if self._cfg.dff_robust else None
+        dff = [reading_depth_factor(pose_key(items[0][1]), [point_key(it[2]) for it in items], items[0][3],
+                                    items[0][4], kernel, self._cfg.dff_robust_k) for items in ready.values()]
         return factors, values, dff
 
     def _metric_start(self, values: gtsam.Values) -> gtsam.Values:
