@@ -1,7 +1,10 @@
 """GTSAM mapping back ends: ``BatchMapper`` (Levenberg-Marquardt over everything) and ``IncrementalMapper`` (iSAM2).
 
 Both implement ``tracker.interfaces.Mapper``. The graph holds robust (Huber) projection factors
-(GenericProjectionFactorCal3_S2 on undistorted pixels) and the DFF factors of ``slamscale.factors``.
+(GenericProjectionFactorCal3_S2 on undistorted pixels) and DFF depth factors: the per-point depth error of
+``slamscale.factors.focused_depth_error``, one factor per reading with a per-point m-estimator
+(``tracker.dff_gate.reading_depth_factor``: same cost as one ``focused_depth_factor`` per point, far cheaper in GTSAM's
+optimisers, which copy the Values for every Python factor).
 
 Gauge and scale. A prior on the first pose fixes the 6 rigid degrees of freedom; there is no other pose prior and
 no scale prior. The 7th gauge freedom (scale) is fixed by DFF depth factors only. Before the first DFF observation
