@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import cv2
@@ -15,14 +16,22 @@ from slamscale.focus import Roi
 from slamscale.sequences.session import read_session
 from slamscale.sim.actuator import ActuatorImperfections, ActuatorUnit
 from slamscale.sim.cameras import nokia_n900
-from slamscale.calibration import LinearDioptreModel
+from slamscale.calibration import LinearDioptreModel, ThinLensActuatorModel
+from slamscale.dff_experiment.unit_calibration import UnitCalibrationConfig, calibrate_unit, use_position_sigma
+from slamscale.errors import CalibrationError, DataFormatError
+from slamscale.sequences.session import SessionWriter
+from slamscale.sim.actuator import make_units
+from slamscale.sim.defocus import SensorNoise
 from slamscale.sim.session import (
     KeyframeFocusStatus, SessionSimConfig, af_window, module_camera, published_focus_calibration,
     simulate_session, synthesize_focus_at_keyframe,
 )
 from slamscale.trajectory import Trajectory
 
-IDEAL = SessionSimConfig(realistic_actuator=False)
+IDEAL = SessionSimConfig(realistic_actuator=False, focus_calibration="published")
+PUBLISHED = SessionSimConfig(focus_calibration="published")
+QUICK_UNIT_CAL = SessionSimConfig(calibration_distances_mm=(90.0, 250.0), calibration_repetitions=1,
+                                  calibration_roi_px=(192, 144))
 
 
 def _static_then_step(distances_m: list[float], seconds_each: float, fps: float = 30.0) -> Trajectory:
@@ -69,7 +78,7 @@ def test_published_calibration_is_the_fcam_map():
 
 def test_session_reads_back_with_ground_truth(tmp_path):
     out = tmp_path / "s"
-    summary = simulate_session(out, trajectory="orbit", duration_s=2.0, seed=2)
+    summary = simulate_session(out, trajectory="orbit", duration_s=2.0, seed=2, config=QUICK_UNIT_CAL)
     assert summary.n_frames == 61
     seq = read_session(out)
     assert len(seq) == 61
@@ -89,11 +98,14 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     assert seq.focus(0).unit is FocusUnit.MOTOR_COUNT
     assert summary.n_scanning_frames == states.count(AfState.SCANNING)
     assert seq.lens is not None and seq.lens.focal_length_mm == pytest.approx(5.2)
-    # AF statistics: a figure of merit every frame, the window, the published map and the focus truth
+    # AF statistics: a figure of merit every frame, the window, the unit's calibration and the focus truth
     foms = [seq.focus_fom(i) for i in range(len(seq))]
     assert all(f is not None and f > 0 for f in foms)
     assert seq.af_roi == summary.af_roi and seq.af_roi.as_tuple() == (240, 180, 160, 120)
-    assert seq.focus_calibration == LinearDioptreModel.fcam_n900()
+    assert isinstance(seq.focus_calibration, ThinLensActuatorModel) and summary.focus_calibration == "per-unit"
+    # sigma: >= the 2 x 3-unit hysteresis bound, plus gravity (5 units) at the orbit's ~45-65 deg downward pitch
+    assert seq.focus_calibration_sigma == pytest.approx(summary.focus_calibration_sigma)
+    assert 6.5 < seq.focus_calibration_sigma < 8.5
     truth = seq.focus_truth
     assert truth.lock_frames == summary.lock_frames and truth.lock_positions == summary.lock_positions
     np.testing.assert_allclose(truth.lock_true_focus_distance_mm, summary.lock_true_focus_distance_mm)
@@ -136,7 +148,7 @@ def test_refocus_when_the_distance_changes(tmp_path):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_af_lock_within_the_module_dof_on_a_planar_session(tmp_path, seed):
     """Fronto-parallel table at ~0.2 m, the realistic actuator, the camera swaying during the hunt."""
-    summary = simulate_session(tmp_path / "s", trajectory="planar", duration_s=1.0, seed=seed)
+    summary = simulate_session(tmp_path / "s", trajectory="planar", duration_s=1.0, seed=seed, config=PUBLISHED)
     assert len(summary.lock_true_focus_distance_mm) >= 1
     for u, centre in zip(summary.lock_true_focus_distance_mm, summary.lock_centre_distance_mm):
         assert 190.0 < centre < 215.0
@@ -152,6 +164,107 @@ def test_session_rejects_bad_input(tmp_path):
         simulate_session(tmp_path / "exists", trajectory="orbit", duration_s=0.2)
     with pytest.raises(InvalidInputError, match="roi_fraction"):
         SessionSimConfig(roi_fraction=0.0)
+    with pytest.raises(InvalidInputError, match="focus_calibration"):
+        SessionSimConfig(focus_calibration="factory")
+
+
+# --- the session's calibration ------------------------------------------------------------------------------
+
+
+def test_published_and_per_unit_sessions_differ_only_in_the_calibration(tmp_path):
+    traj = _static_then_step([0.2], 0.4)
+    a = simulate_session(tmp_path / "a", trajectory=traj, seed=5, config=PUBLISHED)
+    b = simulate_session(tmp_path / "b", trajectory=traj, seed=5, config=QUICK_UNIT_CAL)
+    assert (tmp_path / "a" / "frames.csv").read_text() == (tmp_path / "b" / "frames.csv").read_text()
+    assert a.lock_positions == b.lock_positions
+    pub, unit = read_session(tmp_path / "a"), read_session(tmp_path / "b")
+    assert pub.focus_calibration == LinearDioptreModel.fcam_n900() and pub.focus_calibration_sigma is None
+    # looking straight down (pitch -90): gravity adds its full 5 units to the 2 x 3 hysteresis bound
+    assert unit.focus_calibration_sigma == pytest.approx(math.hypot(6.0, 5.0), abs=0.5)
+
+
+def _unit_truth_error(model, unit, distances_mm, f_mm=5.2):
+    """Relative distance error of ``model`` at the commanded positions that truly focus ``distances_mm`` when
+    approached from below at pitch 0 (the calibration's own conditions)."""
+    errs = []
+    for u in distances_mm:
+        p = unit.static_position_for_distance_mm(u, f_mm) + unit.imperfections.hysteresis_units
+        errs.append(model.object_distance_mm(p) / u - 1.0)
+    return np.array(errs)
+
+
+def test_calibrate_unit_noise_free_ideal_unit_reads_the_thin_lens():
+    module = nokia_n900()
+    unit = _ideal_unit()
+    model, fit = calibrate_unit(module, unit, np.random.default_rng(0), distances_mm=(90.0, 150.0, 300.0),
+                                repetitions=1, roi_size_px=(192, 144), noise=SensorNoise(enabled=False))
+    assert isinstance(model, ThinLensActuatorModel) and fit.rms_position_residual < 0.5
+    assert model.position_range[1] == pytest.approx(module.actuator.af_range[1])  # widened to the AF range
+    assert np.max(np.abs(_unit_truth_error(model, unit, (80.0, 120.0, 200.0, 400.0)))) < 0.01
+
+
+def test_calibrate_unit_realistic_unit_beats_the_published_map():
+    module = nokia_n900()
+    unit = make_units(module.actuator, 1, np.random.default_rng(11))[0]
+    model, fit = calibrate_unit(module, unit, np.random.default_rng(1), distances_mm=(80.0, 150.0, 300.0),
+                                repetitions=1, roi_size_px=(192, 144))
+    grid = (100.0, 150.0, 200.0, 300.0)
+    ours = np.max(np.abs(_unit_truth_error(model, unit, grid)))
+    published = np.max(np.abs(_unit_truth_error(LinearDioptreModel.fcam_n900(), unit, grid)))
+    assert ours < 0.03 and ours < published, (ours, published)
+    assert fit.n_outliers <= 1 and np.isfinite(fit.rms_position_residual)
+
+
+def test_calibrate_unit_rejects_bad_input():
+    module, unit = nokia_n900(), _ideal_unit()
+    with pytest.raises(InvalidInputError, match="distances_mm"):
+        calibrate_unit(module, unit, np.random.default_rng(0), distances_mm=(100.0,))
+    with pytest.raises(InvalidInputError, match="distances_mm"):
+        UnitCalibrationConfig(distances_mm=(30.0, 100.0))
+    with pytest.raises(InvalidInputError, match="focus measure"):
+        UnitCalibrationConfig(focus_measure="sharpness")
+    with pytest.raises(InvalidInputError, match="unit"):
+        calibrate_unit(module, module.actuator, np.random.default_rng(0))
+    assert issubclass(CalibrationError, Exception)
+
+
+def test_use_position_sigma_terms():
+    assert use_position_sigma(0.3, 3.0, 5.0, 30.0) == pytest.approx(math.sqrt(0.09 + 36.0 + 6.25))
+    assert use_position_sigma(0.3, 3.0, 5.0, 30.0, direction_differs=False) == pytest.approx(math.sqrt(0.09 + 6.25))
+    assert use_position_sigma(0.4, 0.0, 0.0, 80.0) == pytest.approx(0.4)
+    for bad in ((-1.0, 3.0, 5.0, 0.0), (0.3, math.nan, 5.0, 0.0), (0.3, 3.0, 5.0, 95.0)):
+        with pytest.raises(InvalidInputError):
+            use_position_sigma(*bad)
+
+
+def _tiny_session(path, **kw):
+    camera, _ = module_camera(nokia_n900())
+    with SessionWriter(path, camera, None, "motor_count", **kw) as writer:
+        writer.add_frame(0.0, np.zeros((camera.height_px, camera.width_px), np.uint8))
+    return path
+
+
+def test_session_json_focus_calibration_sigma_round_trip_and_malformed(tmp_path):
+    model = LinearDioptreModel.fcam_n900()
+    seq = read_session(_tiny_session(tmp_path / "a", focus_calibration=model, focus_calibration_sigma=4.5))
+    assert seq.focus_calibration == model and seq.focus_calibration_sigma == 4.5
+    assert read_session(_tiny_session(tmp_path / "b", focus_calibration=model)).focus_calibration_sigma is None
+    with pytest.raises(InvalidInputError, match="needs a focus_calibration"):
+        _tiny_session(tmp_path / "c", focus_calibration_sigma=1.0)
+    with pytest.raises(InvalidInputError, match="focus_calibration_sigma"):
+        _tiny_session(tmp_path / "d", focus_calibration=model, focus_calibration_sigma=-1.0)
+    meta_path = tmp_path / "a" / "session.json"
+    meta = json.loads(meta_path.read_text())
+    for bad in ("4.5", -0.1, None, True):
+        if bad is None:
+            meta.pop("focus_calibration_sigma")
+            meta["focus_calibration_sigma"] = 1.0
+            meta.pop("focus_calibration")
+        else:
+            meta["focus_calibration_sigma"] = bad
+        meta_path.write_text(json.dumps(meta))
+        with pytest.raises(DataFormatError, match="focus_calibration_sigma"):
+            read_session(tmp_path / "a")
 
 
 # --- focus for real keyframes ----------------------------------------------------------------------------

@@ -319,5 +319,6 @@ def _synthetic_reading(sequence, frame_index: int, camera: PinholeCamera, cfg: S
                              math.nan, math.nan, DffSource.AF_LOCK)
         return DffUse(frame_index, obs, how)
     sigma = math.hypot(cfg.lock_noise_units, 0.5)  # lock noise and the whole-unit quantisation
-    obs = observation_from_af_lock(focus.lens_position, model, lens_position_sigma=sigma, roi=roi.as_tuple())
+    obs = observation_from_af_lock(focus.lens_position, model, lens_position_sigma=sigma, roi=roi.as_tuple(),
+                                   timestamp_s=float(sequence.timestamps_s[frame_index]))
     return DffUse(frame_index, obs, how)

@@ -178,14 +178,18 @@ def plot_focus_curve(ax, result: PipelineResult) -> None:
     ax.set_title("focus curve and its peak")
 
 
-def plot_scale_history(ax, scale_history: list[dict]) -> None:
+def plot_scale_history(ax, scale_history: list[dict], dff_times_s: tuple[float, ...] = ()) -> None:
+    """Scale error of the keyframe map against ground truth after each update; dashed lines: DFF observations."""
     if not scale_history:
         ax.text(0.5, 0.5, "no ground truth or no metric map", ha="center", va="center", transform=ax.transAxes)
         return
     t = np.array([s["timestamp_s"] for s in scale_history])
     e = np.array([100.0 * s["scale_error"] for s in scale_history])
-    ax.plot(t - t[0], e, "o-", ms=3)
+    ax.plot(t - t[0], e, "o-", ms=3, label="scale error after each keyframe update")
+    for k, td in enumerate(dff_times_s):
+        ax.axvline(td - t[0], color="r", ls="--", lw=0.8, label="DFF observation" if k == 0 else None)
     ax.axhline(0.0, color="k", lw=0.8)
+    ax.legend(loc="best", fontsize=8)
     ax.set_xlabel("time since the first metric keyframe [s]")
     ax.set_ylabel("scale error [%]")
     ax.set_title("metric scale over time")
@@ -203,6 +207,8 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
     evaluation = evaluate_result(result, groundtruth)
     history = scale_over_time(result, groundtruth)
     summary = summary_dict(result, evaluation, history, sequence_name)
+    dff_times = tuple(u.observation.timestamp_s for u in result.dff
+                      if u.status == "used" and u.observation.timestamp_s is not None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:
@@ -213,7 +219,7 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
         write_ply(tmp / "map.ply", result.points_world)
         for name, draw in (("trajectory.png", lambda ax: plot_trajectory_xy(ax, result.trajectory, groundtruth)),
                            ("focus_curve.png", lambda ax: plot_focus_curve(ax, result)),
-                           ("scale.png", lambda ax: plot_scale_history(ax, history))):
+                           ("scale.png", lambda ax: plot_scale_history(ax, history, dff_times))):
             fig, ax = plt.subplots(figsize=(6, 4.5))
             draw(ax)
             fig.tight_layout()

@@ -27,7 +27,7 @@ from slamscale.sim.cameras import CameraModule
 from slamscale.sim.defocus import SensorNoise
 from slamscale.sim.textures import poster_texture
 
-__all__ = ["UnitCalibrationConfig", "calibrate_unit"]
+__all__ = ["UnitCalibrationConfig", "calibrate_unit", "use_position_sigma"]
 
 log = logging.getLogger(__name__)
 
@@ -135,3 +135,27 @@ def calibrate_unit(module: CameraModule, unit: ActuatorUnit, rng: np.random.Gene
     log.info("unit calibration: %s, rms %.3f %s over %d sweeps", note, fit.rms_position_residual,
              module.actuator.position_unit, len(u))
     return _widened_to_af_range(fit.model, module), fit
+
+
+def use_position_sigma(calibration_rms: float, hysteresis_units: float, gravity_offset_units: float,
+                       max_abs_pitch_deg: float, *, direction_differs: bool = True) -> float:
+    """Lens-position sigma of reading a unit through its poster calibration in use (lens-position units).
+
+    Three terms in quadrature: the calibration's residual RMS (sweep scatter about the fitted model); the actuator
+    hysteresis, which the upward calibration sweeps fold into the model: a sample approached from ABOVE sits
+    2 x ``hysteresis_units`` lower in commanded position for the same focus, so with ``direction_differs`` (a hunt's
+    fine pass runs opposite to its coarse pass, so in use both directions occur) the term is that full 2h offset,
+    taken as a bound; and the gravity sag, calibrated at pitch 0 but ``gravity_offset_units`` x sin(pitch) in use,
+    bounded over the session by sin(``max_abs_pitch_deg``). h and g are the actuator model's datasheet values (the
+    calibration cannot see them); both are per-session systematic offsets, so they do not average down over locks.
+    """
+    values = {"calibration_rms": calibration_rms, "hysteresis_units": hysteresis_units,
+              "gravity_offset_units": gravity_offset_units}
+    for name, value in values.items():
+        if not (math.isfinite(value) and value >= 0):
+            raise InvalidInputError(f"{name} must be finite and >= 0, got {value!r}")
+    if not (math.isfinite(max_abs_pitch_deg) and 0 <= max_abs_pitch_deg <= 90):
+        raise InvalidInputError(f"max_abs_pitch_deg must be in [0, 90], got {max_abs_pitch_deg!r}")
+    hysteresis = 2.0 * hysteresis_units if direction_differs else 0.0
+    gravity = gravity_offset_units * math.sin(math.radians(max_abs_pitch_deg))
+    return math.sqrt(calibration_rms ** 2 + hysteresis ** 2 + gravity ** 2)

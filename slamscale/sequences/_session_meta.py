@@ -1,7 +1,8 @@
 """Optional parts of a session folder: the AF window, the lens-position calibration, and the focus ground truth.
 
 ``session.json`` may carry ``"af_roi": [x, y, w, h]`` (frame pixels, the window the ``focus_fom`` column is measured
-in) and ``"focus_calibration"`` (a :class:`slamscale.calibration.LensPositionModel` as its ``to_dict()``).
+in), ``"focus_calibration"`` (a :class:`slamscale.calibration.LensPositionModel` as its ``to_dict()``) and, with
+it, ``"focus_calibration_sigma"`` (the model's lens-position standard deviation in use, in the focus unit, >= 0).
 ``focus_truth.json`` (simulated sessions) holds the true focus: for every AF lock its first LOCKED frame, the
 commanded lens position, the distance the lens truly focuses at and the true median scene distance in the AF window;
 and per frame the true in-focus distance (null = at or beyond infinity) and the true median scene distance in the
@@ -21,7 +22,8 @@ from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.focus import Roi
 
-__all__ = ["FOCUS_TRUTH_FILE", "FocusTruth", "parse_af_roi", "parse_focus_calibration", "read_focus_truth"]
+__all__ = ["FOCUS_TRUTH_FILE", "FocusTruth", "check_focus_calibration_sigma", "parse_af_roi", "parse_focus_calibration",
+           "parse_focus_calibration_sigma", "read_focus_truth"]
 
 FOCUS_TRUTH_FILE = "focus_truth.json"
 _LOCK_KEYS = ("frame", "lens_position", "true_focus_distance_mm", "centre_distance_mm")
@@ -148,3 +150,23 @@ def parse_focus_calibration(data: Any, path: Path) -> LensPositionModel | None:
         return LensPositionModel.from_dict(data)
     except (DataFormatError, InvalidInputError) as exc:
         raise DataFormatError(f"focus_calibration: {exc}", path) from None
+
+
+def check_focus_calibration_sigma(sigma: Any, model: LensPositionModel | None) -> float | None:
+    """A focus_calibration_sigma to write: None, or a finite number >= 0 beside a calibration model."""
+    if sigma is None:
+        return None
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+        raise InvalidInputError(f"focus_calibration_sigma must be a finite number >= 0 (lens-position units), got "
+                                f"{sigma!r}")
+    if model is None:
+        raise InvalidInputError("focus_calibration_sigma needs a focus_calibration: pass the model it belongs to")
+    return float(sigma)
+
+
+def parse_focus_calibration_sigma(data: Any, model: LensPositionModel | None, path: Path) -> float | None:
+    """session.json ``focus_calibration_sigma`` -> float (None when absent); DataFormatError when malformed."""
+    try:
+        return check_focus_calibration_sigma(data, model)
+    except InvalidInputError as exc:
+        raise DataFormatError(str(exc), path) from None

@@ -3,7 +3,8 @@
     SESSION/
       session.json     format, version, name, frame_count, camera (intrinsics + OpenCV distortion), lens or null,
                        focus {unit, calibration_level, source}, depth_scale, video (null or a file name);
-                       optional: af_roi [x, y, w, h] (frame pixels), focus_calibration (a calibration model dict)
+                       optional: af_roi [x, y, w, h] (frame pixels), focus_calibration (a calibration model dict),
+                       focus_calibration_sigma (its lens-position sigma in use, focus units; needs focus_calibration)
       frames.csv       index,timestamp_s,image,lens_position,af_state[,focus_fom]   (one row per frame, 0, 1, ...)
       images/          000000.png ... (8-bit grey or BGR PNG); with "video", ``image`` is the video frame number
       groundtruth.txt  optional TUM trajectory (world_from_cam, metres) at frame timestamps
@@ -34,7 +35,8 @@ from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusS
 from slamscale.errors import DataFormatError, InvalidInputError, SlamScaleError
 from slamscale.focus import Roi
 from slamscale.io_utils import write_json_atomic
-from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, parse_af_roi, parse_focus_calibration,
+from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, check_focus_calibration_sigma,
+                                               parse_af_roi, parse_focus_calibration, parse_focus_calibration_sigma,
                                                read_focus_truth)
 from slamscale.sequences.base import LensInfo, Sequence, read_image_file
 from slamscale.sequences.video import VideoSequence
@@ -49,7 +51,7 @@ FRAMES_HEADER = ["index", "timestamp_s", "image", "lens_position", "af_state"]
 FOM_COLUMN = "focus_fom"  # optional sixth column: the AF figure of merit (libcamera FocusFoM)
 _CAMERA_KEYS = {"width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "distortion"}
 _SESSION_KEYS = {"format", "version", "name", "frame_count", "camera", "lens", "focus", "depth_scale", "video"}
-_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration"}
+_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration", "focus_calibration_sigma"}
 _FOCUS_UNITS = {"none": None, **{u.value: u for u in FocusUnit}}
 
 
@@ -67,11 +69,13 @@ class SessionWriter:
     the first reading's calibration level and source). af_roi: the autofocus window in frame pixels (whose figure
     of merit ``add_frame(focus_fom=...)`` records). focus_calibration: the module's lens-position model (e.g. the
     published dioptre map), stored with ``to_dict()`` so readers can interpret ``lens_position``.
+    focus_calibration_sigma: that model's lens-position sigma in use (focus units, >= 0; needs focus_calibration).
     """
 
     def __init__(self, out_dir: str | Path, camera: PinholeCamera, lens: LensInfo | None, focus_unit: str,
                  depth_scale: float = 5000.0, *, name: str | None = None, af_roi: Roi | None = None,
-                 focus_calibration: LensPositionModel | None = None) -> None:
+                 focus_calibration: LensPositionModel | None = None,
+                 focus_calibration_sigma: float | None = None) -> None:
         self.out_dir = Path(out_dir)
         if self.out_dir.exists():
             raise InvalidInputError(f"session folder {self.out_dir} already exists; choose a new path or remove it")
@@ -88,6 +92,7 @@ class SessionWriter:
             raise InvalidInputError("focus_calibration must be a slamscale.calibration model, got "
                                     f"{type(focus_calibration).__name__}")
         self.af_roi, self.focus_calibration = af_roi, focus_calibration
+        self.focus_calibration_sigma = check_focus_calibration_sigma(focus_calibration_sigma, focus_calibration)
         self._focus_truth: FocusTruth | None = None
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.", suffix=".partial", dir=self.out_dir.parent))
@@ -200,6 +205,8 @@ class SessionWriter:
                 meta["af_roi"] = list(self.af_roi.as_tuple())
             if self.focus_calibration is not None:
                 meta["focus_calibration"] = self.focus_calibration.to_dict()
+            if self.focus_calibration_sigma is not None:
+                meta["focus_calibration_sigma"] = self.focus_calibration_sigma
             write_json_atomic(self._tmp / "session.json", meta)
             self._tmp.rename(self.out_dir)
         except BaseException:
@@ -238,6 +245,8 @@ class SessionSequence(Sequence):
         self.af_roi: Roi | None = parse_af_roi(meta.get("af_roi"), self.camera, meta_path)
         self.focus_calibration: LensPositionModel | None = parse_focus_calibration(meta.get("focus_calibration"),
                                                                                    meta_path)
+        self.focus_calibration_sigma: float | None = parse_focus_calibration_sigma(
+            meta.get("focus_calibration_sigma"), self.focus_calibration, meta_path)
         self._video = None
         if meta["video"] is not None:
             self._video = VideoSequence(self.path / str(meta["video"]), self.camera)

@@ -3,7 +3,9 @@
 Used by the mapping and scale tests and the scale-drift benchmark. Everything metric is in metres; poses are
 cam_from_world (4, 4) (OpenCV convention). The scene is a close-range desk: a fronto-parallel textured plane at
 ``plane_depth_m`` (what the autofocus locks on) plus clutter at other depths, seen by a camera translating sideways
-and slightly forward while looking at the scene centre.
+and slightly forward while looking at the scene centre. ``simulate_exploring_session`` is the long-session variant:
+a table top (z = 0, z up) with clutter above it, explored along given keyframe poses with limited, non-resuming
+feature tracks (the scale-drift benchmark).
 """
 
 from __future__ import annotations

@@ -21,13 +21,23 @@ moving camera the window's content changes the FoM by a few % per frame, compara
 +-0.5 D, which biases hunts during motion (a smaller window makes this worse: at 1/8 hunts failed grossly).
 
 Recorded with the session: frames (lens position in actuator units = uncalibrated motor counts, AF state, FoM),
-the AF window (``af_roi``, frame pixels), the module's published first-order dioptre map (``focus_calibration``:
-``linear-dioptre``; the simulator's truth is the exact thin lens with a linear actuator, :mod:`slamscale.sim.cameras`,
-so the map is approximate, as on a real phone) and the focus ground truth (``focus_truth.json``: per lock and per
+the AF window (``af_roi``, frame pixels), the lens-position calibration (``focus_calibration``) and the focus ground
+truth (``focus_truth.json``: per lock and per
 frame, the distance the lens truly focuses at). The recorded image is 640 pixels wide (height: the module's sensor
 aspect, rounded to a multiple of 8; 480 for the N900): the module's sensor binned, pixel pitch = sensor width / 640.
 Intrinsics are those at infinity focus (focus breathing is not rendered). Focus readings for real frames with real
 depth: :mod:`slamscale.sim.keyframe_focus` (re-exported here).
+
+The calibration (``SessionSimConfig.focus_calibration``): "per-unit" (default) calibrates the session's own phone
+unit before the session, as a user or factory would, with the DFF study's procedure
+(:func:`slamscale.dff_experiment.unit_calibration.calibrate_unit`: upward focus sweeps on a poster on a wall, pitch
+0, at ``calibration_distances_mm``; its own random stream, so the session itself is identical in both modes), and
+records the fitted model with its position sigma in use (``focus_calibration_sigma``:
+:func:`~slamscale.dff_experiment.unit_calibration.use_position_sigma` of the fit's residual RMS, the actuator's
+hysteresis (hunts approach from both sides, calibration only from below) and its gravity sag over the session's
+largest |pitch|). "published" records the module's published first-order dioptre map (``linear-dioptre``; the
+simulator's truth is the exact thin lens with a unit-specific actuator, so the map is approximate, as on a real
+phone) and no sigma.
 """
 
 from __future__ import annotations
@@ -58,7 +68,9 @@ from slamscale.sim.scene_render import DefocusConfig, RenderConfig, render_frame
 from slamscale.sim.trajectories import PlacementConfig, make_trajectory
 from slamscale.trajectory import Trajectory
 
-__all__ = ["SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "af_window",
+FOCUS_CALIBRATIONS = ("per-unit", "published")
+
+__all__ = ["FOCUS_CALIBRATIONS", "SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "af_window",
            "published_focus_calibration", "dof_window_mm", "KeyframeFocusStatus", "KeyframeFocus",
            "synthesize_focus_at_keyframe"]
 
@@ -89,6 +101,10 @@ class SessionSimConfig:
     realistic_actuator: bool = True     # unit-to-unit spread, hysteresis, gravity, jitter; False: ideal unit
     save_depth: bool = True
     scene_seed: int | None = None       # None: the session seed
+    focus_calibration: str = "per-unit"  # "per-unit": calibrate the session's unit first; "published": module's map
+    calibration_distances_mm: tuple[float, ...] = (70.0, 100.0, 150.0, 250.0, 400.0)  # per-unit poster distances
+    calibration_repetitions: int = 2     # per-unit sweeps per distance
+    calibration_roi_px: tuple[int, int] = (384, 288)  # per-unit sweep window at the native pitch
 
     def __post_init__(self) -> None:
         if not 0.0 < self.roi_fraction <= 1.0:
@@ -99,6 +115,9 @@ class SessionSimConfig:
                 raise InvalidInputError(f"{name} must be an integer >= 1, got {value!r}")
         positive_float("refocus_dof_factor", self.refocus_dof_factor)
         positive_float("dof_coc_px", self.dof_coc_px)
+        if self.focus_calibration not in FOCUS_CALIBRATIONS:
+            raise InvalidInputError(f"focus_calibration must be one of {FOCUS_CALIBRATIONS}, got "
+                                    f"{self.focus_calibration!r}")
 
 
 @dataclass(frozen=True)
@@ -120,6 +139,8 @@ class SessionSummary:
     lock_centre_distance_mm: tuple[float, ...]       # true median scene distance in the AF window at the lock
     af_roi: Roi | None = None                        # the AF window in frame pixels
     af_camera: PinholeCamera | None = None           # the AF window's camera at the native pixel pitch
+    focus_calibration: str = "published"             # which calibration session.json records
+    focus_calibration_sigma: float | None = None     # its recorded lens-position sigma in use (None: none recorded)
 
 
 def module_camera(module: CameraModule, width_px: int = 640) -> tuple[PinholeCamera, float]:
@@ -235,10 +256,13 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     or a generated one by name ("orbit" (default), "rotation", "planar", "long"). duration_s: None = the whole
     file / the generator's default. progress: show a tqdm bar (on stderr). Ground truth (poses, depth when
     ``config.save_depth``, and focus_truth.json) is written with the frames, and session.json carries the AF
-    window (``af_roi``) and the published dioptre map (``focus_calibration``).
+    window (``af_roi``), the calibration (``focus_calibration``, per ``config.focus_calibration``) and, for a
+    per-unit calibration, its position sigma (``focus_calibration_sigma``).
     """
     config = config or SessionSimConfig()
     fps = positive_float("fps", fps)
+    if Path(out_dir).exists():  # before the (per-unit) calibration, not after it
+        raise InvalidInputError(f"session folder {out_dir} already exists; choose a new path or remove it")
     cam_module = resolve_module(module)
     traj = make_trajectory(trajectory, duration_s, fps, seed, config.placement)
     rng = np.random.default_rng(seed)
@@ -248,6 +272,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     unit = make_units(cam_module.actuator, 1, rng, imperfections)[0]
     actuator = Actuator(unit, rng, 0.0, focal_length_mm=cam_module.focal_length_mm)
     roi, af_camera, af_pitch_mm = af_window(cam_module, camera, config.roi_fraction)
+    calibration, calibration_sigma = _session_calibration(cam_module, unit, traj, seed, config)
     af_range = cam_module.actuator.af_range
     first_hunt = config.hill_climb or HillClimbConfig.from_dioptres(cam_module.actuator)
     lens_info = LensInfo(cam_module.focal_length_mm, cam_module.lens.f_number, pitch_mm * 1000.0)
@@ -263,7 +288,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     lock_centre: list[float] = []
     try:
         with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi,
-                           focus_calibration=published_focus_calibration(cam_module)) as writer:
+                           focus_calibration=calibration, focus_calibration_sigma=calibration_sigma) as writer:
             rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
                             af_pitch_mm, bar)
             need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
@@ -320,5 +345,24 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
         n_scanning_frames=rec.n_scanning,
         lock_frames=tuple(lock_frames), lock_positions=tuple(lock_positions),
         lock_true_focus_distance_mm=tuple(lock_true), lock_centre_distance_mm=tuple(lock_centre),
-        af_roi=roi, af_camera=af_camera,
+        af_roi=roi, af_camera=af_camera, focus_calibration=config.focus_calibration,
+        focus_calibration_sigma=calibration_sigma,
     )
+
+
+def _session_calibration(module: CameraModule, unit, traj: Trajectory, seed: int, config: SessionSimConfig):
+    """(model, position sigma or None) that session.json records for ``config.focus_calibration``."""
+    if config.focus_calibration == "published":
+        return published_focus_calibration(module), None
+    from slamscale.dff_experiment.unit_calibration import calibrate_unit, use_position_sigma
+
+    rng = np.random.default_rng([int(seed), 0x0CA1])  # its own stream: the session is the same in both modes
+    model, fit = calibrate_unit(module, unit, rng, distances_mm=tuple(config.calibration_distances_mm),
+                                repetitions=config.calibration_repetitions,
+                                roi_size_px=tuple(config.calibration_roi_px), focus_measure=config.focus_measure)
+    max_pitch = max(abs(_pitch_deg(pose)) for pose in traj.world_from_cam())
+    imp = unit.imperfections
+    sigma = use_position_sigma(fit.rms_position_residual, imp.hysteresis_units, imp.gravity_offset_units, max_pitch)
+    log.info("per-unit calibration: %s, rms %.2f, sigma in use %.2f (max |pitch| %.0f deg)", model.kind,
+             fit.rms_position_residual, sigma, max_pitch)
+    return model, sigma
