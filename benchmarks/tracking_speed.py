@@ -82,8 +82,8 @@ def run_pycolmap(folder: Path) -> dict:
     import pycolmap
 
     cam, frames, gt = load_frames(folder)  # the same undistorted frames the tracker sees
-    names = [p.name for _, p in read_rgb_list(folder)]
-    ts_by_name = {p.name: t for t, p in read_rgb_list(folder)}
+    names = [f"{i:06d}.png" for i in range(len(frames))]
+    ts_by_name = {name: t for name, (t, _) in zip(names, frames)}
     with tempfile.TemporaryDirectory() as tmp:
         image_dir = Path(tmp) / "images"
         image_dir.mkdir()

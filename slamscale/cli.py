@@ -288,13 +288,13 @@ def cmd_study(args) -> int:
     from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
 
     config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
-    bar, close = (None, lambda: None)
+    progress, close = None, (lambda: None)
     if not args.no_progress:
         from tqdm import tqdm
 
         state: dict = {}
 
-        def bar(stage: str, done: int, total: int) -> None:
+        def stage_bar(stage: str, done: int, total: int) -> None:
             if state.get("stage") != stage:
                 if "bar" in state:
                     state["bar"].close()
@@ -302,9 +302,10 @@ def cmd_study(args) -> int:
             state["bar"].n = done
             state["bar"].refresh()
 
+        progress = stage_bar
         close = lambda: state["bar"].close() if "bar" in state else None  # noqa: E731
     try:
-        result = run_dff_experiment(config, progress=bar)
+        result = run_dff_experiment(config, progress=progress)
     finally:
         close()
     print(result.table())

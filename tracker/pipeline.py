@@ -27,7 +27,7 @@ from slamscale.focus_events import AfLockDetector, LockObservationConfig, observ
 from slamscale.focused_plane import select_focused_points
 from slamscale.lens import ThinLens
 from slamscale.trajectory import Trajectory
-from tracker.interfaces import KeyframeData, MapperState, MapPointData
+from tracker.interfaces import KeyframeData, MapperState
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig
 from tracker.tracker import Tracker, TrackerConfig, TrackerState
 

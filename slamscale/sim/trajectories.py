@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from slamscale._validate import finite_array, positive_float
-from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.errors import InvalidInputError
 from slamscale.trajectory import Trajectory
 
 __all__ = [
@@ -292,27 +292,9 @@ def make_trajectory(spec: Trajectory | str | Path | None, duration_s: float | No
 
 
 def read_tum_dropping_duplicates(path: str | Path) -> Trajectory:
-    """Read a TUM file like :meth:`Trajectory.read_tum`, but drop poses whose timestamp repeats the previous one.
+    """Read a TUM file, keeping the first pose of a repeated timestamp (logged).
 
     Some published ground truths (TUM fr2/desk as shipped with evo, 4-decimal timestamps) contain a few
-    duplicated timestamps; the strict reader rejects them, which is right for estimates but not for motion sources.
+    duplicated timestamps; the strict default rejects them, which is right for estimates but not for motion sources.
     """
-    try:
-        return Trajectory.read_tum(path)
-    except DataFormatError as exc:
-        if "duplicate timestamp" not in str(exc):
-            raise
-    rows = []
-    for raw in Path(path).read_text().splitlines():
-        line = raw.strip()
-        if line and not line.startswith("#"):
-            rows.append(line.replace(",", " ").split())
-    try:
-        data = np.asarray(rows, dtype=np.float64)
-    except ValueError:
-        raise DataFormatError("malformed TUM trajectory", path) from None
-    keep = np.concatenate([[True], np.diff(data[:, 0]) > 0])
-    if np.any(np.diff(data[keep, 0]) <= 0):
-        raise DataFormatError("timestamps go backwards (not only duplicates)", path)
-    log.info("%s: dropped %d poses with duplicate timestamps", path, int((~keep).sum()))
-    return Trajectory(data[keep, 0], data[keep, 1:4], data[keep, 4:8])
+    return Trajectory.read_tum(path, duplicates="keep_first")
