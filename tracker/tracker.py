@@ -29,7 +29,7 @@ from tracker.map import Map
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose
 from tracker.triangulation import TriangulationConfig, camera_centre, parallax_deg, triangulate
 from tracker.tracks import Tracks
-from tracker.two_view import InitStatus, TwoViewConfig, initialise_two_view
+from tracker.two_view import InitStatus, TwoViewConfig, TwoViewModel, initialise_two_view
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +89,7 @@ class FrameResult:
     keyframe_created: bool
     init_status: InitStatus | None
     timing_ms: float
+    init_model: TwoViewModel | None = None  # the two-view model chosen when this frame initialised the map
 
 
 class Tracker:
@@ -183,10 +184,10 @@ class Tracker:
         return np.ascontiguousarray(image), FrameStatus.OK, ""
 
     def _result(self, ts, t0, frame_status=FrameStatus.OK, reason="", pose=None, n_tracked=0, n_inliers=0,
-                keyframe=False, init_status=None) -> FrameResult:
+                keyframe=False, init_status=None, init_model=None) -> FrameResult:
         return FrameResult(self._frame_index, ts, self._state, frame_status, reason,
                            None if pose is None else pose.copy(), int(n_tracked), int(n_inliers), bool(keyframe),
-                           init_status, (time.perf_counter() - t0) * 1e3)
+                           init_status, (time.perf_counter() - t0) * 1e3, init_model)
 
     # ---- initialisation -----------------------------------------------------------------------------------------
     def _wait(self, img, pyr, ts) -> dict:
@@ -228,7 +229,8 @@ class Tracker:
         self._velocity = None
         self._state = TrackerState.TRACKING
         logger.info("initialised at frame %d: %s", self._frame_index, res.reason)
-        return dict(init_status=InitStatus.OK, reason=res.reason, pose=self._last_pose, n_tracked=len(pids),
+        return dict(init_status=InitStatus.OK, init_model=res.model, reason=res.reason, pose=self._last_pose,
+                    n_tracked=len(pids),
                     n_inliers=len(pids), keyframe=True)
 
     # ---- tracking -----------------------------------------------------------------------------------------------
