@@ -193,8 +193,10 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         lens = ThinLens(info.focal_length_mm, info.f_number)
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
+    calibration_sigma = None
     if calibration is None:
         calibration = getattr(sequence, "focus_calibration", None)
+        calibration_sigma = getattr(sequence, "focus_calibration_sigma", None)
     roi_px = _af_roi(sequence, camera)
     notes: list[str] = []
 
@@ -222,7 +224,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
             fom = sequence.focus_fom(i) if hasattr(sequence, "focus_fom") else None
             event = detector.feed(i, t, sequence.focus(i), fom)
             if event is not None:
-                obs, how = observation_from_lock_event(event, calibration, config.dff)
+                obs, how = observation_from_lock_event(event, calibration, config.dff,
+                                                       calibration_position_sigma=calibration_sigma)
                 use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()))
                 if obs.status is DffStatus.OK:
                     if tracker.state is TrackerState.TRACKING:
