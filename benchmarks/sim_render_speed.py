@@ -3,7 +3,8 @@
 Run from the repository root: ``python -m benchmarks.sim_render_speed [--frames 300] [--threads N]``.
 Writes benchmarks/results/sim_render_speed.json: median / p95 ms per frame for the full frame and per stage, along
 an orbit trajectory with the N900 lens focused at the centre distance, and the machine load while measuring.
-Target: >= 30 frames/s (median <= 33.3 ms) in one process.
+Target: >= 30 frames/s (median <= 33.3 ms) in one process. Also times a whole ``simulate_session`` (frames, the
+full-resolution AF window, autofocus, PNG writing) for the same number of frames.
 """
 
 from __future__ import annotations
@@ -34,6 +35,22 @@ def _stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
     return {"median_ms": round(float(np.median(a)), 2), "p95_ms": round(float(np.percentile(a, 95)), 2),
             "mean_ms": round(float(a.mean()), 2)}
+
+
+def _whole_session(frames: int) -> dict:
+    """simulate_session end to end: frame + full-resolution AF window renders, autofocus, per-unit calibration
+    (before the first frame) and PNG writing, for ``frames`` frames of an orbit."""
+    import tempfile
+
+    from slamscale.sim.session import simulate_session
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        summary = simulate_session(Path(tmp) / "s", trajectory="orbit", duration_s=frames / 30.0, seed=0)
+        elapsed = time.perf_counter() - t0
+    return {"frames": summary.n_frames, "elapsed_s": round(elapsed, 2),
+            "fps_including_calibration_and_png": round(summary.n_frames / elapsed, 1),
+            "note": "includes the one-off per-unit lens calibration of the simulated phone and writing PNGs"}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -69,6 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
         total.append(1e3 * (t3 - t0))
     load_after = os.getloadavg()
     frame = _stats(total)
+    session = _whole_session(args.frames)
     result = {
         "benchmark": "sim_render_speed",
         "image_size": [camera.width_px, camera.height_px],
@@ -77,6 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
         "fps_at_median": round(1000.0 / frame["median_ms"], 1),
         "meets_30_fps": frame["median_ms"] <= 1000.0 / 30.0,
         "stages": {"geometry": _stats(geometry), "defocus": _stats(defocus), "noise": _stats(noise)},
+        "whole_session": session,
         "scene_planes": len(scene.planes),
         "defocus_levels": config.defocus.n_levels,
         "cv2_threads": cv2.getNumThreads(),
