@@ -15,16 +15,25 @@ shows two maxima. ``"fine-run"`` fits only the hunt's last run of fine steps, up
 approach direction, consecutive frames, around the lock (:func:`fine_run_indices`). ``"all"`` fits every sample.
 The default tries the fine run, then all samples, then falls back to the AF-lock position; every rejection is kept
 with its status and reason in the note.
+
+Actuator compensation (:class:`slamscale.actuator_compensation.ActuatorCompensation`, measured by the unit's
+calibration): the detector records for every hunt sample the direction it was approached from (the sign of the last
+non-zero change of the commanded position, which a phone knows) and, when the stream has it, the camera pitch
+(optical-axis elevation from the IMU). With a compensation, :func:`observation_from_lock_event` removes each
+sample's hysteresis before the peak fit and the gravity sag at the fitted samples' mean pitch after it (the AF-lock
+position likewise, with its own direction and pitch), so a model fitted on neutral positions reads it; the
+observation's position sigma then carries the compensation's own uncertainty instead of the raw offsets.
 """
 
 from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.camera_api import AfState, FocusReading
 from slamscale.dff import DffObservation, DffSource, DffStatus, observation_from_af_lock, observation_from_peak
 from slamscale.errors import InvalidInputError
@@ -38,13 +47,40 @@ HUNT_SAMPLES = ("fine-run", "all")
 
 @dataclass(frozen=True)
 class FocusLockEvent:
-    """One AF hunt that ended in a lock at ``frame_index``. Positions in the reading's lens-position unit."""
+    """One AF hunt that ended in a lock at ``frame_index``. Positions in the reading's lens-position unit.
+
+    hunt_directions: per hunt sample (lock frame included), the direction its commanded position was approached
+    from: +1 from below (the lens moved up), -1 from above, 0 unknown (the lens had not moved yet); the lock
+    position's is the last entry. hunt_pitch_deg: per hunt sample, the optical-axis elevation (deg, + looking up)
+    from the IMU, None when any frame lacks it; lock_pitch_deg: the lock frame's (None when not recorded).
+    """
 
     frame_index: int
     timestamp_s: float
     lock_position: float
     hunt_positions: tuple[float, ...]
     hunt_foms: tuple[float, ...] | None  # None when the stream carries no figure of merit
+    hunt_directions: tuple[int, ...] = ()
+    hunt_pitch_deg: tuple[float, ...] | None = None
+    lock_pitch_deg: float | None = None
+
+    @property
+    def lock_direction(self) -> int:
+        """Approach direction of the lock position (+1 / -1 / 0 unknown)."""
+        return self.hunt_directions[-1] if self.hunt_directions else 0
+
+    @property
+    def fine_run_direction(self) -> int:
+        """Approach direction of the hunt's fine run (:func:`fine_run_indices` with the default step factor):
+        +1 / -1, or 0 when unknown or mixed."""
+        start, stop = fine_run_indices(self.hunt_positions)
+        return _common_direction(self.hunt_directions[start:stop])
+
+
+def _common_direction(directions) -> int:
+    """+1 / -1 when every direction is that, else 0."""
+    values = set(directions)
+    return values.pop() if len(values) == 1 and 0 not in values else 0
 
 
 class AfLockDetector:
@@ -53,27 +89,43 @@ class AfLockDetector:
     def __init__(self) -> None:
         self._positions: list[float] = []
         self._foms: list[float | None] = []
+        self._directions: list[int] = []
+        self._pitches: list[float | None] = []
         self._scanning = False
+        self._last_position: float | None = None  # over every frame with a reading, scanning or not
+        self._direction = 0
 
     def feed(self, frame_index: int, timestamp_s: float, reading: FocusReading | None,
-             fom: float | None = None) -> FocusLockEvent | None:
+             fom: float | None = None, pitch_deg: float | None = None) -> FocusLockEvent | None:
+        """pitch_deg: the frame's optical-axis elevation from the IMU (deg, + looking up), None when unknown."""
         if reading is None:
             return None
+        position = float(reading.value)
+        if self._last_position is not None and position != self._last_position:
+            self._direction = 1 if position > self._last_position else -1
+        self._last_position = position
+        pitch = None if pitch_deg is None or not math.isfinite(pitch_deg) else float(pitch_deg)
         state = reading.af_state
         if state is AfState.SCANNING:
             if not self._scanning:
                 self._positions, self._foms, self._scanning = [], [], True
-            self._positions.append(float(reading.value))
+                self._directions, self._pitches = [], []
+            self._positions.append(position)
             self._foms.append(None if fom is None or not math.isfinite(fom) else float(fom))
+            self._directions.append(self._direction)
+            self._pitches.append(pitch)
             return None
         if state is AfState.LOCKED and self._scanning:
             self._scanning = False
             # the lock frame itself is measured at the lock position too
-            positions = self._positions + [float(reading.value)]
+            positions = self._positions + [position]
             foms = self._foms + [None if fom is None or not math.isfinite(fom) else float(fom)]
+            pitches = self._pitches + [pitch]
             have_fom = all(f is not None for f in foms)
-            return FocusLockEvent(int(frame_index), float(timestamp_s), float(reading.value), tuple(positions),
-                                  tuple(foms) if have_fom else None)
+            have_pitch = all(p is not None for p in pitches)
+            return FocusLockEvent(int(frame_index), float(timestamp_s), position, tuple(positions),
+                                  tuple(foms) if have_fom else None, tuple(self._directions + [self._direction]),
+                                  tuple(pitches) if have_pitch else None, pitch)
         if state is not AfState.LOCKED:
             self._scanning = False  # failed or inactive: the hunt is abandoned
         return None
@@ -165,26 +217,33 @@ def fine_run_indices(positions, fine_step_factor: float = 1.5) -> tuple[int, int
 
 
 def observation_from_lock_event(event: FocusLockEvent, model, config: LockObservationConfig = LockObservationConfig(),
-                                *, calibration_position_sigma: float | None = None) -> tuple[DffObservation, str]:
+                                *, calibration_position_sigma: float | None = None,
+                                compensation: ActuatorCompensation | None = None) -> tuple[DffObservation, str]:
     """The DFF observation of one lock event, and a note on how it was obtained (for the report).
 
     calibration_position_sigma: overrides ``config.calibration_position_sigma`` (lens-position units), e.g. with
-    the sigma a session records beside its calibration; None keeps the config's.
+    the sigma a session records beside its calibration; None keeps the config's. compensation: the unit's measured
+    hysteresis and gravity sensitivity; with it the fitted peak (or the lock position) is compensated for its
+    approach direction and pitch before ``model`` (which must then be a model of neutral positions) reads it, and
+    the compensation's own uncertainty (:meth:`ActuatorCompensation.position_sigma`) is added in quadrature to the
+    calibration sigma, which then should be the model's residual after compensation.
     """
+    if compensation is not None and not isinstance(compensation, ActuatorCompensation):
+        raise InvalidInputError("compensation must be a slamscale.actuator_compensation.ActuatorCompensation or "
+                                f"None, got {type(compensation).__name__}")
     cal_sigma = config.calibration_position_sigma
     if calibration_position_sigma is not None:
         cal_sigma = float(calibration_position_sigma)
         if not (math.isfinite(cal_sigma) and cal_sigma >= 0):
             raise InvalidInputError(f"calibration_position_sigma must be finite and >= 0, got "
                                     f"{calibration_position_sigma!r}")
-    lock_sigma = math.hypot(config.lock_position_sigma, cal_sigma)
     if config.method == "sweep":
         if event.hunt_foms is None:
             note = "the stream has no AF figure of merit"
         else:
             notes = []
             for selection in config.hunt_samples:
-                obs, what = _sweep_observation(event, model, config, selection, cal_sigma)
+                obs, what = _sweep_observation(event, model, config, selection, cal_sigma, compensation)
                 if obs.status is DffStatus.OK:
                     tried = f" ({'; '.join(notes)})" if notes else ""
                     return obs, f"sweep peak over {what}{tried}"
@@ -194,28 +253,70 @@ def observation_from_lock_event(event: FocusLockEvent, model, config: LockObserv
             return (DffObservation(DffStatus.REJECTED, note, math.nan, math.nan, event.lock_position, math.nan,
                                    DffSource.SWEEP, None, event.timestamp_s), note)
         log.info("frame %d: %s; using the AF-lock position", event.frame_index, note)
-        obs = observation_from_af_lock(event.lock_position, model, lens_position_sigma=lock_sigma,
-                                       timestamp_s=event.timestamp_s)
-        return obs, f"AF-lock position ({note})"
-    obs = observation_from_af_lock(event.lock_position, model, lens_position_sigma=lock_sigma,
-                                   timestamp_s=event.timestamp_s)
-    return obs, "AF-lock position"
+        obs, comp_note = _lock_observation(event, model, config, cal_sigma, compensation)
+        return obs, f"AF-lock position{comp_note} ({note})"
+    obs, comp_note = _lock_observation(event, model, config, cal_sigma, compensation)
+    return obs, f"AF-lock position{comp_note}"
+
+
+def _compensation_note(compensation: ActuatorCompensation | None, direction: int, pitch: float | None) -> str:
+    if compensation is None:
+        return ""
+    where = {1: "from below", -1: "from above", 0: "each sample's own direction"}[direction]
+    tilt = "pitch unknown" if pitch is None else f"pitch {pitch:+.0f} deg"
+    return f", compensated ({where}, {tilt})"
+
+
+def _lock_observation(event: FocusLockEvent, model, config: LockObservationConfig, cal_sigma: float,
+                      compensation: ActuatorCompensation | None) -> tuple[DffObservation, str]:
+    """The AF-lock observation (compensated for the lock's approach direction and pitch when given)."""
+    position, sigma = event.lock_position, math.hypot(config.lock_position_sigma, cal_sigma)
+    note = ""
+    if compensation is not None:
+        direction, pitch = event.lock_direction, event.lock_pitch_deg
+        position = compensation.corrected_position(position, direction, pitch)
+        sigma = math.hypot(sigma, compensation.position_sigma(direction, pitch))
+        note = _compensation_note(compensation, direction, pitch)
+    return observation_from_af_lock(position, model, lens_position_sigma=sigma, timestamp_s=event.timestamp_s), note
 
 
 def _sweep_observation(event: FocusLockEvent, model, config: LockObservationConfig, selection: str,
-                       cal_sigma: float) -> tuple[DffObservation, str]:
-    """The sweep observation over one selection of the hunt's samples, and a description of that selection."""
+                       cal_sigma: float, compensation: ActuatorCompensation | None = None
+                       ) -> tuple[DffObservation, str]:
+    """The sweep observation over one selection of the hunt's samples, and a description of that selection.
+
+    With ``compensation``: each sample's hysteresis is removed before the fit (its own approach direction), the
+    gravity sag at the selection's mean pitch (the lock's when the stream has no per-frame pitch) after it."""
     positions, foms = list(event.hunt_positions), list(event.hunt_foms or ())
+    directions = list(event.hunt_directions) or [0] * len(positions)
+    pitches = list(event.hunt_pitch_deg) if event.hunt_pitch_deg is not None else None
     peak_config = config.peak
     what = f"all {len(positions)} hunt frames"
     if selection == "fine-run":
         start, stop = fine_run_indices(positions, config.fine_step_factor)
         positions, foms, peak_config = positions[start:stop], foms[start:stop], config.fine_run_peak
+        directions = directions[start:stop]
+        pitches = pitches[start:stop] if pitches is not None else None
         what = f"the hunt's fine run ({stop - start} frames from hunt frame {start})"
     if not positions:
         return (DffObservation(DffStatus.REJECTED, "the hunt never moved the lens", math.nan, math.nan,
                                event.lock_position, math.nan, DffSource.SWEEP, None, event.timestamp_s), what)
+    extra_sigma, pitch, direction = cal_sigma, None, 0
+    if compensation is not None:
+        positions = [compensation.corrected_position(p, d, None) for p, d in zip(positions, directions)]
+        pitch = float(np.mean(pitches)) if pitches else event.lock_pitch_deg
+        # every sample's hysteresis removed with its own sign: what remains is the estimate's error (std h_sigma)
+        direction = 1 if all(d != 0 for d in directions) else 0
+        extra_sigma = math.hypot(cal_sigma, compensation.position_sigma(direction, pitch))
     curve = FocusCurve.from_samples(positions, foms)
     peak = find_peak(curve, peak_config)
-    obs = observation_from_peak(peak, model, extra_position_sigma=cal_sigma, timestamp_s=event.timestamp_s)
-    return obs, f"{what}, {len(curve)} distinct positions"
+    if compensation is not None and peak.ok:
+        peak = replace(peak, peak_position=compensation.corrected_position(float(peak.peak_position), 0, pitch))
+    obs = observation_from_peak(peak, model, extra_position_sigma=extra_sigma, timestamp_s=event.timestamp_s)
+    note = ""
+    if compensation is not None:
+        common = _common_direction(directions)
+        note = _compensation_note(compensation, common, pitch)
+        if common == 0 and direction == 0:
+            note = note.replace("each sample's own direction", "some directions unknown")
+    return obs, f"{what}, {len(curve)} distinct positions{note}"

@@ -128,3 +128,98 @@ def test_detector_emits_one_event_per_hunt():
          (324, AfState.LOCKED, 1.5)])]
     assert events[:2] == [None, None] and events[3] is None
     assert events[2].hunt_positions == (300.0, 332.0, 324.0) and events[2].hunt_foms == (1.0, 2.0, 1.5)
+
+
+# --- actuator compensation: approach direction and pitch --------------------------------------------------------
+
+def _reading(p, state):
+    return FocusReading(p, FocusUnit.MOTOR_COUNT, CalibrationLevel.UNCALIBRATED, FocusSource.SIMULATOR, 0.0, state)
+
+
+def _actuator_hunt(peak_neutral: float, pitch_deg: float, h: float = 3.0, g: float = 5.0,
+                   with_pitch: bool = True) -> FocusLockEvent:
+    """A real hill climb driving a simulated actuator with hysteresis ``h`` and gravity ``g`` at ``pitch_deg``;
+    the FoM is a Gaussian of the lens's TRUE (effective) position about ``peak_neutral``; the frames are fed to the
+    detector as a stream (INACTIVE start, SCANNING hunt, LOCKED)."""
+    from slamscale.sim.actuator import Actuator, ActuatorImperfections, ActuatorUnit
+
+    imp = ActuatorImperfections(True, h, g, 0.0, 0.0, 0.0, 0.0, 0.0)
+    module = nokia_n900()
+    act = Actuator.for_module(module, ActuatorUnit(SPEC, imperfections=imp), np.random.default_rng(0), pitch_deg)
+    frames = [(act.commanded_position, AfState.INACTIVE, None)]
+
+    def measure(p: float) -> float:
+        act.move_to(p)
+        fom = 0.2 + math.exp(-0.5 * ((act.effective_position - peak_neutral) / 12.0) ** 2)
+        frames.append((act.commanded_position, AfState.SCANNING, fom))
+        return fom
+
+    result = hill_climb_autofocus(measure, SPEC.af_range, HillClimbConfig.from_dioptres(SPEC))
+    assert result.success
+    act.move_to(result.locked_position)
+    frames.append((act.commanded_position, AfState.LOCKED, frames[-1][2] if frames[-1][0] == act.commanded_position
+                   else 0.2 + math.exp(-0.5 * ((act.effective_position - peak_neutral) / 12.0) ** 2)))
+    det = AfLockDetector()
+    events = [det.feed(i, i / 30, _reading(p, s), fom, pitch_deg if with_pitch else None)
+              for i, (p, s, fom) in enumerate(frames)]
+    assert sum(e is not None for e in events) == 1
+    return events[-1]
+
+
+def test_detector_records_approach_directions_and_pitch():
+    det = AfLockDetector()
+    stream = [(300, AfState.LOCKED, -50.0), (332, AfState.SCANNING, -51.0), (332, AfState.SCANNING, -52.0),
+              (324, AfState.SCANNING, None), (324, AfState.LOCKED, -54.0)]
+    events = [det.feed(i, i / 30, _reading(p, s), 1.0, pitch) for i, (p, s, pitch) in enumerate(stream)]
+    event = events[-1]
+    assert event.hunt_directions == (1, 1, -1, -1) and event.lock_direction == -1
+    assert event.hunt_pitch_deg is None and event.lock_pitch_deg == -54.0  # one hunt frame had no pitch
+    assert FocusLockEvent(1, 0.0, 300.0, (300.0,), None).lock_direction == 0  # old-style event: unknown
+
+
+@pytest.mark.parametrize("pitch_deg", [-55.0, 0.0, 40.0])
+def test_compensation_noise_free_recovers_the_neutral_peak(pitch_deg):
+    from slamscale.actuator_compensation import ActuatorCompensation
+
+    neutral = 422.2 - 5.0 * math.sin(math.radians(pitch_deg))  # commanded peak 419.2: inside the fine pass
+    event = _actuator_hunt(neutral, pitch_deg)
+    assert event.fine_run_direction == -1  # the N900 hunt's fine pass comes back from above
+    raw, raw_how = observation_from_lock_event(event, MODEL)
+    assert raw_how.startswith("sweep peak over the hunt's fine run")
+    comp, how = observation_from_lock_event(event, MODEL, compensation=ActuatorCompensation(3.0, 5.0))
+    assert comp.ok and how.startswith("sweep peak over the hunt's fine run") and "compensated (from above" in how
+    assert comp.lens_position == pytest.approx(neutral, abs=0.1)
+    expected_raw_offset = -3.0 + 5.0 * math.sin(math.radians(pitch_deg))  # commanded = neutral + d h + g sin
+    assert raw.lens_position - neutral == pytest.approx(expected_raw_offset, abs=0.1)
+    # swapped signs make it worse, not better
+    for wrong in (ActuatorCompensation(-3.0, 5.0), ActuatorCompensation(3.0, -5.0)):
+        bad, _ = observation_from_lock_event(event, MODEL, compensation=wrong)
+        assert abs(bad.lens_position - neutral) > 2.0 or (wrong.gravity_units_per_sin_pitch < 0 and pitch_deg == 0.0)
+
+
+def test_compensation_af_lock_and_sigma_terms():
+    from slamscale.actuator_compensation import ActuatorCompensation
+
+    comp = ActuatorCompensation(3.0, 5.0, 0.2, 0.4)
+    event = _actuator_hunt(426.5, -60.0)
+    lock_cfg = LockObservationConfig(method="af-lock", lock_position_sigma=3.0)
+    obs, how = observation_from_lock_event(event, MODEL, lock_cfg, calibration_position_sigma=0.5, compensation=comp)
+    d = event.lock_direction
+    assert obs.lens_position == pytest.approx(event.lock_position - 3.0 * d + 5.0 * math.sin(math.radians(60.0)))
+    assert obs.lens_position_sigma == pytest.approx(math.sqrt(3.0 ** 2 + 0.5 ** 2 + 0.2 ** 2
+                                                              + (0.4 * math.sin(math.radians(60.0))) ** 2))
+    assert "compensated" in how
+    # the sweep's sigma: the compensation's own uncertainty replaces the raw offsets
+    plain, how_plain = observation_from_lock_event(event, MODEL, calibration_position_sigma=0.5)
+    fitted, how = observation_from_lock_event(event, MODEL, calibration_position_sigma=0.5, compensation=comp)
+    assert "fine run" in how_plain.split("(")[0] and "fine run" in how.split("(")[0]
+    extra = math.hypot(0.2, 0.4 * math.sin(math.radians(60.0)))
+    assert fitted.lens_position_sigma == pytest.approx(math.hypot(plain.lens_position_sigma, extra), rel=1e-6)
+    # no pitch in the stream: no gravity correction, the whole gravity term in the sigma
+    blind, how = observation_from_lock_event(_actuator_hunt(426.5, -60.0, with_pitch=False), MODEL,
+                                             calibration_position_sigma=0.5, compensation=comp)
+    assert "pitch unknown" in how and blind.lens_position == pytest.approx(426.5 - 5.0 * math.sin(math.radians(60)),
+                                                                          abs=0.1)
+    assert blind.lens_position_sigma > math.hypot(plain.lens_position_sigma, 5.0) - 1e-9
+    with pytest.raises(InvalidInputError, match="compensation"):
+        observation_from_lock_event(event, MODEL, compensation={"hysteresis_units": 3.0})

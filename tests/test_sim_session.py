@@ -103,9 +103,15 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     assert all(f is not None and f > 0 for f in foms)
     assert seq.af_roi == summary.af_roi and seq.af_roi.as_tuple() == (240, 180, 160, 120)
     assert isinstance(seq.focus_calibration, ThinLensActuatorModel) and summary.focus_calibration == "per-unit"
-    # sigma: >= the 2 x 3-unit hysteresis bound, plus gravity (5 units) at the orbit's ~45-65 deg downward pitch
+    # the calibration measured the unit's hysteresis (3 units) and gravity sag (5 units per sin(pitch)); the sigma
+    # is the model's residual after compensating them (the compensation's own sigma is added per reading)
     assert seq.focus_calibration_sigma == pytest.approx(summary.focus_calibration_sigma)
-    assert 6.5 < seq.focus_calibration_sigma < 8.5
+    assert 0.0 < seq.focus_calibration_sigma < 2.0
+    comp = seq.actuator_compensation
+    assert abs(comp.hysteresis_units - 3.0) < 1.0 and abs(comp.gravity_units_per_sin_pitch - 5.0) < 1.5
+    # the IMU pitch: the ground truth's optical-axis elevation within a few 0.5-degree sigmas
+    true_pitch = np.degrees(np.arcsin(seq.groundtruth_world_from_cam(30)[2, 2]))
+    assert seq.pitch_deg(30) == pytest.approx(true_pitch, abs=2.5) and true_pitch < -30.0
     truth = seq.focus_truth
     assert truth.lock_frames == summary.lock_frames and truth.lock_positions == summary.lock_positions
     np.testing.assert_allclose(truth.lock_true_focus_distance_mm, summary.lock_true_focus_distance_mm)
@@ -179,8 +185,18 @@ def test_published_and_per_unit_sessions_differ_only_in_the_calibration(tmp_path
     assert a.lock_positions == b.lock_positions
     pub, unit = read_session(tmp_path / "a"), read_session(tmp_path / "b")
     assert pub.focus_calibration == LinearDioptreModel.fcam_n900() and pub.focus_calibration_sigma is None
-    # looking straight down (pitch -90): gravity adds its full 5 units to the 2 x 3 hysteresis bound
-    assert unit.focus_calibration_sigma == pytest.approx(math.hypot(6.0, 5.0), abs=0.5)
+    # with the measured compensation (default) the sigma is the residual after it; the frames do not change
+    assert 0.0 < unit.focus_calibration_sigma < 2.0 and unit.actuator_compensation is not None
+    assert pub.actuator_compensation is None
+    import dataclasses
+    simulate_session(tmp_path / "c", trajectory=traj, seed=5,
+                     config=dataclasses.replace(QUICK_UNIT_CAL, actuator_compensation=False))
+    assert (tmp_path / "a" / "frames.csv").read_text() == (tmp_path / "c" / "frames.csv").read_text()
+    upward = read_session(tmp_path / "c")
+    assert upward.actuator_compensation is None
+    # upward-only calibration, looking straight down (pitch -90): gravity adds its full 5 units to the 2 x 3
+    # hysteresis bound
+    assert upward.focus_calibration_sigma == pytest.approx(math.hypot(6.0, 5.0), abs=0.5)
 
 
 def _unit_truth_error(model, unit, distances_mm, f_mm=5.2):

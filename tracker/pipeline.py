@@ -193,10 +193,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         lens = ThinLens(info.focal_length_mm, info.f_number)
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
-    calibration_sigma = None
+    calibration_sigma = compensation = None
     if calibration is None:
         calibration = getattr(sequence, "focus_calibration", None)
         calibration_sigma = getattr(sequence, "focus_calibration_sigma", None)
+        compensation = getattr(sequence, "actuator_compensation", None)  # the recorded model reads compensated
     roi_px = _af_roi(sequence, camera)
     notes: list[str] = []
 
@@ -222,10 +223,12 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         t = float(sequence.timestamps_s[i])
         if has_focus and not synth.enabled:
             fom = sequence.focus_fom(i) if hasattr(sequence, "focus_fom") else None
-            event = detector.feed(i, t, sequence.focus(i), fom)
+            pitch = sequence.pitch_deg(i) if hasattr(sequence, "pitch_deg") else None
+            event = detector.feed(i, t, sequence.focus(i), fom, pitch)
             if event is not None:
                 obs, how = observation_from_lock_event(event, calibration, config.dff,
-                                                       calibration_position_sigma=calibration_sigma)
+                                                       calibration_position_sigma=calibration_sigma,
+                                                       compensation=compensation)
                 use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()))
                 if obs.status is DffStatus.OK:
                     if tracker.state is TrackerState.TRACKING:

@@ -2,7 +2,9 @@
 
 ``session.json`` may carry ``"af_roi": [x, y, w, h]`` (frame pixels, the window the ``focus_fom`` column is measured
 in), ``"focus_calibration"`` (a :class:`slamscale.calibration.LensPositionModel` as its ``to_dict()``) and, with
-it, ``"focus_calibration_sigma"`` (the model's lens-position standard deviation in use, in the focus unit, >= 0).
+it, ``"focus_calibration_sigma"`` (the model's lens-position standard deviation in use, in the focus unit, >= 0)
+and ``"actuator_compensation"`` (:class:`slamscale.actuator_compensation.ActuatorCompensation` as its ``to_dict()``:
+the unit's measured hysteresis and gravity sensitivity; the model then reads compensated positions).
 ``focus_truth.json`` (simulated sessions) holds the true focus: for every AF lock its first LOCKED frame, the
 commanded lens position, the distance the lens truly focuses at and the true median scene distance in the AF window;
 and per frame the true in-focus distance (null = at or beyond infinity) and the true median scene distance in the
@@ -17,12 +19,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.focus import Roi
 
-__all__ = ["FOCUS_TRUTH_FILE", "FocusTruth", "check_focus_calibration_sigma", "parse_af_roi", "parse_focus_calibration",
+__all__ = ["FOCUS_TRUTH_FILE", "FocusTruth", "check_focus_calibration_sigma", "parse_actuator_compensation",
+           "parse_af_roi", "parse_focus_calibration",
            "parse_focus_calibration_sigma", "read_focus_truth"]
 
 FOCUS_TRUTH_FILE = "focus_truth.json"
@@ -170,3 +174,13 @@ def parse_focus_calibration_sigma(data: Any, model: LensPositionModel | None, pa
         return check_focus_calibration_sigma(data, model)
     except InvalidInputError as exc:
         raise DataFormatError(str(exc), path) from None
+
+
+def parse_actuator_compensation(data: Any, model: LensPositionModel | None, path: Path) -> ActuatorCompensation | None:
+    """session.json ``actuator_compensation`` -> ActuatorCompensation (None when absent); it needs a
+    focus_calibration; DataFormatError when malformed."""
+    if data is None:
+        return None
+    if model is None:
+        raise DataFormatError("actuator_compensation needs a focus_calibration (the model it belongs to)", path)
+    return ActuatorCompensation.from_dict(data, path)

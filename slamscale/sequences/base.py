@@ -119,6 +119,12 @@ class Sequence(abc.ABC):
         self._check_index(index)
         return None
 
+    def pitch_deg(self, index: int) -> float | None:
+        """The elevation of the camera's optical axis above the horizontal at frame ``index``, in degrees (+90:
+        looking straight up, -90: straight down), as the IMU's gravity vector gives it; None when not recorded."""
+        self._check_index(index)
+        return None
+
     @property
     def groundtruth(self) -> Trajectory | None:
         """Ground-truth camera trajectory (world_from_cam, metres), or None."""

@@ -4,8 +4,9 @@
       session.json     format, version, name, frame_count, camera (intrinsics + OpenCV distortion), lens or null,
                        focus {unit, calibration_level, source}, depth_scale, video (null or a file name);
                        optional: af_roi [x, y, w, h] (frame pixels), focus_calibration (a calibration model dict),
-                       focus_calibration_sigma (its lens-position sigma in use, focus units; needs focus_calibration)
-      frames.csv       index,timestamp_s,image,lens_position,af_state[,focus_fom]   (one row per frame, 0, 1, ...)
+                       focus_calibration_sigma (its lens-position sigma in use, focus units; needs focus_calibration),
+                       actuator_compensation (ActuatorCompensation.to_dict(): measured hysteresis and gravity)
+      frames.csv       index,timestamp_s,image,lens_position,af_state[,focus_fom][,pitch_deg]   (one row per frame)
       images/          000000.png ... (8-bit grey or BGR PNG); with "video", ``image`` is the video frame number
       groundtruth.txt  optional TUM trajectory (world_from_cam, metres) at frame timestamps
       depth/           optional 000000.png ... 16-bit PNG, metres = value / depth_scale, 0 = no reading
@@ -29,6 +30,7 @@ import cv2
 import numpy as np
 
 from slamscale._validate import finite_array, finite_float, positive_float
+from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
@@ -36,22 +38,24 @@ from slamscale.errors import DataFormatError, InvalidInputError, SlamScaleError
 from slamscale.focus import Roi
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, check_focus_calibration_sigma,
-                                               parse_af_roi, parse_focus_calibration, parse_focus_calibration_sigma,
-                                               read_focus_truth)
+                                               parse_actuator_compensation, parse_af_roi, parse_focus_calibration,
+                                               parse_focus_calibration_sigma, read_focus_truth)
 from slamscale.sequences.base import LensInfo, Sequence, read_image_file
 from slamscale.sequences.video import VideoSequence
 from slamscale.trajectory import Trajectory
 
-__all__ = ["FORMAT_NAME", "FRAMES_HEADER", "FOM_COLUMN", "FocusTruth", "SessionSequence", "SessionWriter",
+__all__ = ["FORMAT_NAME", "FRAMES_HEADER", "FOM_COLUMN", "PITCH_COLUMN", "FocusTruth", "SessionSequence", "SessionWriter",
            "read_session"]
 
 FORMAT_NAME = "slamscale-session"
 FORMAT_VERSION = 1
 FRAMES_HEADER = ["index", "timestamp_s", "image", "lens_position", "af_state"]
 FOM_COLUMN = "focus_fom"  # optional sixth column: the AF figure of merit (libcamera FocusFoM)
+PITCH_COLUMN = "pitch_deg"  # optional last column: optical-axis elevation from the IMU (deg, + looking up)
+_OPTIONAL_COLUMNS = (FOM_COLUMN, PITCH_COLUMN)  # in this order, each present or not
 _CAMERA_KEYS = {"width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "distortion"}
 _SESSION_KEYS = {"format", "version", "name", "frame_count", "camera", "lens", "focus", "depth_scale", "video"}
-_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration", "focus_calibration_sigma"}
+_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration", "focus_calibration_sigma", "actuator_compensation"}
 _FOCUS_UNITS = {"none": None, **{u.value: u for u in FocusUnit}}
 
 
@@ -70,12 +74,16 @@ class SessionWriter:
     of merit ``add_frame(focus_fom=...)`` records). focus_calibration: the module's lens-position model (e.g. the
     published dioptre map), stored with ``to_dict()`` so readers can interpret ``lens_position``.
     focus_calibration_sigma: that model's lens-position sigma in use (focus units, >= 0; needs focus_calibration).
+    actuator_compensation: the unit's measured hysteresis and gravity sensitivity
+    (:class:`slamscale.actuator_compensation.ActuatorCompensation`; needs focus_calibration, whose model then reads
+    compensated positions).
     """
 
     def __init__(self, out_dir: str | Path, camera: PinholeCamera, lens: LensInfo | None, focus_unit: str,
                  depth_scale: float = 5000.0, *, name: str | None = None, af_roi: Roi | None = None,
                  focus_calibration: LensPositionModel | None = None,
-                 focus_calibration_sigma: float | None = None) -> None:
+                 focus_calibration_sigma: float | None = None,
+                 actuator_compensation: ActuatorCompensation | None = None) -> None:
         self.out_dir = Path(out_dir)
         if self.out_dir.exists():
             raise InvalidInputError(f"session folder {self.out_dir} already exists; choose a new path or remove it")
@@ -93,6 +101,13 @@ class SessionWriter:
                                     f"{type(focus_calibration).__name__}")
         self.af_roi, self.focus_calibration = af_roi, focus_calibration
         self.focus_calibration_sigma = check_focus_calibration_sigma(focus_calibration_sigma, focus_calibration)
+        if actuator_compensation is not None:
+            if not isinstance(actuator_compensation, ActuatorCompensation):
+                raise InvalidInputError("actuator_compensation must be a slamscale.actuator_compensation."
+                                        f"ActuatorCompensation, got {type(actuator_compensation).__name__}")
+            if focus_calibration is None:
+                raise InvalidInputError("actuator_compensation needs a focus_calibration: pass the model it belongs to")
+        self.actuator_compensation = actuator_compensation
         self._focus_truth: FocusTruth | None = None
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.", suffix=".partial", dir=self.out_dir.parent))
@@ -118,10 +133,12 @@ class SessionWriter:
 
     def add_frame(self, timestamp_s: float, image: np.ndarray, focus: FocusReading | None = None,
                   world_from_cam: np.ndarray | None = None, depth_m: np.ndarray | None = None,
-                  focus_fom: float | None = None) -> int:
+                  focus_fom: float | None = None, pitch_deg: float | None = None) -> int:
         """Add one frame; returns its index. image: (H, W) or (H, W, 3) uint8 at the camera's size;
         world_from_cam: (4, 4) ground truth; depth_m: (H, W) metres, 0 = no reading; focus_fom: the AF figure of
-        merit of this frame (finite, higher = sharper; None = not reported)."""
+        merit of this frame (finite, higher = sharper; None = not reported); pitch_deg: the elevation of the optical
+        axis above the horizontal from the IMU's gravity vector (degrees in [-90, 90], + looking up; None = not
+        reported)."""
         if self._closed:
             raise InvalidInputError("SessionWriter is closed")
         t = finite_float("timestamp_s", timestamp_s)
@@ -129,6 +146,13 @@ class SessionWriter:
         if self._rows and t <= float(self._rows[-1][1]):
             raise InvalidInputError(f"timestamp_s {t!r} of frame {index} does not follow {self._rows[-1][1]}")
         fom = "" if focus_fom is None else repr(finite_float("focus_fom", focus_fom))
+        pitch = ""
+        if pitch_deg is not None:
+            pitch_value = finite_float("pitch_deg", pitch_deg)
+            if abs(pitch_value) > 90.0:
+                raise InvalidInputError(f"pitch_deg must be in [-90, 90] degrees (optical-axis elevation), got "
+                                        f"{pitch_deg!r}")
+            pitch = repr(pitch_value)
         image = np.asarray(image)
         size = (self.camera.height_px, self.camera.width_px)
         if image.dtype != np.uint8 or image.shape[:2] != size or image.ndim not in (2, 3) or \
@@ -162,7 +186,7 @@ class SessionWriter:
             self._poses.append((t, m))
         image_name = f"images/{index:06d}.png"
         self._imwrite(self._tmp / image_name, image)
-        self._rows.append([str(index), repr(t), image_name, lens_position, af_state, fom])
+        self._rows.append([str(index), repr(t), image_name, lens_position, af_state, fom, pitch])
         return index
 
     def set_focus_truth(self, truth: FocusTruth) -> None:
@@ -183,11 +207,11 @@ class SessionWriter:
         try:
             if not self._rows:
                 raise InvalidInputError("a session needs at least one frame")
-            with_fom = any(row[5] for row in self._rows)
+            keep = [5 + k for k in range(len(_OPTIONAL_COLUMNS)) if any(row[5 + k] for row in self._rows)]
             with open(self._tmp / "frames.csv", "w", newline="") as fh:
                 writer = csv.writer(fh, lineterminator="\n")
-                writer.writerow(FRAMES_HEADER + [FOM_COLUMN] if with_fom else FRAMES_HEADER)
-                writer.writerows(self._rows if with_fom else [row[:5] for row in self._rows])
+                writer.writerow(FRAMES_HEADER + [_OPTIONAL_COLUMNS[k - 5] for k in keep])
+                writer.writerows([row[:5] + [row[k] for k in keep] for row in self._rows])
             if self._focus_truth is not None:
                 self._focus_truth.check_frames(len(self._rows))
                 write_json_atomic(self._tmp / FOCUS_TRUTH_FILE, self._focus_truth.to_mapping())
@@ -207,6 +231,8 @@ class SessionWriter:
                 meta["focus_calibration"] = self.focus_calibration.to_dict()
             if self.focus_calibration_sigma is not None:
                 meta["focus_calibration_sigma"] = self.focus_calibration_sigma
+            if self.actuator_compensation is not None:
+                meta["actuator_compensation"] = self.actuator_compensation.to_dict()
             write_json_atomic(self._tmp / "session.json", meta)
             self._tmp.rename(self.out_dir)
         except BaseException:
@@ -247,6 +273,8 @@ class SessionSequence(Sequence):
                                                                                    meta_path)
         self.focus_calibration_sigma: float | None = parse_focus_calibration_sigma(
             meta.get("focus_calibration_sigma"), self.focus_calibration, meta_path)
+        self.actuator_compensation: ActuatorCompensation | None = parse_actuator_compensation(
+            meta.get("actuator_compensation"), self.focus_calibration, meta_path)
         self._video = None
         if meta["video"] is not None:
             self._video = VideoSequence(self.path / str(meta["video"]), self.camera)
@@ -284,15 +312,21 @@ class SessionSequence(Sequence):
         except (OSError, UnicodeDecodeError) as exc:
             raise DataFormatError(f"cannot read frames index: {exc}", path) from None
         rows = list(csv.reader(text.splitlines()))
-        if not rows or rows[0] not in (FRAMES_HEADER, FRAMES_HEADER + [FOM_COLUMN]):
-            raise DataFormatError(f"header must be {','.join(FRAMES_HEADER)} (optionally ,{FOM_COLUMN})", path, 1)
+        extra = rows[0][len(FRAMES_HEADER):] if rows else []
+        if not rows or rows[0][:len(FRAMES_HEADER)] != FRAMES_HEADER or \
+                extra not in ([c for c in _OPTIONAL_COLUMNS if c in extra],) or len(set(extra)) != len(extra):
+            raise DataFormatError(f"header must be {','.join(FRAMES_HEADER)} (optionally ,{FOM_COLUMN} and/or "
+                                  f",{PITCH_COLUMN}, in that order)", path, 1)
         n_columns = len(rows[0])
-        times, images, focus, foms = [], [], [], []
+        i_fom = 5 + extra.index(FOM_COLUMN) if FOM_COLUMN in extra else None
+        i_pitch = 5 + extra.index(PITCH_COLUMN) if PITCH_COLUMN in extra else None
+        times, images, focus, foms, pitches = [], [], [], [], []
         for number, row in enumerate(rows[1:], start=2):
             if len(row) != n_columns:
                 raise DataFormatError(f"expected {n_columns} columns, got {len(row)} (truncated?)", path, number)
             index, t_text, image, lens_position, af_state = row[:5]
-            fom_text = row[5] if n_columns > 5 else ""
+            fom_text = row[i_fom] if i_fom is not None else ""
+            pitch_text = row[i_pitch] if i_pitch is not None else ""
             if index != str(number - 2):
                 raise DataFormatError(f"index {index!r} out of order: expected {number - 2} (missing frame?)",
                                       path, number)
@@ -300,11 +334,15 @@ class SessionSequence(Sequence):
                 t = float(t_text)
                 position = float(lens_position) if lens_position else None
                 fom = float(fom_text) if fom_text else None
+                pitch = float(pitch_text) if pitch_text else None
             except ValueError:
-                raise DataFormatError(f"non-numeric timestamp, lens position or focus_fom in {row}", path,
+                raise DataFormatError(f"non-numeric timestamp, lens position, focus_fom or pitch_deg in {row}", path,
                                       number) from None
-            if not all(math.isfinite(x) for x in (t, position, fom) if x is not None):
+            if not all(math.isfinite(x) for x in (t, position, fom, pitch) if x is not None):
                 raise DataFormatError(f"NaN or infinite value in {row}", path, number)
+            if pitch is not None and abs(pitch) > 90.0:
+                raise DataFormatError(f"pitch_deg {pitch_text} outside [-90, 90] degrees (optical-axis elevation; "
+                                      "radians?)", path, number)
             if times and t <= times[-1]:
                 raise DataFormatError(f"timestamp {t_text} does not follow {times[-1]!r}", path, number)
             reading = None
@@ -325,6 +363,7 @@ class SessionSequence(Sequence):
             images.append(image)
             focus.append(reading)
             foms.append(fom)
+            pitches.append(pitch)
         if frame_count != len(times) or not times:
             raise DataFormatError(f"session.json says frame_count {frame_count!r} but frames.csv has {len(times)} "
                                   "rows (truncated index?)", path)
@@ -332,7 +371,7 @@ class SessionSequence(Sequence):
             raise DataFormatError(f"video has {len(self._video)} frames, frames.csv {len(times)}", path)
         self._timestamps = np.asarray(times)
         self._timestamps.setflags(write=False)
-        self._images, self._focus, self._foms = images, focus, foms
+        self._images, self._focus, self._foms, self._pitches = images, focus, foms, pitches
 
     @property
     def timestamps_s(self) -> np.ndarray:
@@ -348,6 +387,9 @@ class SessionSequence(Sequence):
 
     def focus_fom(self, index: int) -> float | None:
         return self._foms[self._check_index(index)]
+
+    def pitch_deg(self, index: int) -> float | None:
+        return self._pitches[self._check_index(index)]
 
     @property
     def groundtruth(self) -> Trajectory | None:

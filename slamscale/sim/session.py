@@ -32,10 +32,17 @@ The calibration (``SessionSimConfig.focus_calibration``): "per-unit" (default) c
 unit before the session, as a user or factory would, with the DFF study's procedure
 (:func:`slamscale.dff_experiment.unit_calibration.calibrate_unit`: upward focus sweeps on a poster on a wall, pitch
 0, at ``calibration_distances_mm``; its own random stream, so the session itself is identical in both modes), and
-records the fitted model with its position sigma in use (``focus_calibration_sigma``:
+records the fitted model with its position sigma in use (``focus_calibration_sigma``). With
+``actuator_compensation`` (default) the calibration also measures the unit's hysteresis and gravity sensitivity
+(:func:`~slamscale.dff_experiment.unit_calibration.calibrate_unit_with_compensation`: upward and downward sweeps, on a
+wall at pitch 0 and on a table at pitch -90; ``compensation_repetitions`` sweeps per distance, direction and pitch),
+records them (``actuator_compensation``), the model reads compensated (neutral) positions and the sigma is the fit's
+residual RMS after compensation (a reader adds the compensation's own per-reading uncertainty,
+``ActuatorCompensation.position_sigma``). Without it (upward sweeps at pitch 0 only) the sigma is
 :func:`~slamscale.dff_experiment.unit_calibration.use_position_sigma` of the fit's residual RMS, the actuator's
 hysteresis (hunts approach from both sides, calibration only from below) and its gravity sag over the session's
-largest |pitch|). "published" records the module's published first-order dioptre map (``linear-dioptre``; the
+largest |pitch|. Every frame records ``pitch_deg``, the optical axis's elevation as a phone's accelerometer gives it:
+the ground-truth pose's plus Gaussian noise of ``imu_pitch_noise_deg`` (its own random stream). "published" records the module's published first-order dioptre map (``linear-dioptre``; the
 simulator's truth is the exact thin lens with a unit-specific actuator, so the map is approximate, as on a real
 phone) and no sigma.
 """
@@ -105,11 +112,17 @@ class SessionSimConfig:
     calibration_distances_mm: tuple[float, ...] = (70.0, 100.0, 150.0, 250.0, 400.0)  # per-unit poster distances
     calibration_repetitions: int = 2     # per-unit sweeps per distance
     calibration_roi_px: tuple[int, int] = (384, 288)  # per-unit sweep window at the native pitch
+    actuator_compensation: bool = True   # per-unit: also measure hysteresis + gravity and record the compensation
+    compensation_repetitions: int = 1    # with it: sweeps per distance, direction and pitch (replaces the above)
+    imu_pitch_noise_deg: float = 0.5     # noise of the recorded per-frame pitch (accelerometer), degrees
 
     def __post_init__(self) -> None:
         if not 0.0 < self.roi_fraction <= 1.0:
             raise InvalidInputError(f"roi_fraction must be in (0, 1], got {self.roi_fraction!r}")
-        for name in ("refocus_after_frames", "retry_after_failure_frames", "image_width_px"):
+        if not (math.isfinite(self.imu_pitch_noise_deg) and self.imu_pitch_noise_deg >= 0):
+            raise InvalidInputError(f"imu_pitch_noise_deg must be finite and >= 0, got {self.imu_pitch_noise_deg!r}")
+        for name in ("refocus_after_frames", "retry_after_failure_frames", "image_width_px",
+                     "compensation_repetitions"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise InvalidInputError(f"{name} must be an integer >= 1, got {value!r}")
@@ -197,7 +210,8 @@ class _Recorder:
     """Renders, writes and counts the frames of a session (the state shared by the AF loop and the lock loop)."""
 
     def __init__(self, writer: SessionWriter, traj: Trajectory, scene, camera, pitch_mm, module, actuator,
-                 rng, config: SessionSimConfig, af_camera: PinholeCamera, af_pitch_mm: float, progress) -> None:
+                 rng, config: SessionSimConfig, af_camera: PinholeCamera, af_pitch_mm: float, progress,
+                 imu_rng: np.random.Generator) -> None:
         self.writer, self.scene, self.camera, self.pitch_mm = writer, scene, camera, pitch_mm
         self.module, self.actuator, self.rng, self.config = module, actuator, rng, config
         self.af_camera, self.af_pitch_mm = af_camera, af_pitch_mm
@@ -209,6 +223,7 @@ class _Recorder:
         self.frame_focus_mm: list[float] = []    # true in-focus distance of every frame
         self.frame_centre_mm: list[float] = []   # true median depth in the AF window of every frame
         self.n_scanning = 0
+        self.imu_rng = imu_rng  # the recorded pitch's noise: its own stream, so the frames do not change
 
     @property
     def done(self) -> bool:
@@ -220,7 +235,10 @@ class _Recorder:
         if self.done:
             raise _SessionEnded
         pose = self.poses[self.index]
-        self.actuator.set_pitch_deg(_pitch_deg(pose))
+        pitch_deg = _pitch_deg(pose)
+        self.actuator.set_pitch_deg(pitch_deg)
+        imu_pitch_deg = float(np.clip(pitch_deg + self.config.imu_pitch_noise_deg * self.imu_rng.standard_normal(),
+                                      -90.0, 90.0))
         v_mm = self.actuator.move_to(position) if position is not None else self.actuator.image_distance_mm()
         lens, config = self.module.lens, self.config
         view = render_view(self.scene, self.camera, pose, config.render)
@@ -234,7 +252,7 @@ class _Recorder:
         depth = None
         if config.save_depth:
             depth = np.where(np.isfinite(view.depth_m), view.depth_m, 0.0)
-        self.writer.add_frame(t, out.image, reading, pose, depth, focus_fom=fom)
+        self.writer.add_frame(t, out.image, reading, pose, depth, focus_fom=fom, pitch_deg=imu_pitch_deg)
         valid = af.depth_m[np.isfinite(af.depth_m) & (af.depth_m > 0)]
         self.last_centre_mm = float(np.median(valid)) * 1000.0 if valid.size else math.inf
         self.frame_focus_mm.append(self.actuator.in_focus_distance_mm())
@@ -272,7 +290,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     unit = make_units(cam_module.actuator, 1, rng, imperfections)[0]
     actuator = Actuator(unit, rng, 0.0, focal_length_mm=cam_module.focal_length_mm)
     roi, af_camera, af_pitch_mm = af_window(cam_module, camera, config.roi_fraction)
-    calibration, calibration_sigma = _session_calibration(cam_module, unit, traj, seed, config)
+    calibration, calibration_sigma, compensation = _session_calibration(cam_module, unit, traj, seed, config)
     af_range = cam_module.actuator.af_range
     first_hunt = config.hill_climb or HillClimbConfig.from_dioptres(cam_module.actuator)
     lens_info = LensInfo(cam_module.focal_length_mm, cam_module.lens.f_number, pitch_mm * 1000.0)
@@ -288,9 +306,10 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     lock_centre: list[float] = []
     try:
         with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi,
-                           focus_calibration=calibration, focus_calibration_sigma=calibration_sigma) as writer:
+                           focus_calibration=calibration, focus_calibration_sigma=calibration_sigma,
+                           actuator_compensation=compensation) as writer:
             rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
-                            af_pitch_mm, bar)
+                            af_pitch_mm, bar, np.random.default_rng([int(seed), 0x1A0]))
             need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
             while not rec.done:
                 if need_hunt:
@@ -351,12 +370,24 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
 
 
 def _session_calibration(module: CameraModule, unit, traj: Trajectory, seed: int, config: SessionSimConfig):
-    """(model, position sigma or None) that session.json records for ``config.focus_calibration``."""
+    """(model, position sigma or None, ActuatorCompensation or None) that session.json records for
+    ``config.focus_calibration`` and ``config.actuator_compensation``."""
     if config.focus_calibration == "published":
-        return published_focus_calibration(module), None
-    from slamscale.dff_experiment.unit_calibration import calibrate_unit, use_position_sigma
+        return published_focus_calibration(module), None, None
+    from slamscale.dff_experiment.unit_calibration import (calibrate_unit, calibrate_unit_with_compensation,
+                                                           use_position_sigma)
 
     rng = np.random.default_rng([int(seed), 0x0CA1])  # its own stream: the session is the same in both modes
+    if config.actuator_compensation:
+        cal = calibrate_unit_with_compensation(module, unit, rng, distances_mm=tuple(config.calibration_distances_mm),
+                                               repetitions=config.compensation_repetitions,
+                                               roi_size_px=tuple(config.calibration_roi_px),
+                                               focus_measure=config.focus_measure)
+        comp = cal.compensation
+        log.info("per-unit calibration with compensation: %s, rms %.2f after compensation (hysteresis %.2f, gravity "
+                 "%.2f per sin(pitch))", cal.model.kind, cal.fit.rms_position_residual, comp.hysteresis_units,
+                 comp.gravity_units_per_sin_pitch)
+        return cal.model, float(cal.fit.rms_position_residual), comp
     model, fit = calibrate_unit(module, unit, rng, distances_mm=tuple(config.calibration_distances_mm),
                                 repetitions=config.calibration_repetitions,
                                 roi_size_px=tuple(config.calibration_roi_px), focus_measure=config.focus_measure)
@@ -365,4 +396,4 @@ def _session_calibration(module: CameraModule, unit, traj: Trajectory, seed: int
     sigma = use_position_sigma(fit.rms_position_residual, imp.hysteresis_units, imp.gravity_offset_units, max_pitch)
     log.info("per-unit calibration: %s, rms %.2f, sigma in use %.2f (max |pitch| %.0f deg)", model.kind,
              fit.rms_position_residual, sigma, max_pitch)
-    return model, sigma
+    return model, sigma, None
