@@ -23,7 +23,8 @@ import numpy as np
 from slamscale.camera import PinholeCamera
 from slamscale.dff import DffObservation, DffSource, DffStatus, observation_from_af_lock
 from slamscale.errors import InvalidInputError
-from slamscale.focus_events import AfLockDetector, LockObservationConfig, observation_from_lock_event
+from slamscale.focus_events import (AfLockDetector, LockObservationConfig, fine_run_indices,
+                                    observation_from_lock_event)
 from slamscale.focused_plane import select_focused_points
 from slamscale.lens import ThinLens
 from slamscale.trajectory import Trajectory
@@ -82,6 +83,8 @@ class DffUse:
     status: str = "pending"  # used | rejected | skipped
     reason: str = ""
     curve: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (positions, foms) of the hunt
+    measured_frames: tuple[int, int] | None = None  # (first, last) frame of the hunt samples the reading rests on
+    motion_correction: float = 1.0  # distance factor for the camera's motion from the hunt to the keyframe
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,6 +128,46 @@ class _DffMapper:
         self.done: list[DffUse] = []
         self.history: list[ScaleSample] = []
         self.points_of: Callable[[], dict] = dict
+        self.frame_poses: dict[int, tuple[int, np.ndarray]] = {}  # frame -> (map epoch, cam_from_world)
+
+    @property
+    def epoch(self) -> int:
+        """Changes whenever a DFF reading enters the graph (the map's unit may change then)."""
+        return int(getattr(self.inner, "n_dff_factors", 0))
+
+    def _motion_corrected(self, use: DffUse, keyframe: KeyframeData, seen: dict) -> DffUse:
+        """The hunt measured the focus a few frames before the keyframe while the camera moved: scale the distance by
+        the focused points' depth ratio keyframe / hunt (scale-free, from tracked poses) and widen its sigma by the
+        depth change across the hunt samples (uniform, / sqrt 12). Unchanged when those frames have no pose in the
+        current map unit."""
+        if use.measured_frames is None or not seen:
+            return use
+        first, last = use.measured_frames
+        poses = [self.frame_poses.get(f) for f in (first, (first + last) // 2, last)]
+        if any(p is None or p[0] != self.epoch for p in poses):
+            return use
+        X = np.stack(list(seen.values()))
+        T = keyframe.cam_from_world
+        pc = X @ T[:3, :3].T + T[:3, 3]
+        front = pc[:, 2] > 1e-9
+        if not np.any(front):
+            return use
+        uv = self.camera.project(pc[front])
+        x, y, w, h = self.roi_px
+        inside = (uv[:, 0] >= x) & (uv[:, 0] < x + w) & (uv[:, 1] >= y) & (uv[:, 1] < y + h)
+        Xr, zr = X[front][inside], pc[front][inside, 2]
+        if len(zr) < self.min_points:
+            return use
+        z = [Xr @ P[1][:3, :3].T[:, 2] + P[1][2, 3] for P in poses]
+        if any(np.any(zi <= 1e-9) for zi in z):
+            return use
+        factor = float(np.median(zr / z[1]))
+        spread = abs(float(np.median(z[2] / z[0])) - 1.0) / math.sqrt(12.0)
+        obs = use.observation
+        corrected = _replace_obs(obs, distance_mm=obs.distance_mm * factor,
+                                 sigma_mm=math.hypot(obs.sigma_mm * factor, obs.distance_mm * factor * spread))
+        return _replace(use, observation=corrected, motion_correction=factor,
+                        how=f"{use.how}; x{factor:.4f} for the camera motion since the hunt")
 
     def add_keyframe(self, keyframe: KeyframeData, new_points=(), metric_observations=()) -> MapperState:
         metric = list(metric_observations)
@@ -139,10 +182,11 @@ class _DffMapper:
         return state
 
     def _attach(self, use: DffUse, keyframe: KeyframeData, new_points) -> list:
-        obs = use.observation
         points = self.points_of()
         points.update({p.point_id: p.position_world for p in new_points})
         seen = {pid: points[pid] for pid in keyframe.observations if pid in points}
+        use = self._motion_corrected(use, keyframe, seen)
+        obs = use.observation
         if self.lens is not None:
             dof = self.lens.depth_of_field_mm(obs.distance_mm, self.coc_mm)
         else:
@@ -173,6 +217,12 @@ def _replace(use: DffUse, **kw) -> DffUse:
     from dataclasses import replace
 
     return replace(use, **kw)
+
+
+def _replace_obs(obs: DffObservation, **kw) -> DffObservation:
+    from dataclasses import replace
+
+    return replace(obs, **kw)
 
 
 def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibration=None, lens: ThinLens | None = None,
@@ -229,7 +279,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                 obs, how = observation_from_lock_event(event, calibration, config.dff,
                                                        calibration_position_sigma=calibration_sigma,
                                                        compensation=compensation)
-                use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()))
+                start, stop = fine_run_indices(event.hunt_positions)
+                n_hunt = len(event.hunt_positions)
+                measured = (i - n_hunt + 1 + start, i - n_hunt + stop) if stop > start else None
+                use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()),
+                             measured_frames=measured)
                 if obs.status is DffStatus.OK:
                     if tracker.state is TrackerState.TRACKING:
                         mapper.pending[i] = use
@@ -250,6 +304,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                     mapper.done.append(_replace(use, status="rejected", reason=use.observation.reason))
                 synth_done = True
         result = tracker.process(image, t)
+        if result.cam_from_world is not None:
+            mapper.frame_poses[i] = (mapper.epoch, result.cam_from_world)
         mapper.expire(i + 1)
         times.append(result.timing_ms)
         if result.cam_from_world is not None:
