@@ -1,0 +1,89 @@
+"""The whole pipeline on rendered AR sessions: simulated N900 phone (per-unit calibration with hysteresis and gravity
+compensation), orbit over a table top, 6 s at 30 fps; tracker + iSAM2 (and batch) + DFF at every AF lock.
+
+    python -m benchmarks.pipeline_sessions [--seeds 10]     # writes benchmarks/results/pipeline_sessions.json
+
+Reports per session the metric scale error (Sim(3) scale - 1), the SE(3) ATE, the DFF readings used and whether the
+scale error lies within 2 reported sigmas (the smallest relative sigma of the used readings, a conservative proxy for
+the map's scale sigma).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from slamscale.io_utils import write_json_atomic
+from slamscale.sequences import read_session
+from slamscale.sim.session import simulate_session
+from tracker.pipeline import PipelineConfig, run_pipeline
+from tracker.report import evaluate_result
+
+OUT = Path(__file__).resolve().parent / "results" / "pipeline_sessions.json"
+
+
+def run(seeds: int, duration_s: float = 6.0) -> dict:
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in range(seeds):
+            d = Path(tmp) / f"s{seed}"
+            t0 = time.perf_counter()
+            simulate_session(d, trajectory="orbit", duration_s=duration_s, seed=seed)
+            t_sim = time.perf_counter() - t0
+            seq = read_session(d)
+            for mapping in ("incremental", "batch"):
+                t0 = time.perf_counter()
+                r = run_pipeline(seq, PipelineConfig(mapping=mapping))
+                ev = evaluate_result(r, seq.groundtruth)
+                used = [u for u in r.dff if u.status == "used"]
+                rel_sigma = min(u.observation.relative_sigma for u in used) if used else None
+                rows.append({
+                    "seed": seed, "mapping": mapping, "metric": r.is_metric,
+                    "scale_error": None if ev is None else ev["scale_error"],
+                    "ate_se3_mm": None if ev is None else ev["ate_se3_mm"],
+                    "dff_used": len(used), "dff_total": len(r.dff),
+                    "relative_sigma": rel_sigma,
+                    "within_2_sigma": None if rel_sigma is None or ev is None
+                    else abs(ev["scale_error"]) <= 2 * rel_sigma,
+                    "simulate_s": t_sim, "pipeline_s": time.perf_counter() - t0,
+                    "tracking_median_ms": float(np.median(r.frame_times_ms)),
+                })
+                print(f"seed {seed} {mapping:11s} scale error {100 * rows[-1]['scale_error']:+.2f} %  ATE "
+                      f"{rows[-1]['ate_se3_mm']:.1f} mm  DFF used {len(used)}/{len(r.dff)}", flush=True)
+    summary = {}
+    for mapping in ("incremental", "batch"):
+        sel = [r for r in rows if r["mapping"] == mapping and r["metric"]]
+        e = np.array([abs(r["scale_error"]) for r in sel])
+        summary[mapping] = {
+            "sessions": sum(r["mapping"] == mapping for r in rows), "metric": len(sel),
+            "median_abs_scale_error": float(np.median(e)), "max_abs_scale_error": float(np.max(e)),
+            "mean_abs_scale_error": float(np.mean(e)),
+            "fraction_within_2_percent": float(np.mean(e <= 0.02)),
+            "fraction_within_2_sigma": float(np.mean([r["within_2_sigma"] for r in sel])),
+            "median_ate_se3_mm": float(np.median([r["ate_se3_mm"] for r in sel])),
+            "median_pipeline_s": float(np.median([r["pipeline_s"] for r in sel])),
+        }
+    return {"benchmark": "pipeline_sessions", "duration_s": duration_s, "trajectory": "orbit", "module": "n900",
+            "summary": summary, "runs": rows}
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=10)
+    args = ap.parse_args(argv)
+    out = run(args.seeds)
+    write_json_atomic(OUT, out)
+    for mapping, s in out["summary"].items():
+        print(f"{mapping:11s} median |scale err| {100 * s['median_abs_scale_error']:.2f} %  max "
+              f"{100 * s['max_abs_scale_error']:.2f} %  within 2 %: {100 * s['fraction_within_2_percent']:.0f} %  "
+              f"within 2 sigma: {100 * s['fraction_within_2_sigma']:.0f} %  ATE {s['median_ate_se3_mm']:.1f} mm")
+    return out
+
+
+if __name__ == "__main__":
+    main()
