@@ -82,6 +82,8 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
                 "frame": u.frame_index,
                 "status": u.status,
                 "how": u.how,
+                "source": u.observation.source.value,
+                "motion_correction": u.motion_correction,
                 "distance_mm": None if not u.observation.ok else u.observation.distance_mm,
                 "sigma_mm": None if not u.observation.ok else u.observation.sigma_mm,
                 "keyframe_id": u.keyframe_id,
@@ -114,8 +116,13 @@ def format_summary(summary: dict) -> str:
     ]
     for s in summary["scale_source"]:
         if s["status"] == "used":
+            how = "focus sweep peak" if s["source"] == "sweep" else "AF-lock position"
+            if "synthesized" in s["how"]:
+                how += ", synthesized from real depth"
+            if abs(s["motion_correction"] - 1.0) > 1e-6:
+                how += f", x{s['motion_correction']:.3f} for camera motion"
             lines.append(f"scale from          DFF at frame {s['frame']}: {s['distance_mm']:.1f} +- {s['sigma_mm']:.1f} mm"
-                         f" on {s['points']} map points ({s['how']})")
+                         f" on {s['points']} map points ({how})")
         else:
             lines.append(f"                    DFF at frame {s['frame']} {s['status']}: {s.get('reason', '')}")
     if ev:
