@@ -253,8 +253,11 @@ def observation_from_lock_event(event: FocusLockEvent, model, config: LockObserv
             return (DffObservation(DffStatus.REJECTED, note, math.nan, math.nan, event.lock_position, math.nan,
                                    DffSource.SWEEP, None, event.timestamp_s), note)
         log.info("frame %d: %s; using the AF-lock position", event.frame_index, note)
-        obs, comp_note = _lock_observation(event, model, config, cal_sigma, compensation)
-        return obs, f"AF-lock position{comp_note} ({note})"
+        # a peak fit was tried and could not confirm the lock (e.g. the fine run did not bracket the peak): the lock
+        # is then known only to the hunt's fine step, which is added to its sigma
+        step = _fine_step(event.hunt_positions) if event.hunt_foms is not None else 0.0
+        obs, comp_note = _lock_observation(event, model, config, cal_sigma, compensation, unconfirmed_step=step)
+        return obs, f"AF-lock position{comp_note}{', unconfirmed' if step else ''} ({note})"
     obs, comp_note = _lock_observation(event, model, config, cal_sigma, compensation)
     return obs, f"AF-lock position{comp_note}"
 
@@ -267,10 +270,20 @@ def _compensation_note(compensation: ActuatorCompensation | None, direction: int
     return f", compensated ({where}, {tilt})"
 
 
+def _fine_step(positions) -> float:
+    """The hunt's smallest non-zero lens move (its fine step), 0 when the lens never moved."""
+    steps = np.abs(np.diff(np.asarray(positions, dtype=np.float64)))
+    steps = steps[steps > 0]
+    return float(steps.min()) if steps.size else 0.0
+
+
 def _lock_observation(event: FocusLockEvent, model, config: LockObservationConfig, cal_sigma: float,
-                      compensation: ActuatorCompensation | None) -> tuple[DffObservation, str]:
-    """The AF-lock observation (compensated for the lock's approach direction and pitch when given)."""
-    position, sigma = event.lock_position, math.hypot(config.lock_position_sigma, cal_sigma)
+                      compensation: ActuatorCompensation | None, unconfirmed_step: float = 0.0
+                      ) -> tuple[DffObservation, str]:
+    """The AF-lock observation (compensated for the lock's approach direction and pitch when given).
+    ``unconfirmed_step``: added in quadrature to the position sigma when no peak fit confirmed the lock."""
+    position = event.lock_position
+    sigma = math.hypot(config.lock_position_sigma, cal_sigma, unconfirmed_step)
     note = ""
     if compensation is not None:
         direction, pitch = event.lock_direction, event.lock_pitch_deg

@@ -223,3 +223,14 @@ def test_compensation_af_lock_and_sigma_terms():
     assert blind.lens_position_sigma > math.hypot(plain.lens_position_sigma, 5.0) - 1e-9
     with pytest.raises(InvalidInputError, match="compensation"):
         observation_from_lock_event(event, MODEL, compensation={"hysteresis_units": 3.0})
+
+
+def test_an_unconfirmed_lock_carries_the_hunt_fine_step_in_its_sigma():
+    # a hunt whose figure of merit rises to the last sample: the fit is rejected (peak at the edge)
+    positions = (300.0, 332.0, 364.0, 372.0, 380.0, 388.0, 388.0)
+    foms = (1.0, 2.0, 3.0, 3.5, 4.0, 4.5, 4.5)
+    event = FocusLockEvent(9, 0.3, 388.0, positions, foms)
+    cfg = LockObservationConfig(lock_position_sigma=3.0, calibration_position_sigma=2.0)
+    obs, how = observation_from_lock_event(event, MODEL, cfg)
+    assert "unconfirmed" in how and "rejected" in how
+    assert obs.lens_position_sigma == pytest.approx(math.hypot(3.0, 2.0, 8.0))
