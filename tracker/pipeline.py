@@ -174,7 +174,13 @@ class _DffMapper:
         use = self.pending.pop(keyframe.frame_index, None)
         if use is not None:
             metric += self._attach(use, keyframe, new_points)
+        n_rejected = len(getattr(self.inner, "rejected_dff", ()))
         state = self.inner.add_keyframe(keyframe, new_points, metric)
+        for rejection in tuple(getattr(self.inner, "rejected_dff", ()))[n_rejected:]:
+            # the mapper's reading-level gate refused a reading: report it as such, not as used
+            for k, done in enumerate(self.done):
+                if done.status == "used" and done.keyframe_id == rejection.keyframe_id:
+                    self.done[k] = _replace(done, status="rejected", reason=f"mapper gate: {rejection.reason}")
         poses = [state.cam_from_world[k] for k in sorted(state.cam_from_world)]
         centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in poses]).reshape(-1, 3)
         self.history.append(ScaleSample(keyframe.timestamp_s, keyframe.keyframe_id, len(poses),
