@@ -56,3 +56,26 @@ def test_every_command_has_help_with_an_example(argv, capsys):
         main(argv)
     assert exc.value.code == 0
     assert "example" in capsys.readouterr().out
+
+
+def test_measure_on_a_simulated_session_matches_the_true_depth(tmp_path, capsys):
+    import numpy as np
+
+    from slamscale.sequences import read_session
+
+    session = tmp_path / "session"
+    assert main(["simulate", "--out", str(session), "--duration-s", "3", "--trajectory", "orbit", "--seed", "0",
+                 "--no-progress"]) == 0
+    frame, a, b = 60, (280.0, 220.0), (360.0, 260.0)
+    code = main(["measure", str(session), "--frame", str(frame), "--points", f"{a[0]:g},{a[1]:g},{b[0]:g},{b[1]:g}",
+                 "--follow", "10", "--no-progress", "--json", str(tmp_path / "m.json")])
+    assert code == 0, capsys.readouterr().err
+    rows = json.loads((tmp_path / "m.json").read_text())["measurements"]
+    seq = read_session(session)
+    depth = seq.depth_m(frame)
+    pa = seq.camera.unproject(np.array([a]), depth[int(a[1]), int(a[0])])
+    pb = seq.camera.unproject(np.array([b]), depth[int(b[1]), int(b[0])])
+    true_mm = 1000.0 * float(np.linalg.norm(pa - pb))
+    assert rows[0]["distance_mm"] == pytest.approx(true_mm, rel=0.10)
+    followed = [r["distance_mm"] for r in rows if r["distance_mm"] is not None]
+    assert len(followed) >= 5 and np.std(followed) < 0.05 * np.mean(followed)
