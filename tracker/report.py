@@ -175,10 +175,11 @@ def plot_focus_curve(ax, result: PipelineResult) -> None:
     use = next((u for u in uses if u.status == "used"), uses[0])
     pos, fom = np.asarray(use.curve[0]), np.asarray(use.curve[1])
     order = np.argsort(pos)
-    ax.plot(pos[order], fom[order], "o-", ms=4, label=f"AF hunt, frame {use.frame_index}")
+    ax.plot(pos[order], fom[order], "o-", ms=4, label=f"AF hunt ending at frame {use.frame_index} (raw positions)")
     if use.observation.ok:
         ax.axvline(use.observation.lens_position, color="r", ls="--",
-                   label=f"peak {use.observation.lens_position:.1f} -> {use.observation.distance_mm:.0f} mm")
+                   label=f"DFF peak {use.observation.lens_position:.1f} -> {use.observation.distance_mm:.0f} mm\n"
+                         "(after hysteresis / gravity compensation)")
     ax.set_xlabel("lens position [driver units]")
     ax.set_ylabel("focus figure of merit")
     ax.legend(loc="best", fontsize=8)
