@@ -93,6 +93,28 @@ def _sweep(rig: PhoneRig, render: Callable[[], np.ndarray], center: float, desig
     return {name: FocusCurve.from_samples(positions, values[k]) for k, name in enumerate(measures)}, len(positions)
 
 
+def prefocused_probe(rig: PhoneRig, distance_mm: float, pitch_deg: float, aim_range_mm, noise, rng):
+    """Hold the phone at ``pitch_deg``, aim at a random point of the poster (within +-``aim_range_mm`` of its centre)
+    and refocus at a random lens position, as the paper's protocol does before each measurement. Returns
+    ``(render, measure_at)``: the current frame, and the focus value after moving the lens to a position."""
+    act = rig.actuator
+    lo, hi = rig.module.actuator.af_range
+    act.set_pitch_deg(pitch_deg)
+    ax, ay = aim_range_mm
+    aim = (rig.texture.width_mm / 2 + float(rng.uniform(-ax, ax)), rig.texture.height_mm / 2 + float(rng.uniform(-ay, ay)))
+    act.move_to(float(rng.uniform(lo, hi)))  # refocused at a random distance before each measurement
+
+    def render() -> np.ndarray:
+        return render_planar_target(rig.module, rig.texture, distance_mm, act.image_distance_mm(), rig.roi, rng,
+                                    noise, axis_point_mm=aim)
+
+    def measure_at(position: float) -> float:
+        act.move_to(position)
+        return laplacian_variance(render())
+
+    return render, measure_at
+
+
 def measure_once(rig: PhoneRig, distance_mm: float, repetition: int, config: DffExperimentConfig,
                  rng: np.random.Generator, *, af: bool = True, sweep: bool = True,
                  measures: tuple[str, ...] = ()) -> Measurement:
@@ -104,20 +126,8 @@ def measure_once(rig: PhoneRig, distance_mm: float, repetition: int, config: Dff
     """
     module, act = rig.module, rig.actuator
     spec = module.actuator
-    lo, hi = spec.af_range
     pitch = float(rng.uniform(-config.pitch_range_deg, config.pitch_range_deg))
-    act.set_pitch_deg(pitch)
-    ax, ay = config.aim_range_mm
-    aim = (rig.texture.width_mm / 2 + float(rng.uniform(-ax, ax)), rig.texture.height_mm / 2 + float(rng.uniform(-ay, ay)))
-    act.move_to(float(rng.uniform(lo, hi)))  # the paper: refocused at a random distance before each measurement
-
-    def render() -> np.ndarray:
-        return render_planar_target(module, rig.texture, distance_mm, act.image_distance_mm(), rig.roi, rng,
-                                    config.noise, axis_point_mm=aim)
-
-    def measure_at(position: float) -> float:
-        act.move_to(position)
-        return laplacian_variance(render())
+    render, measure_at = prefocused_probe(rig, distance_mm, pitch, config.aim_range_mm, config.noise, rng)
 
     out = hill_climb_autofocus(measure_at, spec.af_range, rig.af_config, start_position=act.commanded_position)
     af_pos = float(out.locked_position) if out.success else math.nan

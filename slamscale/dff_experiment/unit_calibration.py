@@ -26,14 +26,14 @@ import numpy as np
 from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import CalibrationFit, LensPositionModel
 from slamscale.dff_experiment.config import DffExperimentConfig, SweepDesign
-from slamscale.dff_experiment.measure import PhoneRig, make_af_config, make_roi, measure_once
+from slamscale.dff_experiment.measure import PhoneRig, make_af_config, make_roi, measure_once, prefocused_probe
 from slamscale.dff_experiment.methods import fit_ours
 from slamscale.errors import CalibrationError, InvalidInputError
 from slamscale.focus import FOCUS_MEASURES, focus_measure
 from slamscale.sim.actuator import Actuator, ActuatorUnit
-from slamscale.sim.autofocus import hill_climb_autofocus, laplacian_variance
+from slamscale.sim.autofocus import hill_climb_autofocus
 from slamscale.sim.cameras import CameraModule
-from slamscale.sim.defocus import SensorNoise, render_planar_target
+from slamscale.sim.defocus import SensorNoise
 from slamscale.sim.textures import poster_texture
 from slamscale.sweep import FocusCurve, PeakFitConfig, find_peak
 
@@ -199,19 +199,7 @@ def _directed_sweep_peak(rig: PhoneRig, study: DffExperimentConfig, distance_mm:
     module, act, design = rig.module, rig.actuator, study.sweep
     spec = module.actuator
     lo, hi = spec.af_range
-    act.set_pitch_deg(pitch_deg)
-    ax, ay = study.aim_range_mm
-    aim = (rig.texture.width_mm / 2 + float(rng.uniform(-ax, ax)),
-           rig.texture.height_mm / 2 + float(rng.uniform(-ay, ay)))
-    act.move_to(float(rng.uniform(lo, hi)))
-
-    def render() -> np.ndarray:
-        return render_planar_target(module, rig.texture, distance_mm, act.image_distance_mm(), rig.roi, rng,
-                                    study.noise, axis_point_mm=aim)
-
-    def measure_at(position: float) -> float:
-        act.move_to(position)
-        return laplacian_variance(render())
+    render, measure_at = prefocused_probe(rig, distance_mm, pitch_deg, study.aim_range_mm, study.noise, rng)
 
     center = float(hill_climb_autofocus(measure_at, spec.af_range, rig.af_config,
                                         start_position=act.commanded_position).locked_position)
