@@ -31,7 +31,7 @@ def _setup(z_hunt: tuple[float, float, float], z_key: float, epoch_ok: bool = Tr
     for frame, z in zip((10, 11, 12), z_hunt):
         mapper.frame_poses[frame] = (0 if epoch_ok else 1, _pose_at_z(z))
     obs = DffObservation(DffStatus.OK, "", 200.0, 2.0, 400.0, 0.5, DffSource.SWEEP)
-    use = DffUse(14, obs, "test", measured_frames=(10, 12))
+    use = DffUse(14, obs, "test", measured_frames=(10, 11, 12))
     kf = KeyframeData(3, 14, 1.0, _pose_at_z(z_key), {i: (0.0, 0.0) for i in points})
     return mapper, use, kf, points
 
@@ -53,3 +53,19 @@ def test_no_correction_across_a_change_of_map_unit_or_without_poses():
     mapper, use, kf, points = _setup((1.0, 1.0, 1.0), 0.9)
     del mapper.frame_poses[11]
     assert mapper._motion_corrected(use, kf, points) is use
+
+
+def test_measured_frames_of_a_sweep_and_of_an_af_lock():
+    from slamscale.focus_events import FocusLockEvent
+    from tracker.pipeline import _measured_frames
+
+    # coarse 300 -> 396 by 32, then fine steps back down by 8, then the lock frame at 388 (frame 20)
+    positions = (300.0, 332.0, 364.0, 396.0, 388.0, 380.0, 372.0, 388.0)
+    foms = (1.0, 2.0, 3.0, 3.9, 4.2, 3.8, 3.1, 4.1)
+    event = FocusLockEvent(20, 0.7, 388.0, positions, foms)
+    sweep = DffObservation(DffStatus.OK, "", 200.0, 2.0, 388.0, 0.5, DffSource.SWEEP)
+    first, ref, last = _measured_frames(event, sweep, 20)
+    assert first <= ref <= last <= 19 and last - first >= 2
+    lock = DffObservation(DffStatus.OK, "", 200.0, 2.0, 388.0, 0.5, DffSource.AF_LOCK)
+    # the AF chose 388 from the sample at hunt index 4 (frame 20 - 8 + 1 + 4 = 17); the whole hunt is its basis
+    assert _measured_frames(event, lock, 20) == (13, 17, 19)

@@ -83,7 +83,9 @@ class DffUse:
     status: str = "pending"  # used | rejected | skipped
     reason: str = ""
     curve: tuple[tuple[float, ...], tuple[float, ...]] | None = None  # (positions, foms) of the hunt
-    measured_frames: tuple[int, int] | None = None  # (first, last) frame of the hunt samples the reading rests on
+    # (first, reference, last) frames of the hunt samples the reading rests on; the reference frame is when the
+    # measured distance held (the middle of a fitted run, or the frame of the best sample an AF lock chose)
+    measured_frames: tuple[int, int, int] | None = None
     motion_correction: float = 1.0  # distance factor for the camera's motion from the hunt to the keyframe
 
 
@@ -142,8 +144,7 @@ class _DffMapper:
         current map unit."""
         if use.measured_frames is None or not seen:
             return use
-        first, last = use.measured_frames
-        poses = [self.frame_poses.get(f) for f in (first, (first + last) // 2, last)]
+        poses = [self.frame_poses.get(f) for f in use.measured_frames]
         if any(p is None or p[0] != self.epoch for p in poses):
             return use
         X = np.stack(list(seen.values()))
@@ -219,6 +220,28 @@ class _DffMapper:
         return self.inner.state()
 
 
+def _measured_frames(event, obs: DffObservation, frame_index: int) -> tuple[int, int, int] | None:
+    """(first, reference, last) session frames of the hunt samples behind ``obs``; the hunt ends at the lock frame
+    ``frame_index``. A sweep peak rests on the hunt's final fine run (reference: its middle); an AF-lock position on
+    the best sample the hill climb saw (reference: that sample's frame), chosen by comparing the whole hunt."""
+    n_hunt = len(event.hunt_positions)
+    to_frame = lambda k: frame_index - n_hunt + 1 + k  # noqa: E731  hunt sample k -> session frame
+    start, stop = fine_run_indices(event.hunt_positions)
+    if obs.source is DffSource.SWEEP and stop - start >= 2:
+        return to_frame(start), to_frame((start + stop - 1) // 2), to_frame(stop - 1)
+    if n_hunt < 3:
+        return None
+    foms = event.hunt_foms
+    at_lock = [k for k in range(n_hunt - 1) if event.hunt_positions[k] == event.lock_position]
+    if foms is not None and at_lock:
+        best = max(at_lock, key=lambda k: foms[k])
+    elif at_lock:
+        best = at_lock[-1]
+    else:
+        best = (n_hunt - 2) // 2
+    return to_frame(0), to_frame(best), to_frame(n_hunt - 2)
+
+
 def _replace(use: DffUse, **kw) -> DffUse:
     from dataclasses import replace
 
@@ -285,9 +308,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                 obs, how = observation_from_lock_event(event, calibration, config.dff,
                                                        calibration_position_sigma=calibration_sigma,
                                                        compensation=compensation)
-                start, stop = fine_run_indices(event.hunt_positions)
-                n_hunt = len(event.hunt_positions)
-                measured = (i - n_hunt + 1 + start, i - n_hunt + stop) if stop > start else None
+                measured = _measured_frames(event, obs, i)
                 use = DffUse(i, obs, how, curve=(event.hunt_positions, event.hunt_foms or ()),
                              measured_frames=measured)
                 if obs.status is DffStatus.OK:
