@@ -51,7 +51,7 @@ class SyntheticFocusConfig:
     keyframe: int = 0
     module: str = "n900"
     roi_fraction: float = 0.25
-    lock_noise_units: float = 1.0
+    lock_noise_units: float = 1.0  # std of the reading in driver units (1: an AF lock; the study's sweep peak: ~0.38)
     seed: int = 0
 
 
@@ -380,7 +380,7 @@ def _synthetic_reading(sequence, frame_index: int, camera: PinholeCamera, cfg: S
     """An AF-lock reading at ``frame_index`` made from the sequence's real depth map through a simulated module.
 
     The module is taken as calibrated (an ideal actuator unit whose truth its published dioptre map describes to
-    first order) with a Gaussian lock noise of ``cfg.lock_noise_units`` driver units, quantised to whole units.
+    first order, continuous positions) with a Gaussian reading noise of ``cfg.lock_noise_units`` driver units.
     """
     from slamscale.calibration import LinearDioptreModel
     from slamscale.focus import Roi
@@ -407,7 +407,7 @@ def _synthetic_reading(sequence, frame_index: int, camera: PinholeCamera, cfg: S
         obs = DffObservation(DffStatus.REJECTED, f"{focus.status.name.lower()}: {focus.reason}", math.nan, math.nan,
                              math.nan, math.nan, DffSource.AF_LOCK)
         return DffUse(frame_index, obs, how)
-    sigma = math.hypot(cfg.lock_noise_units, 0.5)  # lock noise and the whole-unit quantisation
+    sigma = cfg.lock_noise_units  # the reading's only simulated error; the depth it reads is the contrast-weighted one
     obs = observation_from_af_lock(focus.lens_position, model, lens_position_sigma=sigma, roi=roi.as_tuple(),
                                    timestamp_s=float(sequence.timestamps_s[frame_index]))
     return DffUse(frame_index, obs, how)
