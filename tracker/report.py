@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slamscale.errors import SlamScaleError
 from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
 from slamscale.trajectory import Trajectory
 from tracker.pipeline import PipelineResult
@@ -59,7 +60,7 @@ def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None) -> l
             continue
         try:
             _, _, s = umeyama_alignment(sample.centres_world, gt_c, with_scale=True)
-        except Exception:  # noqa: BLE001 - degenerate early geometry: skip the sample
+        except SlamScaleError:  # degenerate early geometry (e.g. collinear keyframes): skip the sample
             continue
         out.append({"timestamp_s": sample.timestamp_s, "n_keyframes": k, "scale_error": float(s - 1.0)})
     return out
