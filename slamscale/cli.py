@@ -74,6 +74,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--focal-length-mm", type=float, default=None, help="focal length (thin-lens models)")
     p.add_argument("--position-sigma", type=float, default=None,
                    help="expected lens-position noise (sets the robust loss scale and the monotonicity tolerance)")
+    p.add_argument("--near-mm", type=float, default=None, help="two-point: the near calibration distance to use")
+    p.add_argument("--far-mm", type=float, default=None, help="two-point: the far calibration distance to use")
+    p.add_argument("--reference-mm", type=float, default=70.0,
+                   help="hyperbolic-one-step: the user calibration distance (default %(default)s mm); SAMPLES.csv then "
+                        "needs a column 'unit' naming each sample's camera, with samples of every unit at it")
     _add_common(p)
 
     p = sub.add_parser("dff", formatter_class=fmt, help="distance to the focused plane from a focus sweep",
@@ -141,8 +146,19 @@ def cmd_calibrate(args) -> int:
 
     if args.model not in calibration.MODEL_NAMES:
         raise CliError(f"unknown model {args.model!r}; choose one of {', '.join(calibration.MODEL_NAMES)}")
-    distances, positions = calibration.read_samples_csv(args.samples)
     kwargs = {}
+    if args.model == "hyperbolic-one-step":
+        distances, positions, units = calibration.read_unit_samples_csv(args.samples)
+        kwargs["reference_distance_mm"] = args.reference_mm
+        kwargs["reference_positions"] = calibration.per_unit_reference_positions(
+            distances, positions, units, reference_distance_mm=args.reference_mm)
+    else:
+        distances, positions = calibration.read_samples_csv(args.samples)
+    if args.model == "two-point":
+        if args.near_mm is not None:
+            kwargs["near_distance_mm"] = args.near_mm
+        if args.far_mm is not None:
+            kwargs["far_distance_mm"] = args.far_mm
     if args.focal_length_mm is not None:
         kwargs["focal_length_mm"] = args.focal_length_mm
     if args.position_sigma is not None:

@@ -144,3 +144,23 @@ def test_dff_missing_folder_and_bad_roi(tmp_path, capsys, calibration_file):
     assert "roi" in line.lower()
     _one_line_error(*_run(capsys, "dff", str(tmp_path / "s"), "--calibration", str(calibration_file),
                           "--roi", "1,2,3")[::2])
+
+
+def test_calibrate_two_point_and_one_step_from_the_command_line(tmp_path, capsys):
+    model = LinearDioptreModel.fcam_n900()
+    rows = [(d, model.lens_position(d)) for d in (70, 100, 150, 250, 400)]
+    samples = tmp_path / "samples.csv"
+    samples.write_text("distance_mm,lens_position\n" + "".join(f"{d},{p}\n" for d, p in rows))
+    assert main(["calibrate", str(samples), "--model", "two-point", "--focal-length-mm", "5.2", "--near-mm", "70",
+                 "--far-mm", "250", "--out", str(tmp_path / "two.json")]) == 0
+    two = load_calibration(tmp_path / "two.json")
+    assert two.object_distance_mm(model.lens_position(250.0)) == pytest.approx(250.0, rel=1e-6)
+    units = tmp_path / "units.csv"
+    units.write_text("distance_mm,lens_position,unit\n" + "".join(f"{d},{p + off},{name}\n" for name, off in
+                                                                 (("a", 0.0), ("b", 9.0)) for d, p in rows))
+    assert main(["calibrate", str(units), "--model", "hyperbolic-one-step", "--out", str(tmp_path / "one.json")]) == 0
+    one = load_calibration(tmp_path / "one.json")
+    assert one.kind == "hyperbolic-one-step"
+    # without the unit column the one-step model has no per-unit reference: a one-line error
+    code = main(["calibrate", str(samples), "--model", "hyperbolic-one-step", "--out", str(tmp_path / "x.json")])
+    assert code == 1 and "unit" in capsys.readouterr().err
