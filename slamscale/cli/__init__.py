@@ -1,0 +1,187 @@
+"""The ``slamscale`` command: the composition root (this package is the only part of slamscale that may import
+``tracker``).
+
+Every command maps expected errors (bad input, malformed files) to one clear line on stderr and exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import textwrap
+from pathlib import Path
+from typing import Callable, Sequence
+
+from slamscale.cli._common import CliError
+from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
+from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
+from slamscale.errors import SlamScaleError
+
+log = logging.getLogger("slamscale")
+
+__all__ = ["CliError", "main"]
+
+def _add_common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("-v", "--verbose", action="count", default=0, help="log progress (-vv for debug)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    fmt = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(
+        prog="slamscale", formatter_class=fmt,
+        description="Metric scale for monocular AR maps from the camera's autofocus (depth from focus).",
+        epilog=textwrap.dedent("""\
+            examples:
+              slamscale demo                                  # simulated session end to end, report in ./slamscale-report
+              slamscale study                                 # the paper's N900 DFF study (quick preset)
+              slamscale calibrate samples.csv --model thin-lens-actuator --focal-length-mm 5.2 --out cal.json
+              slamscale dff SWEEP_DIR --calibration cal.json --roi 960,728,640,480
+              slamscale eval groundtruth.txt estimate.txt
+              slamscale simulate --trajectory groundtruth.txt --out session/
+              slamscale run session/ --mapping incremental --out report/
+              slamscale measure session/ --frame 40 --points 300,200,420,260
+            """),
+    )
+    _add_common(parser)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", formatter_class=fmt, help="run the built-in simulated demo and write a report",
+                       epilog="example:\n  slamscale demo --out slamscale-report")
+    p.add_argument("--out", type=Path, default=Path("slamscale-report"), help="report folder (default: %(default)s)")
+    p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default: %(default)s)")
+    p.add_argument("--duration-s", type=float, default=6.0, help="length of the simulated session")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    _add_common(p)
+
+    p = sub.add_parser("study", formatter_class=fmt, help="the reference paper's N900 DFF study in simulation",
+                       epilog="example:\n  slamscale study --out study/          # quick preset, ~30 s\n"
+                              "  slamscale study --full --out study/   # 4 phones x 20 reps x 14 distances, ~6 min")
+    p.add_argument("--full", action="store_true", help="the full study instead of the quick preset")
+    p.add_argument("--out", type=Path, default=None, help="also write the JSON and the figures into this folder")
+    p.add_argument("--no-progress", action="store_true")
+    _add_common(p)
+
+    p = sub.add_parser("calibrate", formatter_class=fmt, help="fit a lens-position model to distance samples",
+                       epilog="example:\n  slamscale calibrate samples.csv --model hyperbolic --out cal.json\n"
+                              "SAMPLES.csv has the columns distance_mm,lens_position.")
+    p.add_argument("samples", type=Path, help="CSV with columns distance_mm,lens_position")
+    p.add_argument("--model", required=True,
+                   help="two-point | hyperbolic | hyperbolic-one-step | linear-dioptre | thin-lens-actuator")
+    p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
+    p.add_argument("--focal-length-mm", type=float, default=None, help="focal length (thin-lens models)")
+    p.add_argument("--position-sigma", type=float, default=None,
+                   help="expected lens-position noise (sets the robust loss scale and the monotonicity tolerance)")
+    p.add_argument("--near-mm", type=float, default=None, help="two-point: the near calibration distance to use")
+    p.add_argument("--far-mm", type=float, default=None, help="two-point: the far calibration distance to use")
+    p.add_argument("--reference-mm", type=float, default=70.0,
+                   help="hyperbolic-one-step: the user calibration distance (default %(default)s mm); SAMPLES.csv then "
+                        "needs a column 'unit' naming each sample's camera, with samples of every unit at it")
+    _add_common(p)
+
+    p = sub.add_parser("dff", formatter_class=fmt, help="distance to the focused plane from a focus sweep",
+                       epilog="example:\n  slamscale dff sweep/ --calibration cal.json --roi 100,80,320,240\n"
+                              "SWEEP_DIR holds images and sweep.csv with the columns image,lens_position.")
+    p.add_argument("sweep_dir", type=Path)
+    p.add_argument("--calibration", type=Path, required=True, help="calibration JSON (slamscale calibrate)")
+    p.add_argument("--roi", default=None, help="focus region X,Y,W,H in pixels (default: the whole frame)")
+    p.add_argument("--method", default=None, help="focus measure (default: the library default)")
+    _add_common(p)
+
+    p = sub.add_parser("eval", formatter_class=fmt, help="compare an estimated trajectory with ground truth",
+                       epilog="example:\n  slamscale eval groundtruth.txt estimate.txt --align sim3")
+    p.add_argument("groundtruth", type=Path)
+    p.add_argument("estimate", type=Path)
+    p.add_argument("--align", choices=("sim3", "se3"), default="sim3")
+    p.add_argument("--max-difference-s", type=float, default=0.01, help="timestamp association tolerance")
+    p.add_argument("--json", type=Path, default=None, help="also write the result as JSON")
+    p.add_argument("--keep-duplicate-timestamps", action="store_true",
+                   help="keep the first pose of a repeated timestamp instead of failing")
+    _add_common(p)
+
+    p = sub.add_parser("simulate", formatter_class=fmt, help="render a simulated recorded AR session",
+                       epilog="example:\n  slamscale simulate --trajectory fr1_xyz_groundtruth.txt --out session/")
+    p.add_argument("--trajectory", default=None,
+                   help="TUM trajectory file (world_from_cam), or a generated one: orbit, rotation, planar, long")
+    p.add_argument("--module", default="n900", choices=("n900", "rpi3"), help="simulated camera module")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--duration-s", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true")
+    _add_common(p)
+
+    p = sub.add_parser("run", formatter_class=fmt, help="track, map and scale a recorded sequence",
+                       epilog="example:\n  slamscale run session/ --mapping batch --out report/")
+    p.add_argument("sequence", type=Path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--out", type=Path, default=Path("slamscale-report"))
+    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default="sweep",
+                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position")
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+                   help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
+                        "from the real depth map through this simulated camera module")
+    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: all)")
+    p.add_argument("--no-progress", action="store_true")
+    _add_common(p)
+
+    p = sub.add_parser("measure", formatter_class=fmt, help="Metre: metric distance between two image points",
+                       epilog="example:\n  slamscale measure session/ --frame 40 --points 300,200,420,260")
+    p.add_argument("sequence", type=Path)
+    p.add_argument("--frame", type=int, required=True)
+    p.add_argument("--points", required=True, help="X1,Y1,X2,Y2 in pixels of that frame")
+    p.add_argument("--follow", type=int, default=30, help="frames to follow the pair with pyramidal LK")
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+                   help="as for run: synthesize the focus reading from real depth")
+    p.add_argument("--json", type=Path, default=None, help="also write the measurements as JSON")
+    p.add_argument("--no-progress", action="store_true")
+    _add_common(p)
+    return parser
+
+
+# --- commands ---------------------------------------------------------------------------------------------------
+COMMANDS: dict[str, Callable] = {
+    "study": cmd_study,
+    "demo": cmd_demo,
+    "run": cmd_run,
+    "measure": cmd_measure,
+    "simulate": cmd_simulate,
+    "eval": cmd_eval,
+    "calibrate": cmd_calibrate,
+    "dff": cmd_dff,
+}
+
+
+def _configure_logging(verbosity: int) -> None:
+    level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    _configure_logging(args.verbose)
+    if args.command is None:
+        parser.print_help()
+        return 1
+    handler = COMMANDS.get(args.command)
+    if handler is None:
+        print(f"slamscale: error: the {args.command!r} command is not available yet", file=sys.stderr)
+        return 1
+    try:
+        return int(handler(args) or 0)
+    except SlamScaleError as exc:
+        print(f"slamscale {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        print(f"slamscale {args.command}: error: {exc.strerror or exc}: {exc.filename or ''}".rstrip(": "),
+              file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"slamscale {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,133 @@
+"""Commands that need only the slamscale library: calibrate, dff, eval, simulate, study."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from slamscale.cli._common import CliError
+from slamscale.errors import SlamScaleError
+
+
+def cmd_calibrate(args) -> int:
+    from slamscale import calibration
+
+    if args.model not in calibration.MODEL_NAMES:
+        raise CliError(f"unknown model {args.model!r}; choose one of {', '.join(calibration.MODEL_NAMES)}")
+    kwargs = {}
+    if args.model == "hyperbolic-one-step":
+        distances, positions, units = calibration.read_unit_samples_csv(args.samples)
+        kwargs["reference_distance_mm"] = args.reference_mm
+        kwargs["reference_positions"] = calibration.per_unit_reference_positions(
+            distances, positions, units, reference_distance_mm=args.reference_mm)
+    else:
+        distances, positions = calibration.read_samples_csv(args.samples)
+    if args.model == "two-point":
+        if args.near_mm is not None:
+            kwargs["near_distance_mm"] = args.near_mm
+        if args.far_mm is not None:
+            kwargs["far_distance_mm"] = args.far_mm
+    if args.focal_length_mm is not None:
+        kwargs["focal_length_mm"] = args.focal_length_mm
+    if args.position_sigma is not None:
+        kwargs["position_sigma"] = args.position_sigma
+    fit = calibration.fit_calibration(args.model, distances, positions, **kwargs)
+    calibration.save_calibration(fit.model, args.out)
+    print(fit.report())
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _parse_roi(text: str | None):
+    if text is None:
+        return None
+    from slamscale.focus import Roi
+
+    try:
+        return Roi.parse(text)
+    except SlamScaleError:
+        raise
+    except ValueError as exc:
+        raise CliError(f"--roi must be X,Y,W,H in pixels: {exc}") from None
+
+
+def cmd_dff(args) -> int:
+    from slamscale.calibration import load_calibration
+    from slamscale.dff import observation_from_sweep
+    from slamscale.sweep_io import read_sweep_dir
+
+    model = load_calibration(args.calibration)
+    recording = read_sweep_dir(args.sweep_dir)
+    roi = _parse_roi(args.roi)
+    if roi is not None:
+        h, w = recording.frames[0].shape[:2]
+        if roi.x < 0 or roi.y < 0 or roi.x + roi.width > w or roi.y + roi.height > h:
+            raise CliError(f"--roi {args.roi} lies outside the {w}x{h} frames")
+    if len(recording.frames) < 3:
+        obs = {"status": "rejected", "distance_mm": None, "sigma_mm": None,
+               "reason": f"a sweep needs at least 3 frames at distinct lens positions, got {len(recording.frames)}"}
+        print(json.dumps(obs))
+        return 0
+    observation = observation_from_sweep(
+        list(recording.frames), recording.lens_positions, model, roi=roi,
+        timestamps_s=recording.timestamps_s, method=args.method,
+    )
+    print(json.dumps(observation.to_dict()))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from slamscale.evaluation import format_table, run_eval
+    from slamscale.io_utils import write_json_atomic
+
+    result = run_eval(args.groundtruth, args.estimate, max_difference_s=args.max_difference_s, align=args.align,
+                      duplicates="keep_first" if args.keep_duplicate_timestamps else "error")
+    print(format_table(result))
+    if args.json is not None:
+        write_json_atomic(args.json, result.to_dict())
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from slamscale.sim.session import simulate_session
+
+    summary = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
+                               module=args.module, progress=not args.no_progress)
+    print(f"wrote {args.out}: {summary}")
+    return 0
+
+
+def cmd_study(args) -> int:
+    from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
+
+    config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
+    progress, close = None, (lambda: None)
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        state: dict = {}
+
+        def stage_bar(stage: str, done: int, total: int) -> None:
+            if state.get("stage") != stage:
+                if "bar" in state:
+                    state["bar"].close()
+                state["stage"], state["bar"] = stage, tqdm(total=total, desc=stage, leave=False, file=sys.stderr)
+            state["bar"].n = done
+            state["bar"].refresh()
+
+        progress = stage_bar
+        close = lambda: state["bar"].close() if "bar" in state else None  # noqa: E731
+    try:
+        result = run_dff_experiment(config, progress=progress)
+    finally:
+        close()
+    print(result.table())
+    if args.out is not None:
+        from slamscale.io_utils import write_json_atomic
+        from slamscale.plots import save_experiment_figures
+
+        write_json_atomic(Path(args.out) / "dff_study.json", result.to_dict())
+        paths = save_experiment_figures(result, args.out, "dff_study")
+        print(f"wrote {Path(args.out) / 'dff_study.json'} and {len(paths)} figures")
+    return 0
