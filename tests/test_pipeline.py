@@ -114,3 +114,17 @@ def test_cli_measure_bad_points_and_frame(capsys):
     assert "outside" in capsys.readouterr().err
     assert main(["measure", seq, "--frame", "15", "--points", "1,2,3,4", "--no-progress"]) == 1
     assert "metric" in capsys.readouterr().err  # no focus readings: no scale to measure with
+
+
+def test_static_euroc_invents_no_map_and_no_scale(tmp_path, capsys):
+    from slamscale.sequences import read_euroc
+
+    seq = read_euroc(shared_path("euroc_v101_static_95", "mav0"))
+    r = run_pipeline(seq, PipelineConfig())
+    assert r.init_frame is None and r.trajectory is None and len(r.points_world) == 0 and not r.is_metric
+    assert any("never initialised" in n for n in r.notes)
+    assert main(["run", str(shared_path("euroc_v101_static_95")), "--out", str(tmp_path / "rep"),
+                 "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "never initialised" in out and "up to scale" in out
+    assert not (tmp_path / "rep" / "trajectory.txt").exists()

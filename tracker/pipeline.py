@@ -297,6 +297,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         notes.append("no focus calibration for this sequence: no DFF observation, the map stays up to scale")
     synth_done = False
     times, n_tracked, init_frame, kf_count = [], 0, None, 0
+    init_reasons: dict[str, tuple[int, str]] = {}  # refusal status -> (frames, last reason)
     for i in range(n):
         image = sequence.image(i, grey=True, undistort=True)
         t = float(sequence.timestamps_s[i])
@@ -335,6 +336,9 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
             mapper.frame_poses[i] = (mapper.epoch, result.cam_from_world)
         mapper.expire(i + 1)
         times.append(result.timing_ms)
+        if result.init_status is not None and result.init_status.name != "OK":
+            count, _ = init_reasons.get(result.init_status.value, (0, ""))
+            init_reasons[result.init_status.value] = (count + 1, result.reason)
         if result.cam_from_world is not None:
             n_tracked += 1
             if init_frame is None:
@@ -344,6 +348,13 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         if progress is not None:
             progress(i + 1, n)
     mapper.expire(n + 1)
+    if init_frame is None:
+        if init_reasons:
+            status, (count, reason) = max(init_reasons.items(), key=lambda kv: kv[1][0])
+            why = f"{status} on {count} frames, e.g. {reason}"
+        else:
+            why = "no frame had enough features to start"
+        notes.append(f"the tracker never initialised a map ({why})")
 
     if config.mapping == "batch":
         state = inner.optimize()

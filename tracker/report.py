@@ -160,10 +160,13 @@ def plot_trajectory_xy(ax, estimate: Trajectory | None, groundtruth: Trajectory 
                 label="slamscale (metric, SE(3)-aligned)")
     elif estimate is not None:
         ax.plot(estimate.positions_m[:, 0], estimate.positions_m[:, 1], "r.-", ms=3, label="estimate")
+    else:
+        ax.text(0.5, 0.5, "no tracked trajectory", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(loc="best", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="best", fontsize=8)
     ax.set_title("trajectory (top view)")
 
 

@@ -29,7 +29,8 @@ def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str,
         close()
     summary = write_report(out, result, sequence.groundtruth, name or sequence.name)
     print(format_summary(summary))
-    print(f"report written to {out}/ (trajectory.txt, keyframes.txt, map.ply, summary.json, *.png)")
+    files = ", ".join(sorted(p.name for p in Path(out).iterdir()))
+    print(f"report written to {out}/ ({files})")
     return result
 
 
