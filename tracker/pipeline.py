@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -165,9 +165,9 @@ class _DffMapper:
         factor = float(np.median(zr / z[1]))
         spread = abs(float(np.median(z[2] / z[0])) - 1.0) / math.sqrt(12.0)
         obs = use.observation
-        corrected = _replace_obs(obs, distance_mm=obs.distance_mm * factor,
+        corrected = replace(obs, distance_mm=obs.distance_mm * factor,
                                  sigma_mm=math.hypot(obs.sigma_mm * factor, obs.distance_mm * factor * spread))
-        return _replace(use, observation=corrected, motion_correction=factor,
+        return replace(use, observation=corrected, motion_correction=factor,
                         how=f"{use.how}; x{factor:.4f} for the camera motion since the hunt")
 
     def add_keyframe(self, keyframe: KeyframeData, new_points=(), metric_observations=()) -> MapperState:
@@ -181,7 +181,7 @@ class _DffMapper:
             # the mapper's reading-level gate refused a reading: report it as such, not as used
             for k, done in enumerate(self.done):
                 if done.status == "used" and done.keyframe_id == rejection.keyframe_id:
-                    self.done[k] = _replace(done, status="rejected", reason=f"mapper gate: {rejection.reason}")
+                    self.done[k] = replace(done, status="rejected", reason=f"mapper gate: {rejection.reason}")
         poses = [state.cam_from_world[k] for k in sorted(state.cam_from_world)]
         centres = np.array([-T[:3, :3].T @ T[:3, 3] for T in poses]).reshape(-1, 3)
         self.history.append(ScaleSample(keyframe.timestamp_s, keyframe.keyframe_id, len(poses),
@@ -203,17 +203,17 @@ class _DffMapper:
                                     distance_mm=obs.distance_mm, sigma_mm=obs.sigma_mm, depth_of_field_mm=dof,
                                     min_points=self.min_points)
         if sel.observation is None:
-            self.done.append(_replace(use, keyframe_id=keyframe.keyframe_id, status="rejected",
+            self.done.append(replace(use, keyframe_id=keyframe.keyframe_id, status="rejected",
                                       reason=f"{sel.status.name.lower()}: {sel.reason}"))
             return []
-        self.done.append(_replace(use, keyframe_id=keyframe.keyframe_id, status="used",
+        self.done.append(replace(use, keyframe_id=keyframe.keyframe_id, status="used",
                                   n_points=len(sel.observation.point_ids)))
         return [sel.observation]
 
     def expire(self, before_frame: int) -> None:
         for frame in [f for f in self.pending if f < before_frame]:
             use = self.pending.pop(frame)
-            self.done.append(_replace(use, status="skipped", reason="the lock frame was not tracked (the map was "
+            self.done.append(replace(use, status="skipped", reason="the lock frame was not tracked (the map was "
                                       "not initialised yet or tracking was lost), so the reading has no pose"))
 
     def state(self) -> MapperState:
@@ -240,18 +240,6 @@ def _measured_frames(event, obs: DffObservation, frame_index: int) -> tuple[int,
     else:
         best = (n_hunt - 2) // 2
     return to_frame(0), to_frame(best), to_frame(n_hunt - 2)
-
-
-def _replace(use: DffUse, **kw) -> DffUse:
-    from dataclasses import replace
-
-    return replace(use, **kw)
-
-
-def _replace_obs(obs: DffObservation, **kw) -> DffObservation:
-    from dataclasses import replace
-
-    return replace(obs, **kw)
 
 
 def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibration=None, lens: ThinLens | None = None,
@@ -317,11 +305,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                         mapper.pending[i] = use
                         tracker.request_keyframe()
                     else:
-                        mapper.done.append(_replace(use, status="skipped", reason=(
+                        mapper.done.append(replace(use, status="skipped", reason=(
                             f"AF locked at frame {i} while the tracker was {tracker.state.value}: the reading has "
                             "no pose in the map")))
                 else:
-                    mapper.done.append(_replace(use, status="rejected", reason=obs.reason))
+                    mapper.done.append(replace(use, status="rejected", reason=obs.reason))
         if synth.enabled and not synth_done and tracker.state is TrackerState.TRACKING and kf_count > synth.keyframe:
             use = _synthetic_reading(sequence, i, camera, synth)
             if use is not None:
@@ -329,7 +317,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                     mapper.pending[i] = use
                     tracker.request_keyframe()
                 else:
-                    mapper.done.append(_replace(use, status="rejected", reason=use.observation.reason))
+                    mapper.done.append(replace(use, status="rejected", reason=use.observation.reason))
                 synth_done = True
         result = tracker.process(image, t)
         if result.cam_from_world is not None:
