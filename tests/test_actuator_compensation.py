@@ -104,11 +104,11 @@ def test_pitch_and_compensation_round_trip(tmp_path):
     seq = read_session(tmp_path / "a")
     assert [seq.pitch_deg(i) for i in range(3)] == [-55.25, None, 10.0]
     assert [seq.focus_fom(i) for i in range(3)] == [1.0, 2.0, None]
-    assert seq.actuator_compensation == comp
+    assert seq.focus_setup.compensation == comp
     assert (tmp_path / "a" / "frames.csv").read_text().splitlines()[0].endswith(",focus_fom,pitch_deg")
     _write(tmp_path / "b", [-30.0, -31.0])  # pitch without FoM
     seq = read_session(tmp_path / "b")
-    assert seq.pitch_deg(1) == -31.0 and seq.focus_fom(1) is None and seq.actuator_compensation is None
+    assert seq.pitch_deg(1) == -31.0 and seq.focus_fom(1) is None and seq.focus_setup.compensation is None
     assert (tmp_path / "b" / "frames.csv").read_text().splitlines()[0].endswith("af_state,pitch_deg")
     _write(tmp_path / "c", [None, None])  # neither: the five-column format, unchanged
     assert (tmp_path / "c" / "frames.csv").read_text().splitlines()[0].endswith("af_state")

@@ -228,8 +228,8 @@ def test_focus_fom_af_roi_and_calibration_round_trip(tmp_path, rng):
     seq = read_session(tmp_path / "s")
     assert [seq.focus_fom(i) for i in range(4)] == foms  # exact: written with repr
     assert (tmp_path / "s" / "frames.csv").read_text().splitlines()[0].endswith(",focus_fom")
-    assert seq.af_roi == Roi(16, 12, 32, 24)
-    model = seq.focus_calibration
+    assert seq.focus_setup.af_roi == Roi(16, 12, 32, 24)
+    model = seq.focus_setup.calibration
     assert model == LinearDioptreModel.fcam_n900()
     assert model.object_distance_mm(227 + 100) == pytest.approx(1000 / 3.15)
     assert seq.focus_truth is None
@@ -242,7 +242,7 @@ def test_old_sessions_without_af_fields_read_as_none(tmp_path, rng):
     text = (tmp_path / "s" / "frames.csv").read_text()
     assert text.splitlines()[0] == "index,timestamp_s,image,lens_position,af_state"  # unchanged format
     seq = read_session(tmp_path / "s")
-    assert seq.focus_fom(0) is None and seq.af_roi is None and seq.focus_calibration is None
+    assert seq.focus_fom(0) is None and seq.focus_setup.af_roi is None and seq.focus_setup.calibration is None
     assert seq.focus_truth is None
     meta = json.loads((tmp_path / "s" / "session.json").read_text())
     assert "af_roi" not in meta and "focus_calibration" not in meta

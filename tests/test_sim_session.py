@@ -101,13 +101,13 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     # AF statistics: a figure of merit every frame, the window, the unit's calibration and the focus truth
     foms = [seq.focus_fom(i) for i in range(len(seq))]
     assert all(f is not None and f > 0 for f in foms)
-    assert seq.af_roi == summary.af_roi and seq.af_roi.as_tuple() == (240, 180, 160, 120)
-    assert isinstance(seq.focus_calibration, ThinLensActuatorModel) and summary.focus_calibration == "per-unit"
+    assert seq.focus_setup.af_roi == summary.af_roi and seq.focus_setup.af_roi.as_tuple() == (240, 180, 160, 120)
+    assert isinstance(seq.focus_setup.calibration, ThinLensActuatorModel) and summary.focus_calibration == "per-unit"
     # the calibration measured the unit's hysteresis (3 units) and gravity sag (5 units per sin(pitch)); the sigma
     # is the model's residual after compensating them (the compensation's own sigma is added per reading)
-    assert seq.focus_calibration_sigma == pytest.approx(summary.focus_calibration_sigma)
-    assert 0.0 < seq.focus_calibration_sigma < 2.0
-    comp = seq.actuator_compensation
+    assert seq.focus_setup.calibration_sigma == pytest.approx(summary.focus_calibration_sigma)
+    assert 0.0 < seq.focus_setup.calibration_sigma < 2.0
+    comp = seq.focus_setup.compensation
     assert abs(comp.hysteresis_units - 3.0) < 1.0 and abs(comp.gravity_units_per_sin_pitch - 5.0) < 1.5
     # the IMU pitch: the ground truth's optical-axis elevation within a few 0.5-degree sigmas
     true_pitch = np.degrees(np.arcsin(seq.groundtruth_world_from_cam(30)[2, 2]))
@@ -121,7 +121,7 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     assert truth.frame_true_focus_distance_mm[k] == pytest.approx(summary.lock_true_focus_distance_mm[0])
     assert seq.focus(k).value == summary.lock_positions[0] and seq.focus(k).af_state is AfState.LOCKED
     # the centre distance agrees with the recorded depth map's median in the AF window
-    np.testing.assert_allclose(np.median(seq.af_roi.crop(seq.depth_m(30))) * 1000.0,
+    np.testing.assert_allclose(np.median(seq.focus_setup.af_roi.crop(seq.depth_m(30))) * 1000.0,
                                truth.frame_centre_distance_mm[30], rtol=0.01)
 
 
@@ -184,19 +184,19 @@ def test_published_and_per_unit_sessions_differ_only_in_the_calibration(tmp_path
     assert (tmp_path / "a" / "frames.csv").read_text() == (tmp_path / "b" / "frames.csv").read_text()
     assert a.lock_positions == b.lock_positions
     pub, unit = read_session(tmp_path / "a"), read_session(tmp_path / "b")
-    assert pub.focus_calibration == LinearDioptreModel.fcam_n900() and pub.focus_calibration_sigma is None
+    assert pub.focus_setup.calibration == LinearDioptreModel.fcam_n900() and pub.focus_setup.calibration_sigma is None
     # with the measured compensation (default) the sigma is the residual after it; the frames do not change
-    assert 0.0 < unit.focus_calibration_sigma < 2.0 and unit.actuator_compensation is not None
-    assert pub.actuator_compensation is None
+    assert 0.0 < unit.focus_setup.calibration_sigma < 2.0 and unit.focus_setup.compensation is not None
+    assert pub.focus_setup.compensation is None
     import dataclasses
     simulate_session(tmp_path / "c", trajectory=traj, seed=5,
                      config=dataclasses.replace(QUICK_UNIT_CAL, actuator_compensation=False))
     assert (tmp_path / "a" / "frames.csv").read_text() == (tmp_path / "c" / "frames.csv").read_text()
     upward = read_session(tmp_path / "c")
-    assert upward.actuator_compensation is None
+    assert upward.focus_setup.compensation is None
     # upward-only calibration, looking straight down (pitch -90): gravity adds its full 5 units to the 2 x 3
     # hysteresis bound
-    assert upward.focus_calibration_sigma == pytest.approx(math.hypot(6.0, 5.0), abs=0.5)
+    assert upward.focus_setup.calibration_sigma == pytest.approx(math.hypot(6.0, 5.0), abs=0.5)
 
 
 def _unit_truth_error(model, unit, distances_mm, f_mm=5.2):
@@ -263,8 +263,8 @@ def _tiny_session(path, **kw):
 def test_session_json_focus_calibration_sigma_round_trip_and_malformed(tmp_path):
     model = LinearDioptreModel.fcam_n900()
     seq = read_session(_tiny_session(tmp_path / "a", focus_calibration=model, focus_calibration_sigma=4.5))
-    assert seq.focus_calibration == model and seq.focus_calibration_sigma == 4.5
-    assert read_session(_tiny_session(tmp_path / "b", focus_calibration=model)).focus_calibration_sigma is None
+    assert seq.focus_setup.calibration == model and seq.focus_setup.calibration_sigma == 4.5
+    assert read_session(_tiny_session(tmp_path / "b", focus_calibration=model)).focus_setup.calibration_sigma is None
     with pytest.raises(InvalidInputError, match="needs a focus_calibration"):
         _tiny_session(tmp_path / "c", focus_calibration_sigma=1.0)
     with pytest.raises(InvalidInputError, match="focus_calibration_sigma"):

@@ -260,12 +260,13 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         lens = ThinLens(info.focal_length_mm, info.f_number)
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
+    setup = sequence.focus_setup
     calibration_sigma = compensation = None
     if calibration is None:
-        calibration = getattr(sequence, "focus_calibration", None)
-        calibration_sigma = getattr(sequence, "focus_calibration_sigma", None)
-        compensation = getattr(sequence, "actuator_compensation", None)  # the recorded model reads compensated
-    roi_px = _af_roi(sequence, camera)
+        calibration = setup.calibration
+        calibration_sigma = setup.calibration_sigma
+        compensation = setup.compensation  # the recorded model reads compensated positions
+    roi_px = _af_roi(setup.af_roi, camera)
     notes: list[str] = []
 
     if config.mapping == "batch":
@@ -365,12 +366,9 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     )
 
 
-def _af_roi(sequence, camera: PinholeCamera) -> tuple[float, float, float, float]:
-    roi = getattr(sequence, "af_roi", None)
+def _af_roi(roi, camera: PinholeCamera) -> tuple[float, float, float, float]:
     if roi is not None:
-        if hasattr(roi, "x"):
-            return (roi.x, roi.y, roi.width, roi.height)
-        return tuple(float(v) for v in roi)
+        return (roi.x, roi.y, roi.width, roi.height)
     w, h = camera.width_px, camera.height_px
     return (w * 0.375, h * 0.375, w * 0.25, h * 0.25)
 

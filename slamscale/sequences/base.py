@@ -17,12 +17,15 @@ import cv2
 import numpy as np
 
 from slamscale._validate import positive_float
+from slamscale.actuator_compensation import ActuatorCompensation
+from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import FocusReading
+from slamscale.focus import Roi
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.trajectory import Trajectory
 
-__all__ = ["LensInfo", "Sequence", "read_image_file"]
+__all__ = ["FocusSetup", "LensInfo", "Sequence", "read_image_file"]
 
 
 @dataclass(frozen=True)
@@ -51,6 +54,43 @@ class LensInfo:
             return cls(**data)
         except InvalidInputError as exc:
             raise DataFormatError(f"lens: {exc}", path) from None
+
+
+@dataclass(frozen=True)
+class FocusSetup:
+    """How a recording's focus readings become distances: part of every :class:`Sequence` (``focus_setup``).
+
+    calibration: the lens-position model of this camera unit (reading -> distance), or None when the recording
+    carries no usable one (then ``no_calibration_reason`` says why: no readings at all, or readings with no physical
+    unit such as Camera2 UNCALIBRATED focus distances, which need a ``slamscale calibrate`` of that phone);
+    calibration_sigma: the model's lens-position standard deviation in use, in the reading's unit (None: the
+    observation's default); compensation: the unit's measured hysteresis and gravity sag (the model then reads
+    compensated positions); af_roi: the autofocus window in frame pixels (None: the centre quarter).
+    """
+
+    calibration: LensPositionModel | None = None
+    calibration_sigma: float | None = None
+    compensation: ActuatorCompensation | None = None
+    af_roi: Roi | None = None
+    no_calibration_reason: str = "the recording has no focus readings"
+
+    def __post_init__(self) -> None:
+        if self.calibration is not None and not isinstance(self.calibration, LensPositionModel):
+            raise InvalidInputError(f"FocusSetup.calibration must be a slamscale.calibration model, got "
+                                    f"{type(self.calibration).__name__}")
+        if self.calibration_sigma is not None:
+            sigma = self.calibration_sigma
+            if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not sigma >= 0 or sigma == float("inf"):
+                raise InvalidInputError(f"FocusSetup.calibration_sigma must be a finite number >= 0, got {sigma!r}")
+        if self.compensation is not None and not isinstance(self.compensation, ActuatorCompensation):
+            raise InvalidInputError("FocusSetup.compensation must be an ActuatorCompensation, got "
+                                    f"{type(self.compensation).__name__}")
+        if self.af_roi is not None and not isinstance(self.af_roi, Roi):
+            raise InvalidInputError(f"FocusSetup.af_roi must be a slamscale.focus.Roi, got {type(self.af_roi).__name__}")
+
+    @property
+    def has_calibration(self) -> bool:
+        return self.calibration is not None
 
 
 def read_image_file(path: Path, grey: bool, index_file: Path | None = None, line: int | None = None) -> np.ndarray:
@@ -138,6 +178,11 @@ class Sequence(abc.ABC):
     @property
     def lens(self) -> LensInfo | None:
         return None
+
+    @property
+    def focus_setup(self) -> FocusSetup:
+        """How this recording's focus readings become distances (calibration, its sigma, compensation, AF window)."""
+        return FocusSetup()
 
     def groundtruth_world_from_cam(self, index: int, max_difference_s: float = 0.02) -> np.ndarray | None:
         """(4, 4) ground-truth world_from_cam nearest in time to frame ``index`` (within max_difference_s)."""

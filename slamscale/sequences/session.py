@@ -40,7 +40,7 @@ from slamscale.io_utils import write_json_atomic
 from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, check_focus_calibration_sigma,
                                                parse_actuator_compensation, parse_af_roi, parse_focus_calibration,
                                                parse_focus_calibration_sigma, read_focus_truth)
-from slamscale.sequences.base import LensInfo, Sequence, read_image_file
+from slamscale.sequences.base import FocusSetup, LensInfo, Sequence, read_image_file
 from slamscale.sequences.video import VideoSequence
 from slamscale.trajectory import Trajectory
 
@@ -268,13 +268,14 @@ class SessionSequence(Sequence):
             self.depth_scale = positive_float("depth_scale", meta["depth_scale"])
         except InvalidInputError as exc:
             raise DataFormatError(str(exc), meta_path) from None
-        self.af_roi: Roi | None = parse_af_roi(meta.get("af_roi"), self.camera, meta_path)
-        self.focus_calibration: LensPositionModel | None = parse_focus_calibration(meta.get("focus_calibration"),
-                                                                                   meta_path)
-        self.focus_calibration_sigma: float | None = parse_focus_calibration_sigma(
-            meta.get("focus_calibration_sigma"), self.focus_calibration, meta_path)
-        self.actuator_compensation: ActuatorCompensation | None = parse_actuator_compensation(
-            meta.get("actuator_compensation"), self.focus_calibration, meta_path)
+        calibration = parse_focus_calibration(meta.get("focus_calibration"), meta_path)
+        self._focus_setup = FocusSetup(
+            calibration=calibration,
+            calibration_sigma=parse_focus_calibration_sigma(meta.get("focus_calibration_sigma"), calibration,
+                                                            meta_path),
+            compensation=parse_actuator_compensation(meta.get("actuator_compensation"), calibration, meta_path),
+            af_roi=parse_af_roi(meta.get("af_roi"), self.camera, meta_path),
+            no_calibration_reason="session.json records no focus_calibration")
         self._video = None
         if meta["video"] is not None:
             self._video = VideoSequence(self.path / str(meta["video"]), self.camera)
@@ -407,6 +408,10 @@ class SessionSequence(Sequence):
     @property
     def lens(self) -> LensInfo | None:
         return self._lens
+
+    @property
+    def focus_setup(self) -> FocusSetup:
+        return self._focus_setup
 
 
 def read_session(path: str | Path) -> SessionSequence:
