@@ -22,6 +22,9 @@ from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
 from slamscale.sim.session import simulate_session
 from tracker.pipeline import PipelineConfig, run_pipeline
+from slamscale.online_dff import DffReadingStatus
+from tracker.local_mapping import BackendKind
+from tracker.mapping_worker import MappingMode
 from tracker.report import evaluate_result
 
 OUT = Path(__file__).resolve().parent / "results" / "pipeline_sessions.json"
@@ -38,9 +41,9 @@ def run(seeds: int, duration_s: float = 6.0) -> dict:
             seq = read_session(d)
             for mapping in ("incremental", "batch"):
                 t0 = time.perf_counter()
-                r = run_pipeline(seq, PipelineConfig(mapping=mapping))
+                r = run_pipeline(seq, PipelineConfig(mode=MappingMode.DETERMINISTIC).with_backend(BackendKind(mapping)))
                 ev = evaluate_result(r, seq.groundtruth)
-                used = [u for u in r.dff if u.status == "used"]
+                used = [u for u in r.dff if u.status is DffReadingStatus.USED]
                 rel_sigma = min(u.observation.relative_sigma for u in used) if used else None
                 rows.append({
                     "seed": seed, "mapping": mapping, "metric": r.is_metric,

@@ -309,17 +309,18 @@ def _run_online(cfg: SessionConfig, session: ExploringSession, dff_mode: str, ti
 
 def _run_batch(cfg: SessionConfig, session: ExploringSession, stream: list) -> tuple[dict, list[tuple[int, float]]]:
     """Batch LM on exactly the keyframe stream the online run produced (same initial values, points, DFF)."""
-    mapper = BatchMapper(session.camera, BatchMapperConfig(solve_every_n_keyframes=cfg.batch_solve_every,
+    mapper = BatchMapper(session.camera, BatchMapperConfig(local_window=0,  # every solve is a whole-graph LM
                                                            relative_error_tol=cfg.batch_relative_error_tol))
     curve, update_times, status, solved = [], [], "ok", False
     state = mapper.state()
     for n_added, (keyframe, new, metric) in enumerate(stream, start=1):
         was_metric = mapper.is_metric
         try:
-            state = mapper.add_keyframe(keyframe, new, metric)
-            solved = n_added % cfg.batch_solve_every == 0
-            if mapper.is_metric and not was_metric and not solved:
-                state, solved = mapper.optimize(), True  # solve right after the DFF initialisation
+            mapper.ingest(keyframe, new, metric)
+            # solve every batch_solve_every keyframes, and right after the DFF initialisation
+            solved = n_added % cfg.batch_solve_every == 0 or (mapper.is_metric and not was_metric)
+            if solved:
+                state = mapper.optimize()
         except RuntimeError as exc:
             status = f"mapper failed at keyframe {keyframe.keyframe_id}: {str(exc).strip().splitlines()[0]}"
             break

@@ -17,6 +17,9 @@ import numpy as np
 
 from slamscale.sequences import read_tum_rgbd
 from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from slamscale.online_dff import DffReadingStatus
+from tracker.local_mapping import BackendKind
+from tracker.mapping_worker import MappingMode
 from tracker.report import evaluate_result
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,9 +39,10 @@ def main(seeds: int = 20) -> dict:
         for seed in range(seeds):
             t0 = time.perf_counter()
             synth = SyntheticFocusConfig(enabled=True, seed=seed, lock_noise_units=noise)
-            result = run_pipeline(seq, PipelineConfig(mapping=mapping, synthetic_focus=synth))
+            config = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=synth)
+            result = run_pipeline(seq, config.with_backend(BackendKind(mapping)))
             ev = evaluate_result(result, seq.groundtruth)
-            used = [u for u in result.dff if u.status == "used"]
+            used = [u for u in result.dff if u.status is DffReadingStatus.USED]
             true_mm = None
             if used and "ROI depth " in used[0].how:
                 true_mm = float(used[0].how.split("ROI depth ")[1].split(" mm")[0])

@@ -26,6 +26,7 @@ from slamscale._validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
 from slamscale.focused_plane import DffMetricObservation
 from slamscale.scale import metres_from_mm
+from slamscale.stats import HUBER_K
 
 __all__ = [
     "DffMetricObservation",
@@ -36,6 +37,7 @@ __all__ = [
     "metres_from_mm",
     "metric_distance_between_pixels_m",
     "pose3_from_cam_from_world",
+    "reading_depth_factor",
     "robust_noise",
     "two_point_distance_error",
     "two_point_distance_factor",
@@ -60,7 +62,7 @@ def cam_from_world_from_pose3(world_from_cam: gtsam.Pose3) -> np.ndarray:
 _KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
 
 
-def robust_noise(sigma: float, dim: int = 1, robust: bool = True, robust_k: float = 1.345,
+def robust_noise(sigma: float, dim: int = 1, robust: bool = True, robust_k: float = HUBER_K,
                  kernel: str = "huber") -> gtsam.noiseModel.Base:
     """Isotropic Gaussian noise of ``sigma`` (same unit as the error), optionally wrapped in an m-estimator
     (``kernel`` "huber" or "cauchy", ``robust_k`` in sigmas) so that one wrong reading is down-weighted instead of
@@ -86,7 +88,7 @@ def focused_depth_error(world_from_cam: gtsam.Pose3, point_world: np.ndarray, de
 
 
 def focused_depth_factor(pose_key: int, point_key: int, depth_m: float, sigma_m: float, robust: bool = True,
-                         robust_k: float = 1.345, kernel: str = "huber") -> gtsam.CustomFactor:
+                         robust_k: float = HUBER_K, kernel: str = "huber") -> gtsam.CustomFactor:
     """Factor: the depth (camera z) of the Point3 at ``point_key`` seen from the Pose3 (world_from_cam) at
     ``pose_key`` equals ``depth_m`` with 1-sigma ``sigma_m``."""
     depth = positive_float("depth_m", depth_m)
@@ -112,7 +114,7 @@ def two_point_distance_error(point_a: np.ndarray, point_b: np.ndarray, distance_
 
 
 def two_point_distance_factor(point_key_a: int, point_key_b: int, distance_m: float, sigma_m: float,
-                              robust: bool = True, robust_k: float = 1.345, kernel: str = "huber") -> gtsam.CustomFactor:
+                              robust: bool = True, robust_k: float = HUBER_K, kernel: str = "huber") -> gtsam.CustomFactor:
     """Factor: the distance between two map points (Point3) equals ``distance_m`` with 1-sigma ``sigma_m``."""
     distance = positive_float("distance_m", distance_m)
 
@@ -144,7 +146,7 @@ def metric_distance_between_pixels_m(pixel_a: Sequence[float], pixel_b: Sequence
 
 def factors_for_observation(obs: DffMetricObservation, pose_key_fn: Callable[[int], int],
                             point_key_fn: Callable[[int], int], robust: bool = True,
-                            robust_k: float = 1.345, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+                            robust_k: float = HUBER_K, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
     """One ``focused_depth_factor`` per point of ``obs``, each with sigma = ``obs.factor_sigma_mm`` in metres: the DFF
     sigma (shared by the points, hence times sqrt(N)) combined with the point's possible deviation within the depth
     of field."""
@@ -159,7 +161,7 @@ def factors_for_observation(obs: DffMetricObservation, pose_key_fn: Callable[[in
 
 def two_point_factors_for_observation(obs: DffMetricObservation, point_key_fn: Callable[[int], int],
                                       pixel_sigma_px: float = 1.0, robust: bool = True,
-                                      robust_k: float = 1.345, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+                                      robust_k: float = HUBER_K, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
     """The paper's two-point form: one ``two_point_distance_factor`` per consecutive pair of points of ``obs``.
 
     Needs ``obs.pixels_px`` and ``obs.focal_length_px``. Sigma of each distance d: hypot(d * sigma_u / u,
@@ -181,3 +183,58 @@ def two_point_factors_for_observation(obs: DffMetricObservation, point_key_fn: C
         out.append(two_point_distance_factor(point_key_fn(obs.point_ids[i]), point_key_fn(obs.point_ids[i + 1]),
                                              d, sigma, robust, robust_k, kernel))
     return out
+
+
+def _sqrt_loss(e: np.ndarray, kernel: str | None, k: float) -> tuple[np.ndarray, np.ndarray]:
+    """(sign(e) sqrt(2 rho(e)), its derivative) per component of the whitened error e: least squares on this
+    vector minimises sum rho(e_i), the m-estimator cost (kernel None: rho = e^2 / 2, plain least squares)."""
+    if kernel is None:
+        return e, np.ones_like(e)
+    a = np.abs(e)
+    if kernel == "huber":
+        rho = np.where(a <= k, 0.5 * e * e, k * a - 0.5 * k * k)
+        drho_abs = np.where(a <= k, a, k)  # sign(e) rho'(e)
+    else:  # cauchy
+        rho = 0.5 * k * k * np.log1p((e / k) ** 2)
+        drho_abs = a / (1.0 + (e / k) ** 2)
+    s = np.sqrt(2.0 * rho)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        deriv = np.where(s > 1e-12, drho_abs / s, 1.0)
+    return np.sign(e) * s, deriv
+
+
+def reading_depth_factor(pose_key: int, point_keys: list[int], depth_m: float, sigma_m: float,
+                         kernel: str | None = "huber", robust_k: float = HUBER_K) -> gtsam.CustomFactor:
+    """One factor for all points of a DFF reading: the depth of each Point3 in the Pose3 (world_from_cam) equals
+    ``depth_m`` with 1-sigma ``sigma_m``, each point with its own m-estimator (``kernel`` "huber"/"cauchy"/None) in
+    square-root-loss form, so the cost is the same as one ``slamscale.factors.focused_depth_factor`` per point.
+
+    Why: GTSAM's optimisers hand every Python CustomFactor a copy of the whole Values, so N per-point factors cost
+    O(N * variables) per iteration; one factor per reading divides that by the number of points."""
+    if not (math.isfinite(depth_m) and depth_m > 0 and math.isfinite(sigma_m) and sigma_m > 0):
+        raise InvalidInputError(f"depth_m and sigma_m must be finite and > 0, got {depth_m}, {sigma_m}")
+    keys = [pose_key] + list(point_keys)
+    n = len(point_keys)
+
+    def error(this: gtsam.CustomFactor, values: gtsam.Values, jacobians) -> np.ndarray:
+        pose = values.atPose3(keys[0])
+        raw = np.empty(n)
+        jac_pose = np.empty((n, 6)) if jacobians is not None else None
+        jac_points = []
+        for i, key in enumerate(keys[1:]):
+            jac = [None, None] if jacobians is not None else None
+            raw[i] = focused_depth_error(pose, values.atPoint3(key), depth_m, jac)[0]
+            if jac is not None:
+                jac_pose[i] = jac[0][0]
+                jac_points.append(jac[1][0])
+        out, deriv = _sqrt_loss(raw / sigma_m, kernel, robust_k)
+        if jacobians is not None:
+            scale = deriv / sigma_m
+            jacobians[0] = jac_pose * scale[:, None]
+            for i in range(n):
+                block = np.zeros((n, 3))
+                block[i] = jac_points[i] * scale[i]
+                jacobians[i + 1] = block
+        return out
+
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(n), keys, error)

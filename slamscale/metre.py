@@ -20,6 +20,7 @@ import numpy as np
 from slamscale._validate import finite_array
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.stats import MAD_TO_STD
 
 
 class MeasureStatus(enum.Enum):
@@ -51,7 +52,7 @@ def _lift(camera, cam_from_world, points_world, pixel, radius_px, min_support):
         return None, int(near.sum()), math.nan
     depths = pc[near, 2]
     z = float(np.median(depths))
-    mad = float(np.median(np.abs(depths - z))) * 1.4826
+    mad = float(np.median(np.abs(depths - z))) * MAD_TO_STD
     z_sigma = mad / math.sqrt(near.sum())
     return camera.unproject(pixel.reshape(1, 2), z)[0], int(near.sum()), z_sigma
 

@@ -23,11 +23,10 @@ import numpy as np
 
 from slamscale._validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
+from slamscale.stats import HUBER_K, MAD_TO_STD, MEDIAN_EFFICIENCY
 
 logger = logging.getLogger(__name__)
 
-_MAD_TO_STD = 1.4826
-_MEDIAN_EFFICIENCY = 1.2533  # std of the median / (std / sqrt(n)) for a normal sample
 
 
 def metres_from_mm(distance_mm: float) -> float:
@@ -87,8 +86,8 @@ class ScaleObservation:
         d = np.asarray(self.depths_map)
         med = float(np.median(d))
         n = d.size
-        spread = _MAD_TO_STD * float(np.median(np.abs(d - med))) if n > 1 else 0.0
-        median_rel = _MEDIAN_EFFICIENCY * spread / (med * math.sqrt(n))
+        spread = MAD_TO_STD * float(np.median(np.abs(d - med))) if n > 1 else 0.0
+        median_rel = MEDIAN_EFFICIENCY * spread / (med * math.sqrt(n))
         return math.hypot(self.sigma_m / self.distance_m, median_rel)
 
 
@@ -97,7 +96,7 @@ class ScaleConfig:
     """min_points: per observation; huber_k and reject_sigma in units of each observation's sigma."""
 
     min_points: int = 2
-    huber_k: float = 1.345
+    huber_k: float = HUBER_K
     reject_sigma: float = 3.0
     max_iterations: int = 50
 

@@ -21,6 +21,7 @@ from scipy.signal import find_peaks
 
 from slamscale.errors import InvalidInputError
 from slamscale.focus import DEFAULT_FOCUS_MEASURE, FOCUS_MEASURES, Roi, focus_measure
+from slamscale.stats import MAD_TO_STD
 
 logger = logging.getLogger(__name__)
 
@@ -233,7 +234,7 @@ def _noise_sigma(values: np.ndarray) -> float:
     if len(values) < 4:
         return 0.0
     d2 = np.diff(values, 2)
-    return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
+    return float(MAD_TO_STD * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
 def _reject(status: PeakStatus, reason: str, curve: FocusCurve, config: PeakFitConfig,

@@ -1,4 +1,4 @@
-"""Tests for tracker.dff_gate: the per-reading DFF factor, the reading-level gate, the metric rescale."""
+"""Tests for slamscale.dff_gate, slamscale.factors.reading_depth_factor and tracker.mapping.rescaled_values: the per-reading DFF factor, the reading-level gate, the metric rescale."""
 
 from __future__ import annotations
 
@@ -8,7 +8,9 @@ import pytest
 
 from slamscale.factors import focused_depth_factor
 from slamscale.focused_plane import DffMetricObservation
-from tracker.dff_gate import DffReadingGate, implied_ratio_and_sigma, reading_depth_factor, rescaled_values
+from slamscale.dff_gate import DffReadingGate, implied_ratio_and_sigma
+from slamscale.factors import reading_depth_factor
+from tracker.mapping import rescaled_values
 
 X = gtsam.symbol("x", 0)
 

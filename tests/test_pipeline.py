@@ -9,7 +9,12 @@ import pytest
 from slamscale.cli import main
 from slamscale.sequences import read_tum_rgbd
 from tests.conftest import shared_path
+from slamscale.online_dff import DffReadingStatus
+from tracker.local_mapping import BackendKind
+from tracker.mapping_worker import MappingMode
 from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+
+DETERMINISTIC = PipelineConfig(mode=MappingMode.DETERMINISTIC)
 from tracker.report import evaluate_result, write_report
 
 
@@ -20,15 +25,16 @@ def tum():
 
 @pytest.fixture(scope="module")
 def metric_run(tum):
-    return run_pipeline(tum, PipelineConfig(synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
+    return run_pipeline(tum, PipelineConfig(mode=MappingMode.DETERMINISTIC,
+                                            synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
 
 
 def test_synthesized_dff_makes_the_real_map_metric(tum, metric_run):
     r = metric_run
     assert r.is_metric
-    used = [u for u in r.dff if u.status == "used"]
-    assert len(used) == 1 and used[0].n_points >= 3
-    assert "synthesized" in used[0].how and r.notes
+    used = [u for u in r.dff if u.status is DffReadingStatus.USED]
+    assert len(used) == 1 and used[0].n_points >= 3, r.dff
+    assert used[0].synthesized and r.notes
     ev = evaluate_result(r, tum.groundtruth)
     # loose correctness tier; the accuracy over many seeds is measured by benchmarks/tum_metric_scale.py
     assert abs(ev["scale_error"]) < 0.10
@@ -36,7 +42,7 @@ def test_synthesized_dff_makes_the_real_map_metric(tum, metric_run):
 
 
 def test_without_focus_the_map_stays_up_to_scale(tum):
-    r = run_pipeline(tum, PipelineConfig())
+    r = run_pipeline(tum, DETERMINISTIC)
     assert not r.is_metric
     assert any("up to scale" in n for n in r.notes)
     ev = evaluate_result(r, tum.groundtruth)
@@ -45,8 +51,8 @@ def test_without_focus_the_map_stays_up_to_scale(tum):
 
 
 def test_batch_and_incremental_agree_on_the_scale(tum, metric_run):
-    batch = run_pipeline(tum, PipelineConfig(mapping="batch",
-                                             synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
+    config = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1))
+    batch = run_pipeline(tum, config.with_backend(BackendKind.BATCH))
     assert batch.is_metric
     s_inc = evaluate_result(metric_run, tum.groundtruth)["sim3_scale"]
     s_batch = evaluate_result(batch, tum.groundtruth)["sim3_scale"]

@@ -8,10 +8,9 @@ import pytest
 
 from slamscale.errors import InvalidInputError
 from tracker.features import FeatureConfig, detect_features
-from tracker.interfaces import MapperState
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
 from tracker.klt import KltConfig, track
-from tracker.map import Map
+from tracker.map import TrackerMap
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose, pose_from_rvec
 
 K = np.array([[520.0, 0.0, 320.0], [0.0, 520.0, 240.0], [0.0, 0.0, 1.0]])
@@ -113,23 +112,26 @@ def test_keyframe_policy():
 
 
 # ---- map ------------------------------------------------------------------------------------------------------
-def test_map_bookkeeping_cull_and_adopt():
-    m = Map()
-    k0 = m.add_keyframe(0, 0.0, np.eye(4), np.zeros((4, 4), np.uint8), keep_images=1)
-    k1 = m.add_keyframe(3, 0.1, np.eye(4), np.zeros((4, 4), np.uint8), keep_images=1)
-    assert k0.image is None and k1.image is not None
-    p = m.add_point(np.array([0, 0, 1.0]), {0: (1.0, 2.0), 1: (3.0, 4.0)}, 1)
-    q = m.add_point(np.array([0, 1, 1.0]), {0: (5.0, 6.0)}, 0)
-    assert m.keyframes[0].observations[p.point_id] == (1.0, 2.0)
-    kf_ids, pids, px = m.observations()
-    assert len(pids) == 3
-    q.n_visible, q.n_inlier = 5, 1
-    p.n_visible, p.n_inlier = 5, 5
-    assert m.cull_points(0.6, 4) == [q.point_id]
-    assert q.point_id not in m.keyframes[0].observations
+def test_tracker_map_points_cull_and_updates():
+    m = TrackerMap(keep_images=1)
+    k0 = m.add_keyframe(0, 0.0, np.eye(4), np.zeros((4, 4), np.uint8))
+    k1 = m.add_keyframe(3, 0.1, np.eye(4), np.zeros((4, 4), np.uint8))
+    assert [k.keyframe_id for k in m.recent_keyframes()] == [k1]  # only the newest keeps its image
+    ids = m.new_ids(3)
+    assert ids.tolist() == [0, 1, 2] and m.new_ids(1).tolist() == [3]  # ids are never reused
+    m.set_points(ids[:2], np.array([[0, 0, 1.0], [0, 1, 1.0]]))
+    assert m.is_point(ids).tolist() == [True, True, False] and m.n_points == 2
+    assert np.isnan(m.positions(ids[2:])).all()
+    # point 1 is a PnP outlier 4 times out of 5: culled once seen 4 times, and never comes back
+    for inlier in (True, False, False, False):
+        culled = m.record_visibility(ids[:2], np.array([True, inlier]), 0.6, 4)
+    assert culled.tolist() == [1] and m.is_dead(ids).tolist() == [False, True, False] and m.n_points == 1
+    m.set_points([1], np.zeros((1, 3)))
+    assert not m.is_point([1])[0]
     new_pose = np.eye(4)
     new_pose[0, 3] = 0.5
-    m.adopt(MapperState({1: new_pose, 99: np.eye(4)}, {p.point_id: np.array([1.0, 2, 3]), 1234: np.zeros(3)}))
-    assert m.keyframes[1].cam_from_world[0, 3] == 0.5
-    np.testing.assert_allclose(m.points[p.point_id].position_world, [1, 2, 3])
-    assert m.add_point(np.zeros(3), {}, 0).point_id == 2  # ids are never reused
+    m.set_poses([k1, 99], np.stack([new_pose, np.eye(4)]))  # an unknown keyframe (another map) is ignored
+    assert m.pose(k1)[0, 3] == 0.5 and np.isnan(m.poses([99])).all()
+    pids, pos = m.points_array()
+    assert pids.tolist() == [0] and pos.shape == (1, 3)
+    assert k0 == 0 and m.keyframe_time(k1) == (3, 0.1)

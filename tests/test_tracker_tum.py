@@ -8,7 +8,8 @@ import pytest
 from _tum_helpers import associate, ate_rmse_sim3, camera_positions, load_frames, read_groundtruth
 from conftest import shared_path
 from slamscale.errors import InvalidInputError
-from tracker.interfaces import MapperState, NullMapper
+from tracker.local_mapping import BackendKind, LocalMappingConfig
+from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.tracker import FrameStatus, Tracker, TrackerState
 from tracker.triangulation import reprojection_px
 from tracker.two_view import InitStatus
@@ -63,17 +64,17 @@ def test_ate_below_1cm_after_sim3_alignment(run, tum):
 
 
 def test_map_is_consistent(run):
+    """The map points reproject onto the pixels the recent keyframes tracked them at."""
     tracker, _ = run
     m = tracker.map
-    kf_ids, pids, px = m.observations()
-    assert len(pids) > 200 and set(kf_ids) <= set(m.keyframes) and set(pids) <= set(m.points)
     errs = []
-    for k, p, xy in zip(kf_ids, pids, px):
-        e, _ = reprojection_px(tracker.camera.K, m.keyframes[k].cam_from_world,
-                               m.points[p].position_world[None], xy[None])
-        errs.append(e[0])
+    for kf in m.recent_keyframes():
+        alive = m.is_point(kf.point_ids)
+        e, _ = reprojection_px(tracker.camera.K, m.pose(kf.keyframe_id), m.positions(kf.point_ids[alive]),
+                               kf.points_px[alive])
+        errs.extend(e)
+    assert len(errs) > 200
     assert np.median(errs) < 1.0 and np.percentile(errs, 95) < 3.0
-    assert all(len(p.observations) >= 2 for p in m.points.values())
 
 
 def test_bad_frames_get_a_status_and_tracking_survives(tum):
@@ -125,34 +126,46 @@ def test_sudden_jump_is_lost_or_tracked_then_recovers(tum):
     assert tracker.process(frames[-2][1], frames[-1][0] + 0.63).state is TrackerState.TRACKING
 
 
-class RecordingMapper(NullMapper):
-    """A mapper that records the hand-off and 'optimises' by nudging every point, to check adoption."""
+class RecordingMapping(SynchronousMapping):
+    """The deterministic transport (no optimisation), recording the messages and updates that cross it."""
 
-    def __init__(self):
-        super().__init__()
-        self.calls = []
+    def __init__(self, camera):
+        super().__init__(MappingSpec(camera, LocalMappingConfig(backend=BackendKind.NONE)))
+        self.messages, self.updates = [], []
 
-    def add_keyframe(self, keyframe, new_points=(), metric_observations=()):
-        self.calls.append((keyframe, list(new_points)))
-        state = super().add_keyframe(keyframe, new_points, metric_observations)
-        self._points = {k: v + 1e-3 for k, v in self._points.items()}
-        return MapperState(state.cam_from_world, dict(self._points))
+    def submit(self, message):
+        self.messages.append(message)
+        super().submit(message)
+
+    def poll(self):
+        out = super().poll()
+        self.updates.extend(out)
+        return out
 
 
-def test_keyframes_and_points_go_to_the_mapper_and_come_back(tum):
+def test_keyframes_go_to_the_mapper_and_its_points_come_back(tum):
     folder, cam, frames = tum
-    mapper = RecordingMapper()
-    tracker = Tracker(cam, mapper=mapper)
+    mapping = RecordingMapping(cam)
+    tracker = Tracker(cam, mapping=mapping)
     for t, img in frames:
         tracker.process(img, t)
-    kf_ids = [kf.keyframe_id for kf, _ in mapper.calls]
-    assert kf_ids == sorted(tracker.map.keyframes) and len(kf_ids) >= 3
-    sent = [p.point_id for _, pts in mapper.calls for p in pts]
-    assert len(sent) == len(set(sent)) and set(tracker.map.points) <= set(sent)
-    for kf, _ in mapper.calls:  # every observation refers to a point the mapper already knows
-        assert set(kf.observations) <= set(sent)
-    pid = next(iter(tracker.map.points))
-    np.testing.assert_allclose(tracker.map.points[pid].position_world, mapper.state().points_world[pid])
+    kf_ids = [m.keyframe_id for m in mapping.messages]
+    assert kf_ids == tracker.map.keyframe_ids and len(kf_ids) >= 3
+    assert mapping.messages[0].reference_keyframe_id == -1 and mapping.messages[1].new_points_world is not None
+    for msg in mapping.messages[1:]:  # each keyframe is sent relative to a keyframe sent before it
+        assert msg.reference_keyframe_id in kf_ids[:kf_ids.index(msg.keyframe_id)]
+    made = {int(i) for u in mapping.updates for i in u.point_ids}
+    init_ids = set(mapping.messages[1].new_points_world[0].tolist())
+    pids, positions = tracker.map.points_array()
+    assert set(pids.tolist()) <= made | init_ids and len(made - init_ids) > 50  # the mapper triangulated new points
+    last = {}
+    for u in mapping.updates:
+        last.update(zip(u.point_ids.tolist(), u.points_world))
+    for pid, X in zip(pids.tolist(), positions):  # the tracker holds the mapper's latest positions
+        if pid in last:
+            np.testing.assert_allclose(X, last[pid])
+    versions = [u.version for u in mapping.updates]
+    assert versions == sorted(versions) and len(set(versions)) == len(versions)
 
 
 def test_distorted_camera_rejected(tum):

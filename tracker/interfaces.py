@@ -1,4 +1,4 @@
-"""The small interface between the tracker (front end) and a mapping back end.
+"""The small interface between the mapping logic and a GTSAM back end (``tracker.mapping``).
 
 Conventions: ``cam_from_world`` is a (4, 4) float64 rigid transform taking world points into the camera frame
 (OpenCV / pycolmap convention). Pixel observations are *undistorted* pixel coordinates (N, 2). Before slamscale
@@ -8,6 +8,7 @@ gives the map a metric scale, positions are in map units (the initialisation nor
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Mapping, Protocol, Sequence
 
 import numpy as np
@@ -15,7 +16,7 @@ import numpy as np
 
 @dataclass(frozen=True)
 class KeyframeData:
-    """A keyframe handed to the mapper: its initial pose and the map points it observes."""
+    """A keyframe handed to a back end: its initial pose and the map points it observes."""
 
     keyframe_id: int
     frame_index: int
@@ -26,7 +27,7 @@ class KeyframeData:
 
 @dataclass(frozen=True)
 class MapPointData:
-    """A map point created by the tracker (triangulated between keyframes)."""
+    """A new map point (triangulated between keyframes) with its initial position."""
 
     point_id: int
     position_world: np.ndarray  # (3,) float64, map units
@@ -34,17 +35,28 @@ class MapPointData:
     observations: Mapping[int, tuple[float, float]] = field(default_factory=dict)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MapperState:
-    """What a mapper returns after an update: optimised poses and points, and how long it took."""
+    """A back end's optimised poses and points as arrays: keyframe_ids (K,), poses (K, 4, 4) cam_from_world,
+    point_ids (P,), positions (P, 3); ``cam_from_world`` / ``points_world`` give them as id -> array mappings."""
 
-    cam_from_world: Mapping[int, np.ndarray]  # keyframe_id -> (4, 4)
-    points_world: Mapping[int, np.ndarray]  # point_id -> (3,)
+    keyframe_ids: np.ndarray
+    poses: np.ndarray
+    point_ids: np.ndarray
+    positions: np.ndarray
     update_time_s: float = 0.0
+
+    @cached_property
+    def cam_from_world(self) -> dict[int, np.ndarray]:
+        return {int(k): T for k, T in zip(self.keyframe_ids, self.poses)}
+
+    @cached_property
+    def points_world(self) -> dict[int, np.ndarray]:
+        return {int(p): X for p, X in zip(self.point_ids, self.positions)}
 
 
 class Mapper(Protocol):
-    """A mapping back end. The tracker calls ``add_keyframe`` for each new keyframe."""
+    """A mapping back end, fed keyframe by keyframe."""
 
     def add_keyframe(
         self,
@@ -54,20 +66,3 @@ class Mapper(Protocol):
     ) -> MapperState: ...
 
     def state(self) -> MapperState: ...
-
-
-class NullMapper:
-    """A mapper that keeps the tracker's own estimates unchanged (no optimisation)."""
-
-    def __init__(self) -> None:
-        self._poses: dict[int, np.ndarray] = {}
-        self._points: dict[int, np.ndarray] = {}
-
-    def add_keyframe(self, keyframe, new_points=(), metric_observations=()) -> MapperState:
-        self._poses[keyframe.keyframe_id] = np.asarray(keyframe.cam_from_world, dtype=np.float64)
-        for p in new_points:
-            self._points[p.point_id] = np.asarray(p.position_world, dtype=np.float64)
-        return self.state()
-
-    def state(self) -> MapperState:
-        return MapperState(dict(self._poses), dict(self._points))

@@ -1,39 +1,44 @@
-"""GTSAM mapping back ends: ``BatchMapper`` (Levenberg-Marquardt over everything) and ``IncrementalMapper`` (iSAM2).
+"""GTSAM mapping back ends: ``IncrementalMapper`` (iSAM2) and ``BatchMapper`` (Levenberg-Marquardt, local windows
+and periodic global solves).
 
-Both implement ``tracker.interfaces.Mapper``. The graph holds robust (Huber) projection factors
-(GenericProjectionFactorCal3_S2 on undistorted pixels) and DFF depth factors: the per-point depth error of
-``slamscale.factors.focused_depth_error``, one factor per reading with a per-point m-estimator
-(``tracker.dff_gate.reading_depth_factor``: same cost as one ``focused_depth_factor`` per point, far cheaper in GTSAM's
-optimisers, which copy the Values for every Python factor).
+Both implement ``tracker.interfaces.Mapper`` and take keyframes one at a time (``ingest``) and optimise when asked
+(``solve``), so several queued keyframes can go into one optimisation; ``add_keyframe`` is both. The graph holds
+robust (Huber) projection factors (GenericProjectionFactorCal3_S2 on undistorted pixels) and one DFF factor per
+reading (``slamscale.factors.reading_depth_factor``: a per-point m-estimator on the depth of each focused point).
 
 Gauge and scale. A prior on the first pose fixes the 6 rigid degrees of freedom; there is no other pose prior and
-no scale prior. The 7th gauge freedom (scale) is fixed by DFF depth factors only. Before the first DFF observation
-reaches the graph the problem is scale-free and therefore singular, so the graph holds a *baseline gauge factor*:
-the distance between the first two camera centres equals its initial value in map units. It is a pure gauge choice
-(it constrains only the null direction, so it biases nothing) and it is removed (iSAM2: ``removeFactorIndices``;
-batch: left out of the rebuilt graph) in the same update that adds the first DFF factor. From then on the scale of
+no scale prior. The 7th gauge freedom (scale) is fixed by DFF factors only. Before the first DFF reading reaches the
+graph the problem is scale-free and therefore singular, so the graph holds a *baseline gauge factor*: the distance
+between the first two camera centres equals its initial value in map units. It is a pure gauge choice (it constrains
+only the null direction, so it biases nothing). When the first DFF factors arrive, the initial values are rescaled
+by the readings' closed-form scale (``_metric_start``) and the graph is solved again without the baseline factor
+(iSAM2: a new ISAM2 built from every other factor, one batch step; batch: a global solve). From then on the scale of
 the map comes from DFF and nowhere else. ``is_metric`` tells which regime the map is in.
 
 Points enter the graph once ``min_observations_per_point`` keyframes observe them (a single view leaves the depth
-free). The Mapper protocol passes only the new keyframe's observations; a ``MapPointData`` that carries an
-``observations`` mapping (keyframe_id -> (x_px, y_px)) is also accepted, to pass the older keyframe's view of a newly
-triangulated point. DFF factors whose pose or point is not in the graph yet wait until they are.
-
-Local windowing (PTAM's local BA) is not needed with iSAM2: it only re-linearises variables whose update exceeds
-``relinearize_threshold`` and only re-eliminates the affected part of the Bayes tree, so the cost per keyframe stays
-local except when the scale changes (the first DFF observation moves every variable).
+free); their observations wait until then. DFF factors whose pose or point is not in the graph yet wait too.
 
 Reading-level consistency check: once the map is metric, each new DFF reading is compared with the current map
 before its factors enter the graph and rejected as a whole when its implied scale disagrees by more than
-``dff_consistency_k`` sigma (``tracker.dff_gate``; logged, listed in ``rejected_dff``, counted in ``MappingState``); the
-per-point Huber kernel only bounds each point's pull. The first DFF reading rescales the initial values before the
-first metric solve (``_metric_start``), so the solver does not have to move the whole map.
+``dff_consistency_k`` sigma (``slamscale.dff_gate``; listed in ``rejected_dff``).
+
+A back end that never crashes: GTSAM raises ``IndeterminantLinearSystemException`` (a RuntimeError in Python) when
+a variable is not constrained (a point seen along one ray, a keyframe that sees nothing). The update is then
+retried without that variable (a point: removed from the graph with its factors, listed in ``removed_point_ids``) or
+with it constrained (a pose: a weak prior at its current estimate), up to ``max_recoveries`` times per update; the
+graph is rebuilt from the factors kept on the Python side, because a failed ISAM2 update leaves ISAM2 inconsistent.
+
+Cost. iSAM2 re-linearises only variables that moved more than ``relinearize_threshold`` and re-eliminates only the
+affected cliques. Batch LM solves a local window (the last ``local_window`` keyframes and the points they see, the
+other keyframes that see those points held by strong priors, as ORB-SLAM's local mapping does) after each update
+and the whole graph every ``global_every_n_keyframes`` keyframes, when the map first turns metric and on ``finish``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
 import time
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -43,17 +48,20 @@ import numpy as np
 
 from slamscale._validate import positive_float
 from slamscale.camera import PinholeCamera
-from slamscale.errors import InvalidInputError
+from slamscale.dff_gate import DffRejection, DffReadingGate
+from slamscale.errors import InvalidInputError, SlamScaleError
 from slamscale.factors import (
     DffMetricObservation,
-    cam_from_world_from_pose3,
     metres_from_mm,
     pose3_from_cam_from_world,
+    reading_depth_factor,
 )
-from tracker.dff_gate import DffRejection, DffReadingGate, reading_depth_factor, rescaled_values
+from slamscale.stats import HUBER_K
 from tracker.interfaces import KeyframeData, MapperState, MapPointData
 
 logger = logging.getLogger(__name__)
+
+_X, _L = ord("x"), ord("l")
 
 
 def pose_key(keyframe_id: int) -> int:
@@ -64,15 +72,19 @@ def point_key(point_id: int) -> int:
     return gtsam.symbol("l", int(point_id))
 
 
+class MappingError(SlamScaleError):
+    """The back end could not recover from a degenerate system."""
+
+
 @dataclass(frozen=True)
 class MapperConfig:
     """Shared settings. Sigmas of the first-pose prior are in rad and map units; huber k in sigmas."""
 
     pixel_sigma_px: float = 1.0
-    projection_huber_k: float = 1.345
+    projection_huber_k: float = HUBER_K
     dff_robust: bool = True
     dff_kernel: str = "huber"
-    dff_robust_k: float = 1.345
+    dff_robust_k: float = HUBER_K
     first_pose_prior_sigma: float = 1e-6
     baseline_gauge_relative_sigma: float = 1e-3
     min_observations_per_point: int = 2
@@ -80,10 +92,13 @@ class MapperConfig:
     dff_consistency_k: float = 4.0
     dff_map_scale_rel_sigma: float = 0.02
     dff_max_consecutive_rejections: int = 3
+    max_recoveries: int = 20  # degenerate variables removed / constrained per update before giving up
+    recovery_pose_sigma: float = 0.05  # weak prior (rad and map units) on a pose found unconstrained
 
     def __post_init__(self) -> None:
         for name in ("pixel_sigma_px", "projection_huber_k", "dff_robust_k", "first_pose_prior_sigma",
-                     "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma"):
+                     "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma",
+                     "recovery_pose_sigma"):
             positive_float(name, getattr(self, name))
         if self.dff_kernel not in ("huber", "cauchy"):
             raise InvalidInputError(f"dff_kernel must be 'huber' or 'cauchy', got {self.dff_kernel!r}")
@@ -94,7 +109,7 @@ class MapperConfig:
                 f"dff_max_consecutive_rejections must be >= 1, got {self.dff_max_consecutive_rejections}")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class MappingState(MapperState):
     """MapperState plus the DFF bookkeeping of the GTSAM mappers."""
 
@@ -106,22 +121,30 @@ class MappingState(MapperState):
 
 @dataclass(frozen=True)
 class BatchMapperConfig:
+    """local_window: keyframes optimised after each update (0: the whole graph every time, the old behaviour);
+    global_every_n_keyframes: a whole-graph solve after this many new keyframes (0: only on finish / first DFF)."""
+
     mapper: MapperConfig = field(default_factory=MapperConfig)
     max_iterations: int = 100
+    local_max_iterations: int = 15
     relative_error_tol: float = 1e-9
     absolute_error_tol: float = 1e-12
     lambda_upper_bound: float = 1e12  # gtsam's default 1e5 can give up on the large move when DFF rescales the map
-    solve_every_n_keyframes: int = 1  # > 1: add_keyframe solves only every n-th keyframe (call optimize() at will)
+    local_window: int = 10
+    global_every_n_keyframes: int = 100
+    fixed_pose_sigma: float = 1e-6
 
     def __post_init__(self) -> None:
-        if int(self.solve_every_n_keyframes) < 1:
-            raise InvalidInputError(f"solve_every_n_keyframes must be >= 1, got {self.solve_every_n_keyframes}")
+        for name in ("local_window", "global_every_n_keyframes"):
+            if int(getattr(self, name)) < 0:
+                raise InvalidInputError(f"{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)
 class IncrementalMapperConfig:
     """relinearize_threshold: tangent-space magnitude above which iSAM2 re-linearises a variable;
-    extra_updates: additional iSAM2 iterations after each keyframe (more after the map turns metric)."""
+    relinearize_skip: check for re-linearisation every this many updates; extra_updates: additional iSAM2
+    iterations after each update (more after the map turns metric)."""
 
     mapper: MapperConfig = field(default_factory=MapperConfig)
     relinearize_threshold: float = 0.01
@@ -146,8 +169,54 @@ def baseline_gauge_factor(key_a: int, key_b: int, baseline: float, sigma: float)
     return gtsam.CustomFactor(gtsam.noiseModel.Isotropic.Sigma(1, sigma), [key_a, key_b], error)
 
 
+def rescaled_values(values: gtsam.Values, ratio: float, anchor_world: np.ndarray) -> gtsam.Values:
+    """``values`` (Pose3 world_from_cam under 'x' keys, Point3 otherwise) scaled by ``ratio`` about
+    ``anchor_world`` (3,): positions and camera centres move, rotations stay."""
+    anchor = np.asarray(anchor_world, dtype=np.float64)
+    out = gtsam.Values()
+    for key in values.keys():
+        if gtsam.Symbol(key).chr() == _X:
+            pose = values.atPose3(key)
+            out.insert(key, gtsam.Pose3(pose.rotation(), anchor + ratio * (pose.translation() - anchor)))
+        else:
+            out.insert(key, anchor + ratio * (np.asarray(values.atPoint3(key)) - anchor))
+    return out
+
+
+_NEAR_VARIABLE = re.compile(r"\(Symbol: ([a-zA-Z])(\d+)\)")
+
+
+def degenerate_variable(exc: BaseException) -> tuple[str, int] | None:
+    """('x' | 'l', id) of the variable GTSAM's IndeterminantLinearSystemException names, None for other errors."""
+    text = str(exc)
+    if "ndeterminant linear system" not in text and "ndeterminate linear system" not in text:
+        return None
+    m = _NEAR_VARIABLE.search(text)
+    return (m.group(1), int(m.group(2))) if m else None
+
+
+def values_state(values: gtsam.Values) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(keyframe_ids (K,), cam_from_world (K, 4, 4), point_ids (P,), points_world (P, 3)) of a Values holding Pose3
+    under 'x' and Point3 under 'l' keys, vectorised (gtsam.utilities.extract*)."""
+    keys = np.asarray(values.keys(), dtype=np.uint64)
+    chars = (keys >> np.uint64(56)).astype(np.int64)
+    index = (keys & np.uint64((1 << 56) - 1)).astype(np.int64)
+    kf_ids, pt_ids = index[chars == _X], index[chars == _L]
+    poses = np.zeros((len(kf_ids), 4, 4))
+    if len(kf_ids):
+        flat = gtsam.utilities.extractPose3(values)  # rows: R (row-major, 9) then t (3), world_from_cam, key order
+        R = flat[:, :9].reshape(-1, 3, 3)
+        t = flat[:, 9:]
+        poses[:, :3, :3] = np.swapaxes(R, 1, 2)
+        poses[:, :3, 3] = -np.einsum("nji,nj->ni", R, t)
+        poses[:, 3, 3] = 1.0
+    points = gtsam.utilities.extractPoint3(values).reshape(-1, 3) if len(pt_ids) else np.zeros((0, 3))
+    return kf_ids, poses, pt_ids, np.asarray(points, dtype=np.float64)
+
+
 class _MapperBase:
-    """Bookkeeping shared by both mappers: which variables are in the graph and which factors wait."""
+    """Bookkeeping shared by both mappers: which variables are in the graph, which factors wait, the gate and the
+    robust update."""
 
     def __init__(self, camera: PinholeCamera, config: MapperConfig) -> None:
         if not isinstance(camera, PinholeCamera):
@@ -160,21 +229,33 @@ class _MapperBase:
         self._pixel_noise = gtsam.noiseModel.Robust.Create(
             gtsam.noiseModel.mEstimator.Huber.Create(config.projection_huber_k), base)
         self._keyframe_order: list[int] = []
+        self._keyframe_set: set[int] = set()
         self._point_init: dict[int, np.ndarray] = {}
-        self._point_obs: dict[int, dict[int, tuple[float, float]]] = {}
+        self._waiting_obs: dict[int, dict[int, tuple[float, float]]] = {}  # points not in the graph yet
         self._points_in_graph: set[int] = set()
+        self._kf_points: dict[int, list[int]] = {}  # keyframe -> points it observes in the graph
+        # every factor in the graph (the gauge factors apart), kept to rebuild the graph after a degenerate update
+        self._factors: list[gtsam.NonlinearFactor | None] = []
+        self._point_factors: dict[int, list[int]] = {}  # point -> indices into _factors
+        self._pose_factors: dict[int, list[int]] = {}  # keyframe -> indices into _factors
+        self._dff_specs: dict[int, tuple[int, tuple[int, ...], float, float]] = {}  # factor index -> (kf, points, depth_m, sigma_m)
+        self._prior: gtsam.NonlinearFactor | None = None
+        self._baseline: gtsam.NonlinearFactor | None = None
         # (reading number, keyframe_id, point_id, depth_m, sigma_m) waiting for their pose / point to be in the graph
         self._pending_dff: list[tuple[int, int, int, float, float]] = []
         self._n_dff_factors = 0
-        self._baseline_added = False
         self._estimate = gtsam.Values()
         self._update_time_s = 0.0
         self._solved_metric = False  # a solve has included DFF factors: the current estimate is metric
         self._gate = DffReadingGate(config.dff_consistency_k, config.dff_map_scale_rel_sigma,
                                     config.dff_max_consecutive_rejections)
         self._n_accepted_readings = 0
-        self._flushed_dff: list[tuple[int, int, float]] = []  # (keyframe_id, point_id, depth_m) of the last ingest
+        self._flushed_dff: list[tuple[int, int, float]] = []  # (keyframe_id, point_id, depth_m) not yet solved
+        self._removed_points: list[int] = []  # dropped by a recovery, not yet reported
+        self._n_recoveries = 0
+        self._recoveries_this_solve = 0
 
+    # ---- properties -------------------------------------------------------------------------------------------
     @property
     def is_metric(self) -> bool:
         """True once at least one DFF factor is in the graph (the scale then comes from DFF only)."""
@@ -189,15 +270,49 @@ class _MapperBase:
         """The DFF readings rejected by the reading-level consistency check, in arrival order."""
         return self._gate.rejected
 
+    @property
+    def n_keyframes(self) -> int:
+        return len(self._keyframe_order)
+
+    @property
+    def n_points(self) -> int:
+        return len(self._points_in_graph)
+
+    @property
+    def n_recoveries(self) -> int:
+        """Degenerate variables removed or constrained so far."""
+        return self._n_recoveries
+
+    def take_removed_points(self) -> list[int]:
+        """Points removed from the graph by recoveries since the last call."""
+        out, self._removed_points = self._removed_points, []
+        return out
+
+    def has_keyframe(self, keyframe_id: int) -> bool:
+        return int(keyframe_id) in self._keyframe_set
+
+    def has_point(self, point_id: int) -> bool:
+        return int(point_id) in self._points_in_graph
+
+    # ---- values -----------------------------------------------------------------------------------------------
+    def _current_values(self) -> gtsam.Values:
+        return self._estimate
+
     def _point_value(self, pid: int, new_values: gtsam.Values) -> np.ndarray | None:
         for vals in (new_values, self._current_values()):
             if vals.exists(point_key(pid)):
                 return np.asarray(vals.atPoint3(point_key(pid)), dtype=np.float64)
         return self._point_init.get(pid)
 
+    def state(self) -> MappingState:
+        """Optimised poses (cam_from_world) and the points in the graph (points still waiting are not included)."""
+        kf_ids, poses, pt_ids, points = values_state(self._current_values())
+        return MappingState(kf_ids, poses, pt_ids, points, self._update_time_s, self.is_metric, self._n_dff_factors,
+                            self._n_accepted_readings, len(self._gate.rejected))
+
+    # ---- ingest -----------------------------------------------------------------------------------------------
     def _check_reading(self, o: DffMetricObservation, new_values: gtsam.Values) -> list[DffMetricObservation]:
-        """The reading-level gate (``tracker.dff_gate``), once the current estimate is metric. Returns the readings
-        to accept now."""
+        """The reading-level gate once the current estimate is metric. Returns the readings to accept now."""
         if not (self._cfg.dff_consistency_check and self._solved_metric):
             return [o]
         key = pose_key(o.keyframe_id)
@@ -219,68 +334,111 @@ class _MapperBase:
         return gtsam.GenericProjectionFactorCal3_S2(np.asarray(px, dtype=np.float64), self._pixel_noise,
                                                     pose_key(kf_id), point_key(pid), self._cal, False, False)
 
-    def _ingest(self, keyframe: KeyframeData, new_points: Sequence[MapPointData], metric_observations: Sequence[object]
-                ) -> tuple[list, gtsam.Values, list]:
-        """Returns (new non-gauge factors, new values, new DFF factors) for this keyframe."""
+    def _keep(self, factor: gtsam.NonlinearFactor, kf_id: int | None, pids: Sequence[int]) -> None:
+        index = len(self._factors)
+        self._factors.append(factor)
+        if kf_id is not None:
+            self._pose_factors.setdefault(int(kf_id), []).append(index)
+        for pid in pids:
+            self._point_factors.setdefault(int(pid), []).append(index)
+
+    def ingest(self, keyframe: KeyframeData, new_points: Sequence[MapPointData] = (),
+               metric_observations: Sequence[object] = ()) -> None:
+        """Take one keyframe in (no optimisation: ``solve`` does that)."""
         if not isinstance(keyframe, KeyframeData):
             raise InvalidInputError(f"keyframe must be a KeyframeData, got {type(keyframe).__name__}")
         kf = int(keyframe.keyframe_id)
-        if kf in self._keyframe_order:
+        if kf in self._keyframe_set:
             raise InvalidInputError(f"keyframe {kf} was already added")
         for o in metric_observations:
             if not isinstance(o, DffMetricObservation):
                 raise InvalidInputError(
                     f"metric_observations must be DffMetricObservation items (slamscale.focused_plane), got "
                     f"{type(o).__name__}")
-        factors: list = []
+        n_before = len(self._factors)
         values = gtsam.Values()
         values.insert(pose_key(kf), pose3_from_cam_from_world(keyframe.cam_from_world))
         if not self._keyframe_order:
             noise = gtsam.noiseModel.Isotropic.Sigma(6, self._cfg.first_pose_prior_sigma)
-            factors.append(gtsam.PriorFactorPose3(pose_key(kf), values.atPose3(pose_key(kf)), noise))
+            self._prior = gtsam.PriorFactorPose3(pose_key(kf), values.atPose3(pose_key(kf)), noise)
         self._keyframe_order.append(kf)
+        self._keyframe_set.add(kf)
         for p in new_points:
+            pid = int(p.point_id)
             pos = np.asarray(p.position_world, dtype=np.float64).reshape(3)
             if not np.all(np.isfinite(pos)):
-                raise InvalidInputError(f"map point {p.point_id} position is not finite: {pos}")
-            self._point_init.setdefault(int(p.point_id), pos)
-            for okf, px in (getattr(p, "observations", None) or {}).items():
-                if int(okf) in self._keyframe_order:
-                    self._point_obs.setdefault(int(p.point_id), {})[int(okf)] = tuple(px)
-        for pid, px in keyframe.observations.items():
-            self._point_obs.setdefault(int(pid), {})[kf] = (float(px[0]), float(px[1]))
-        touched = set(int(p) for p in keyframe.observations) | {int(p.point_id) for p in new_points}
-        for pid in sorted(touched):
-            obs = self._point_obs.get(pid, {})
+                raise InvalidInputError(f"map point {pid} position is not finite: {pos}")
             if pid in self._points_in_graph:
-                if kf in obs:
-                    factors.append(self._projection(kf, pid, obs[kf]))
-            elif pid in self._point_init and len(obs) >= self._cfg.min_observations_per_point:
+                continue
+            self._point_init.setdefault(pid, pos)
+            for okf, px in (p.observations or {}).items():
+                if int(okf) in self._keyframe_set:
+                    self._waiting_obs.setdefault(pid, {})[int(okf)] = (float(px[0]), float(px[1]))
+        seen: list[int] = []
+        for pid, px in keyframe.observations.items():
+            pid = int(pid)
+            xy = (float(px[0]), float(px[1]))
+            if pid in self._points_in_graph:
+                self._keep(self._projection(kf, pid, xy), kf, (pid,))
+                seen.append(pid)
+            else:
+                self._waiting_obs.setdefault(pid, {})[kf] = xy
+        touched = set(int(p) for p in keyframe.observations) | {int(p.point_id) for p in new_points}
+        for pid in sorted(touched - self._points_in_graph):
+            obs = self._waiting_obs.get(pid, {})
+            if pid in self._point_init and len(obs) >= self._cfg.min_observations_per_point:
                 self._points_in_graph.add(pid)
-                values.insert(point_key(pid), self._point_init[pid])
-                factors.extend(self._projection(okf, pid, px) for okf, px in obs.items())
+                values.insert(point_key(pid), self._point_init.pop(pid))
+                for okf, xy in self._waiting_obs.pop(pid).items():
+                    self._keep(self._projection(okf, pid, xy), okf, (pid,))
+                    self._kf_points.setdefault(okf, []).append(pid)
+        self._kf_points.setdefault(kf, []).extend(seen)
         accepted = [a for o in metric_observations for a in self._check_reading(o, values)]
         for o in accepted:
             self._n_accepted_readings += 1
             sigma_m = metres_from_mm(o.factor_sigma_mm)
             self._pending_dff.extend((self._n_accepted_readings, o.keyframe_id, pid, metres_from_mm(o.distance_mm),
                                       sigma_m) for pid in o.point_ids)
+        self._flush_dff()
+        self._new_values_from_ingest(values, n_before)
+
+    def _flush_dff(self) -> None:
+        """DFF items whose pose and point are in the graph become one factor per reading."""
         ready: dict[int, list] = {}
         still = []
-        self._flushed_dff = []
         for item in self._pending_dff:
-            reading, okf, pid, depth_m, sigma_m = item
-            if okf in self._keyframe_order and pid in self._points_in_graph:
+            _, okf, pid, depth_m, _ = item
+            if okf in self._keyframe_set and pid in self._points_in_graph:
                 self._flushed_dff.append((okf, pid, depth_m))
-                ready.setdefault(reading, []).append(item)
+                ready.setdefault(item[0], []).append(item)
             else:
                 still.append(item)
         self._pending_dff = still
-        kernel = self._cfg.dff_kernel if self._cfg.dff_robust else None
-        dff = [reading_depth_factor(pose_key(items[0][1]), [point_key(it[2]) for it in items], items[0][3],
-                                    items[0][4], kernel, self._cfg.dff_robust_k) for items in ready.values()]
-        return factors, values, dff
+        for items in ready.values():
+            self._add_dff_factor(items[0][1], tuple(it[2] for it in items), items[0][3], items[0][4])
+            self._n_dff_factors += 1
 
+    def _add_dff_factor(self, kf: int, pids: tuple[int, ...], depth_m: float, sigma_m: float) -> None:
+        kernel = self._cfg.dff_kernel if self._cfg.dff_robust else None
+        factor = reading_depth_factor(pose_key(kf), [point_key(p) for p in pids], depth_m, sigma_m, kernel,
+                                      self._cfg.dff_robust_k)
+        self._dff_specs[len(self._factors)] = (kf, pids, depth_m, sigma_m)
+        self._keep(factor, kf, pids)
+
+    def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
+        raise NotImplementedError
+
+    def add_keyframe(self, keyframe: KeyframeData, new_points: Sequence[MapPointData] = (),
+                     metric_observations: Sequence[object] = ()) -> MappingState:
+        """``ingest`` then ``solve``; returns the state."""
+        self.ingest(keyframe, new_points, metric_observations)
+        self.solve()
+        return self.state()
+
+    def solve(self) -> None:
+        raise NotImplementedError
+
+    # ---- gauge ------------------------------------------------------------------------------------------------
     def _metric_start(self, values: gtsam.Values) -> gtsam.Values:
         """``values`` rescaled about the first camera centre by the closed-form scale of the DFF factors just
         flushed (median of u / current depth), so that the first metric solve starts near its solution instead of
@@ -291,95 +449,191 @@ class _MapperBase:
                 z = float(values.atPose3(pose_key(kf)).transformTo(values.atPoint3(point_key(pid)))[2])
                 if z > 0:
                     ratios.append(depth_m / z)
+        self._flushed_dff = []
         if not ratios:
             return values
         ratio = float(np.median(ratios))
         logger.info("first DFF: rescaling the initial values by %.4f before the first metric solve", ratio)
         return rescaled_values(values, ratio, values.atPose3(pose_key(self._keyframe_order[0])).translation())
 
-    def _maybe_baseline(self, merged: gtsam.Values) -> gtsam.NonlinearFactor | None:
-        """The baseline gauge factor, once two poses exist and while the map is not metric."""
-        if self._baseline_added or self.is_metric or len(self._keyframe_order) < 2:
+    def _maybe_baseline(self, values: gtsam.Values) -> gtsam.NonlinearFactor | None:
+        """The baseline gauge factor, made once two poses exist and while the map is not metric."""
+        if self._baseline is not None or self.is_metric or len(self._keyframe_order) < 2:
             return None
         a, b = self._keyframe_order[0], self._keyframe_order[1]
-        pa, pb = merged.atPose3(pose_key(a)), merged.atPose3(pose_key(b))
+        pa, pb = values.atPose3(pose_key(a)), values.atPose3(pose_key(b))
         baseline = float(np.linalg.norm(pb.translation() - pa.translation()))
         if baseline <= 1e-12:
             raise InvalidInputError(f"keyframes {a} and {b} have the same camera centre: no baseline to fix the gauge")
-        self._baseline_added = True
-        return baseline_gauge_factor(pose_key(a), pose_key(b), baseline, baseline * self._cfg.baseline_gauge_relative_sigma)
+        self._baseline = baseline_gauge_factor(pose_key(a), pose_key(b), baseline,
+                                               baseline * self._cfg.baseline_gauge_relative_sigma)
+        return self._baseline
 
-    def _current_values(self) -> gtsam.Values:
-        return self._estimate
+    def _gauge_factors(self) -> list:
+        out = [self._prior] if self._prior is not None else []
+        if self._baseline is not None and not self.is_metric:
+            out.append(self._baseline)
+        return out
 
-    def state(self) -> MapperState:
-        """Optimised poses (cam_from_world) and the points in the graph (points still waiting are not included)."""
-        est = self._current_values()
-        poses = {kf: cam_from_world_from_pose3(est.atPose3(pose_key(kf))) for kf in self._keyframe_order
-                 if est.exists(pose_key(kf))}
-        points = {pid: np.asarray(est.atPoint3(point_key(pid)), dtype=np.float64)
-                  for pid in sorted(self._points_in_graph) if est.exists(point_key(pid))}
-        return MappingState(poses, points, self._update_time_s, self.is_metric, self._n_dff_factors,
-                            self._n_accepted_readings, len(self._gate.rejected))
+    # ---- recovery ---------------------------------------------------------------------------------------------
+    def _recover(self, exc: BaseException, values: gtsam.Values) -> gtsam.Values:
+        """Remove (point) or constrain (pose) the variable ``exc`` names; returns ``values`` without a removed point.
+        Raises MappingError when the error is not a degenerate system or recoveries are exhausted."""
+        bad = degenerate_variable(exc)
+        if bad is None:
+            raise exc
+        self._n_recoveries += 1
+        self._recoveries_this_solve += 1
+        if self._recoveries_this_solve > self._cfg.max_recoveries:
+            raise MappingError(f"the graph stays degenerate after {self._recoveries_this_solve} recoveries in one "
+                               f"update: {str(exc).splitlines()[0]} {bad[0]}{bad[1]}") from None
+        kind, ident = bad
+        if kind == "l" and ident in self._points_in_graph:
+            logger.warning("indeterminate system near point %d: removing it from the graph", ident)
+            self._remove_point(ident)
+            out = gtsam.Values()
+            for key in values.keys():
+                if key != point_key(ident):
+                    out.insert(key, values.atPose3(key) if gtsam.Symbol(key).chr() == _X else values.atPoint3(key))
+            return out
+        if kind == "x" and values.exists(pose_key(ident)):
+            logger.warning("indeterminate system near keyframe %d: constraining its pose with a weak prior", ident)
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, self._cfg.recovery_pose_sigma)
+            self._keep(gtsam.PriorFactorPose3(pose_key(ident), values.atPose3(pose_key(ident)), noise), ident, ())
+            return values
+        raise MappingError(f"indeterminate system near a variable that is not in the graph: {exc}") from None
+
+    def _remove_point(self, pid: int) -> None:
+        """Drop a point and its factors; a DFF factor over it is rebuilt over its other points."""
+        self._points_in_graph.discard(pid)
+        self._removed_points.append(pid)
+        for index in self._point_factors.pop(pid, []):
+            self._factors[index] = None
+            spec = self._dff_specs.pop(index, None)
+            if spec is not None:
+                kf, pids, depth_m, sigma_m = spec
+                rest = tuple(p for p in pids if p != pid and p in self._points_in_graph)
+                if rest:
+                    self._add_dff_factor(kf, rest, depth_m, sigma_m)
+                else:
+                    self._n_dff_factors -= 1
+
+    def _live_factors(self) -> list:
+        return [f for f in self._factors if f is not None]
 
 
 class BatchMapper(_MapperBase):
-    """Levenberg-Marquardt over all keyframes and points, re-run (warm-started) after each keyframe."""
+    """Levenberg-Marquardt: a local window after each update, the whole graph periodically and on ``finish``."""
 
     def __init__(self, camera: PinholeCamera, config: BatchMapperConfig = BatchMapperConfig()) -> None:
         super().__init__(camera, config.mapper)
         self._batch_cfg = config
-        self._factors: list = []
-        self._dff_factors: list = []
-        self._baseline: gtsam.NonlinearFactor | None = None
+        self._since_global = 0
+        self._need_global = False
         self.last_error: float = math.nan
 
-    def add_keyframe(self, keyframe: KeyframeData, new_points: Sequence[MapPointData] = (),
-                     metric_observations: Sequence[object] = ()) -> MapperState:
-        start = time.perf_counter()
-        factors, values, dff = self._ingest(keyframe, new_points, metric_observations)
-        first_metric = bool(dff) and not self.is_metric
-        self._factors.extend(factors)
-        self._dff_factors.extend(dff)
-        self._n_dff_factors += len(dff)
+    def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
         self._estimate.insert(values)
-        if first_metric:
+        if self.is_metric and not self._solved_metric and self._flushed_dff:
             self._estimate = self._metric_start(self._estimate)
-        baseline = self._maybe_baseline(self._estimate)
-        if baseline is not None:
-            self._baseline = baseline
-        n = int(self._batch_cfg.solve_every_n_keyframes)
-        if len(self._keyframe_order) >= 2 and len(self._keyframe_order) % n == 0:
-            self._solve()
-        self._update_time_s = time.perf_counter() - start
-        return self.state()
+            self._need_global = True
+        self._flushed_dff = []
+        self._maybe_baseline(self._estimate)
+        self._since_global += 1
 
-    def optimize(self) -> MapperState:
-        """A full Levenberg-Marquardt solve now (warm-started); ``update_time_s`` is its duration."""
+    def solve(self) -> None:
         start = time.perf_counter()
+        self._recoveries_this_solve = 0
         if len(self._keyframe_order) >= 2:
-            self._solve()
+            cfg = self._batch_cfg
+            every = int(cfg.global_every_n_keyframes)
+            if (self._need_global or int(cfg.local_window) == 0 or (every and self._since_global >= every)
+                    or len(self._keyframe_order) <= int(cfg.local_window) + 2):
+                self._solve_global()
+            else:
+                self._solve_local()
+        self._update_time_s = time.perf_counter() - start
+
+    def optimize(self) -> MappingState:
+        """A whole-graph solve now (warm-started); ``update_time_s`` is its duration."""
+        start = time.perf_counter()
+        self._recoveries_this_solve = 0
+        if len(self._keyframe_order) >= 2:
+            self._solve_global()
         self._update_time_s = time.perf_counter() - start
         return self.state()
 
-    def _solve(self) -> None:
-        graph = gtsam.NonlinearFactorGraph()
-        for f in self._factors + self._dff_factors:
-            graph.add(f)
-        if not self.is_metric and self._baseline is not None:
-            graph.add(self._baseline)
+    finish = optimize
+
+    def _params(self, iterations: int) -> gtsam.LevenbergMarquardtParams:
         params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(self._batch_cfg.max_iterations)
+        params.setMaxIterations(int(iterations))
         params.setRelativeErrorTol(self._batch_cfg.relative_error_tol)
         params.setAbsoluteErrorTol(self._batch_cfg.absolute_error_tol)
         params.setlambdaUpperBound(self._batch_cfg.lambda_upper_bound)
-        self._estimate = gtsam.LevenbergMarquardtOptimizer(graph, self._estimate, params).optimize()
-        self.last_error = graph.error(self._estimate)
+        return params
+
+    def _optimise(self, build, iterations: int) -> None:
+        """Run LM on the graph ``build()`` gives over ``self._estimate`` (sub)values, recovering from degenerate
+        variables; writes the result into ``self._estimate``."""
+        while True:
+            graph, values = build()
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(graph, values, self._params(iterations)).optimize()
+            except RuntimeError as exc:
+                self._estimate = self._recover(exc, self._estimate)
+                continue
+            self.last_error = graph.error(result)
+            self._estimate.update(result)
+            return
+
+    def _solve_global(self) -> None:
+        def build():
+            graph = gtsam.NonlinearFactorGraph()
+            for f in self._gauge_factors() + self._live_factors():
+                graph.add(f)
+            return graph, self._estimate
+        self._optimise(build, self._batch_cfg.max_iterations)
         self._solved_metric = self.is_metric
+        self._need_global = False
+        self._since_global = 0
+
+    def _solve_local(self) -> None:
+        window = self._keyframe_order[-int(self._batch_cfg.local_window):]
+        fixed_sigma = gtsam.noiseModel.Isotropic.Sigma(6, self._batch_cfg.fixed_pose_sigma)
+
+        def build():
+            local_points = {p for kf in window for p in self._kf_points.get(kf, ()) if p in self._points_in_graph}
+            index = sorted({i for p in local_points for i in self._point_factors.get(p, ())}
+                           | {i for kf in window for i in self._pose_factors.get(kf, ())})
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            poses: set[int] = set(window)
+            for i in index:
+                f = self._factors[i]
+                if f is None:
+                    continue
+                keys = list(f.keys())
+                if any(gtsam.Symbol(k).chr() == _L and gtsam.Symbol(k).index() not in local_points for k in keys):
+                    continue  # a DFF factor reaching outside the window's points
+                graph.add(f)
+                poses.update(gtsam.Symbol(k).index() for k in keys if gtsam.Symbol(k).chr() == _X)
+            for kf in poses:
+                values.insert(pose_key(kf), self._estimate.atPose3(pose_key(kf)))
+                if kf not in window:  # held where it is
+                    graph.add(gtsam.PriorFactorPose3(pose_key(kf), self._estimate.atPose3(pose_key(kf)), fixed_sigma))
+            for g in self._gauge_factors():
+                if all(values.exists(k) for k in g.keys()):
+                    graph.add(g)
+            for p in local_points:
+                values.insert(point_key(p), self._estimate.atPoint3(point_key(p)))
+            return graph, values
+        self._optimise(build, self._batch_cfg.local_max_iterations)
 
 
 class IncrementalMapper(_MapperBase):
-    """iSAM2, updated with each new keyframe; the baseline gauge factor is removed when DFF arrives."""
+    """iSAM2, updated once per ``solve`` with every keyframe ingested since; rebuilt (one batch step) when the map
+    first turns metric and after a degenerate update."""
 
     def __init__(self, camera: PinholeCamera, config: IncrementalMapperConfig = IncrementalMapperConfig()) -> None:
         super().__init__(camera, config.mapper)
@@ -389,59 +643,95 @@ class IncrementalMapper(_MapperBase):
         params.relinearizeSkip = int(config.relinearize_skip)
         self._isam_params = params
         self._isam = gtsam.ISAM2(params)
-        self._baseline_index: int | None = None
+        self._in_isam = 0  # factors of self._factors already in ISAM2 (they are appended in order)
+        self._baseline_in_isam = False
         self._pending_values = gtsam.Values()
-        self._pending_factors: list = []
 
     def _current_values(self) -> gtsam.Values:
         if self._estimate.size() == 0:
             return self._pending_values
         return self._estimate
 
-    def add_keyframe(self, keyframe: KeyframeData, new_points: Sequence[MapPointData] = (),
-                     metric_observations: Sequence[object] = ()) -> MapperState:
-        start = time.perf_counter()
-        factors, values, dff = self._ingest(keyframe, new_points, metric_observations)
-        self._pending_factors.extend(factors)
+    def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
         self._pending_values.insert(values)
-        if len(self._keyframe_order) < 2:  # one pose alone: nothing to solve yet, keep it for the first update
-            self._pending_factors.extend(dff)
-            self._n_dff_factors += len(dff)
+
+    def finish(self) -> MappingState:
+        return self.state()
+
+    def solve(self) -> None:
+        start = time.perf_counter()
+        self._recoveries_this_solve = 0
+        if len(self._keyframe_order) < 2 or (self._pending_values.size() == 0 and self._in_isam == len(self._factors)):
             self._update_time_s = time.perf_counter() - start
-            return self.state()
-        was_metric = self.is_metric and self._isam.size() > 0
-        self._n_dff_factors += len(dff)
+            return
+        first_metric = self.is_metric and not self._solved_metric
         merged = gtsam.Values(self._estimate)
         merged.insert(self._pending_values)
-        graph = gtsam.NonlinearFactorGraph()
-        for f in self._pending_factors + dff:
-            graph.add(f)
-        baseline = self._maybe_baseline(merged)
-        baseline_slot = None
-        if baseline is not None:
-            baseline_slot = graph.size()
-            graph.add(baseline)
-        if self.is_metric and not was_metric:
-            # restart iSAM2 from the rescaled values with every factor but the baseline gauge (one batch step)
-            old = self._isam.getFactorsUnsafe()
-            for i in range(old.size()):
-                f = old.at(i)
-                if f is not None and i != self._baseline_index:
-                    graph.add(f)
-            self._baseline_index = None
-            self._isam = gtsam.ISAM2(self._isam_params)
-            result = self._isam.update(graph, self._metric_start(merged))
-        else:
-            result = self._isam.update(graph, self._pending_values)
-        if baseline_slot is not None:
-            self._baseline_index = int(result.getNewFactorsIndices()[baseline_slot])
+        self._maybe_baseline(merged)
+        rebuild = first_metric or self._isam.size() == 0
+        values = self._metric_start(merged) if first_metric else merged
+        extra = self._inc_cfg.extra_updates_after_first_dff if first_metric else self._inc_cfg.extra_updates
+        while True:
+            try:
+                if rebuild:
+                    self._rebuild(values)
+                else:
+                    self._incremental_update()
+                for _ in range(int(extra)):
+                    self._isam.update()
+                self._estimate = self._isam.calculateEstimate()
+                break
+            except RuntimeError as exc:
+                values = self._recover(exc, values if rebuild else self._merged_after_failure())
+                self._pending_values = gtsam.Values()
+                rebuild = True
         self._pending_values = gtsam.Values()
-        self._pending_factors = []
-        extra = self._inc_cfg.extra_updates_after_first_dff if (self.is_metric and not was_metric) else \
-            self._inc_cfg.extra_updates
-        for _ in range(int(extra)):
-            self._isam.update()
-        self._estimate = self._isam.calculateEstimate()
         self._solved_metric = self.is_metric
+        self._flushed_dff = []
         self._update_time_s = time.perf_counter() - start
+
+    def _merged_after_failure(self) -> gtsam.Values:
+        merged = gtsam.Values(self._estimate)
+        merged.insert(self._pending_values)
+        return merged
+
+    def _incremental_update(self) -> None:
+        graph = gtsam.NonlinearFactorGraph()
+        for f in self._factors[self._in_isam:]:
+            if f is not None:
+                graph.add(f)
+        if self._baseline is not None and not self._baseline_in_isam and not self.is_metric:
+            graph.add(self._baseline)
+        self._isam.update(graph, self._pending_values)
+        self._in_isam = len(self._factors)
+        self._baseline_in_isam = self._baseline_in_isam or (self._baseline is not None and not self.is_metric)
+
+    def _rebuild(self, values: gtsam.Values) -> None:
+        """A new ISAM2 from every live factor (the baseline gauge only while not metric) and ``values``."""
+        graph = gtsam.NonlinearFactorGraph()
+        for f in self._gauge_factors() + self._live_factors():
+            graph.add(f)
+        isam = gtsam.ISAM2(self._isam_params)
+        isam.update(graph, values)
+        self._isam = isam
+        self._in_isam = len(self._factors)
+        self._baseline_in_isam = not self.is_metric and self._baseline is not None
+
+
+class NoOptimisationMapper(_MapperBase):
+    """Keeps the initial estimates as they are (no GTSAM solve): for the tracker alone, and after a mapper failure."""
+
+    def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
+        self._estimate.insert(values)
+        self._flushed_dff = []
+        self._factors = [None] * len(self._factors)  # nothing is ever solved: keep no factors
+
+    def solve(self) -> None:
+        self._update_time_s = 0.0
+
+    def finish(self) -> MappingState:
         return self.state()
+
+    @property
+    def is_metric(self) -> bool:
+        return False

@@ -14,6 +14,7 @@ import numpy as np
 
 from slamscale.errors import SlamScaleError
 from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
+from slamscale.online_dff import DffReadingStatus
 from slamscale.trajectory import Trajectory
 from tracker.pipeline import PipelineResult
 
@@ -36,39 +37,49 @@ def evaluate_result(result: PipelineResult, groundtruth: Trajectory | None) -> d
     }
 
 
-def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None) -> list[dict]:
-    """Per keyframe update: the Sim(3) scale of the keyframe centres so far against the ground truth."""
+LOCAL_SCALE_WINDOW_S = 10.0
+
+
+def _sim3_scale(centres: np.ndarray, gt_centres: np.ndarray) -> float | None:
+    if len(centres) < 3 or np.linalg.norm(gt_centres - gt_centres.mean(0)) < 1e-6:
+        return None
+    try:
+        _, _, s = umeyama_alignment(centres, gt_centres, with_scale=True)
+    except SlamScaleError:  # degenerate geometry (e.g. collinear keyframes): no sample
+        return None
+    return float(s)
+
+
+def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None,
+                    local_window_s: float = LOCAL_SCALE_WINDOW_S) -> list[dict]:
+    """Per sample of the map (``result.scale_history``, metric samples only): the Sim(3) scale error of all the
+    keyframe centres so far against the ground truth (``scale_error``), and of the keyframes of the last
+    ``local_window_s`` seconds only (``local_scale_error``: the scale of the map where the camera is now).
+    Sim(3) scale s maps the estimate onto the truth: error s - 1 (+0.05: the estimate is 5 % too small)."""
     if groundtruth is None:
         return []
     from slamscale.sequences.base import nearest_indices
 
     out = []
-    kf_times = {}
-    if result.keyframes is not None:
-        for t in result.keyframes.timestamps_s:
-            kf_times[len(kf_times)] = float(t)
     for sample in result.scale_history:
-        k = len(sample.centres_world)
-        if k < 3 or not sample.is_metric:
+        if not sample.is_metric or len(sample.centres_world) < 3:
             continue
-        times = np.array([kf_times.get(i, math.nan) for i in range(k)])
-        if not np.all(np.isfinite(times)):
+        idx = nearest_indices(groundtruth.timestamps_s, sample.keyframe_times_s)
+        close = np.abs(groundtruth.timestamps_s[idx] - sample.keyframe_times_s) <= 0.05
+        gt_c, est_c, times = groundtruth.positions_m[idx][close], sample.centres_world[close], sample.keyframe_times_s[close]
+        s_all = _sim3_scale(est_c, gt_c)
+        if s_all is None:
             continue
-        idx = nearest_indices(groundtruth.timestamps_s, times)
-        gt_c = groundtruth.positions_m[idx]
-        if np.linalg.norm(gt_c - gt_c.mean(0)) < 1e-6:
-            continue
-        try:
-            _, _, s = umeyama_alignment(sample.centres_world, gt_c, with_scale=True)
-        except SlamScaleError:  # degenerate early geometry (e.g. collinear keyframes): skip the sample
-            continue
-        out.append({"timestamp_s": sample.timestamp_s, "n_keyframes": k, "scale_error": float(s - 1.0)})
+        recent = times >= sample.timestamp_s - local_window_s
+        s_local = _sim3_scale(est_c[recent], gt_c[recent])
+        out.append({"timestamp_s": sample.timestamp_s, "n_keyframes": int(len(est_c)), "scale_error": s_all - 1.0,
+                    "local_scale_error": None if s_local is None else s_local - 1.0})
     return out
 
 
 def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history: list[dict], sequence_name: str) -> dict:
     times = result.frame_times_ms[np.isfinite(result.frame_times_ms)] if len(result.frame_times_ms) else np.zeros(1)
-    used = [u for u in result.dff if u.status == "used"]
+    used = [u for u in result.dff if u.status is DffReadingStatus.USED]
     return {
         "sequence": sequence_name,
         "frames": result.n_frames,
@@ -76,12 +87,15 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
         "initialised_at_frame": result.init_frame,
         "keyframes": 0 if result.keyframes is None else len(result.keyframes),
         "map_points": int(len(result.points_world)),
-        "mapping": result.mapping,
+        "mapping": result.mapping.value,
+        "mapping_mode": result.mode.value,
+        "mapping_status": result.mapping_stats.status.value,
         "metric": result.is_metric,
         "scale_source": [
             {
                 "frame": u.frame_index,
-                "status": u.status,
+                "status": u.status.value,
+                "synthesized": u.synthesized,
                 "how": u.how,
                 "source": u.observation.source.value,
                 "motion_correction": u.motion_correction,
@@ -100,6 +114,7 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             "total_s": result.elapsed_s,
             "tracking_median_ms": float(np.median(times)),
             "tracking_p95_ms": float(np.percentile(times, 95)),
+            "tracking_max_ms": float(np.max(times)),
         },
         "notes": list(result.notes),
     }
@@ -118,7 +133,7 @@ def format_summary(summary: dict) -> str:
     for s in summary["scale_source"]:
         if s["status"] == "used":
             how = "focus sweep peak" if s["source"] == "sweep" else "AF-lock position"
-            if "synthesized" in s["how"]:
+            if s["synthesized"]:
                 how += ", synthesized from real depth"
             if abs(s["motion_correction"] - 1.0) > 1e-6:
                 how += f", x{s['motion_correction']:.3f} for camera motion"
@@ -176,7 +191,7 @@ def plot_focus_curve(ax, result: PipelineResult) -> None:
     if not uses:
         ax.text(0.5, 0.5, "no recorded focus curve", ha="center", va="center", transform=ax.transAxes)
         return
-    use = next((u for u in uses if u.status == "used"), uses[0])
+    use = next((u for u in uses if u.status is DffReadingStatus.USED), uses[0])
     pos, fom = np.asarray(use.curve[0]), np.asarray(use.curve[1])
     order = np.argsort(pos)
     ax.plot(pos[order], fom[order], "o-", ms=4, label=f"AF hunt ending at frame {use.frame_index} (raw positions)")
@@ -220,7 +235,7 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
     history = scale_over_time(result, groundtruth)
     summary = summary_dict(result, evaluation, history, sequence_name)
     dff_times = tuple(u.observation.timestamp_s for u in result.dff
-                      if u.status == "used" and u.observation.timestamp_s is not None)
+                      if u.status is DffReadingStatus.USED and u.observation.timestamp_s is not None)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     try:

@@ -1,18 +1,28 @@
-"""A PTAM-style monocular tracker: two-view initialisation, KLT tracking, PnP, keyframes, triangulation.
+"""A PTAM-style monocular tracker: two-view initialisation, KLT tracking, PnP, keyframes; mapping runs elsewhere.
 
 State machine: WAITING (no reference frame) -> INITIALISING (tracking from a reference frame until the two-view
 initialisation accepts) -> TRACKING <-> LOST (re-localisation against recent keyframes; after
 ``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is dropped and initialisation restarts).
 
+The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
+transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
+:class:`tracker.messages.MapUpdate` s are applied at the start of the next frames, as they arrive. New map points
+come only from the mapper (it triangulates the candidate tracks); the two-view initialisation's points are the
+tracker's own. With the deterministic transport every keyframe is mapped before the next frame.
+
 Images must be undistorted (H, W) uint8 grey frames of the camera's size; poses are (4, 4) cam_from_world in map
-units (median depth 1 at initialisation). Bad frames (blank, wrong size, non-increasing timestamp) are skipped with
-a ``FrameStatus`` and never change the tracker's state.
+units (median depth 1 at initialisation) until the mapper makes the map metric. Bad frames (blank, wrong size,
+non-increasing timestamp) are skipped with a ``FrameStatus`` and never change the tracker's state.
+
+Trajectory: each tracked frame is stored relative to its reference keyframe (and the map unit it was tracked in),
+so the final trajectory follows the optimised keyframes: ``trajectory()``.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import dataclass
 from enum import Enum
 
@@ -21,13 +31,17 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.geometry import camera_centre, invert_rigid, scale_translation
+from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
-from tracker.interfaces import KeyframeData, Mapper, MapPointData, NullMapper
 from tracker.keyframes import KeyframeConfig, decide_keyframe
 from tracker.klt import KltConfig, track
-from tracker.map import Map
+from tracker.local_mapping import BackendKind, LocalMappingConfig
+from tracker.map import TrackerMap
+from tracker.mapping_worker import MappingSpec, SynchronousMapping
+from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose
-from tracker.triangulation import TriangulationConfig, camera_centre, parallax_deg, triangulate
+from tracker.triangulation import TriangulationConfig, parallax_deg
 from tracker.tracks import Tracks
 from tracker.two_view import InitStatus, TwoViewConfig, TwoViewModel, initialise_two_view
 
@@ -51,7 +65,11 @@ class FrameStatus(Enum):
 
 @dataclass(frozen=True)
 class TrackingConfig:
-    """State-machine thresholds."""
+    """State-machine thresholds.
+
+    max_keyframes_in_flight: keyframes sent to the mapper and not yet taken in, above which the keyframe policy
+    waits (PTAM: no new keyframe while the map maker's queue is full); a requested keyframe (a DFF reading) and a
+    tracking emergency (fewer than ``min_map_points`` x 2 points tracked) do not wait."""
 
     min_map_points: int = 30  # tracked map-point inliers below which the frame is LOST
     max_init_frames: int = 30  # the initialisation reference is replaced after this many frames
@@ -61,6 +79,8 @@ class TrackingConfig:
     max_motion_gap_s: float = 0.2  # the constant-velocity model is not trusted across longer gaps
     cull_min_inlier_ratio: float = 0.6
     cull_min_visible: int = 4
+    max_keyframes_in_flight: int = 2
+    recent_frames: int = 240  # frame poses kept for the DFF hunt-to-keyframe motion correction
 
 
 @dataclass(frozen=True)
@@ -76,7 +96,9 @@ class TrackerConfig:
 
 @dataclass(frozen=True)
 class FrameResult:
-    """What happened to one frame. cam_from_world (4, 4) is None unless the frame was tracked."""
+    """What happened to one frame. cam_from_world (4, 4) is None unless the frame was tracked; timing_ms is the
+    tracking latency (map updates applied, tracking, the keyframe message sent); map_updates: how many mapper
+    updates were applied during this frame."""
 
     frame_index: int
     timestamp_s: float
@@ -90,70 +112,174 @@ class FrameResult:
     init_status: InitStatus | None
     timing_ms: float
     init_model: TwoViewModel | None = None  # the two-view model chosen when this frame initialised the map
+    map_updates: int = 0
+
+
+@dataclass(frozen=True)
+class MappingStats:
+    """What the tracker saw of the mapper."""
+
+    keyframes_sent: int
+    updates_applied: int
+    max_keyframes_merged: int
+    keyframes_deferred: int
+    status: MapperStatus
+    reason: str
+    solve_times_s: tuple[float, ...]
+
+
+def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
+    return SynchronousMapping(MappingSpec(camera.without_distortion(), LocalMappingConfig(backend=BackendKind.NONE)))
 
 
 class Tracker:
-    """Monocular tracker. ``process`` one undistorted grey frame at a time; ``map`` and ``trajectory()`` expose
-    the result. Keyframes (with their new points) go to ``mapper``, whose optimised state is adopted."""
+    """Monocular tracker. ``process`` one undistorted grey frame at a time; ``finish`` at the end (waits for the
+    mapper's last update); ``trajectory()`` and ``map`` expose the result.
 
-    def __init__(self, camera: PinholeCamera, config: TrackerConfig = TrackerConfig(),
-                 mapper: Mapper | None = None) -> None:
+    mapping: the mapping transport (``tracker.mapping_worker``: SynchronousMapping or ProcessMapping); None: an
+    in-process mapper without optimisation (triangulation only)."""
+
+    def __init__(self, camera: PinholeCamera, config: TrackerConfig = TrackerConfig(), mapping=None) -> None:
         if camera.has_distortion:
             raise InvalidInputError("Tracker needs undistorted frames: undistort them (cv2.undistort) and pass "
                                     "camera.without_distortion()")
         self.camera, self.config = camera, config
-        self.mapper: Mapper = mapper if mapper is not None else NullMapper()
+        self._mapping = mapping if mapping is not None else _no_optimisation(camera)
         self._K = camera.K
-        self.map = Map()
+        self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
         self._state = TrackerState.WAITING
         self._frame_index = -1
         self._last_input_ts: float | None = None
-        self._prev_pyr: list | None = None
+        self._prev_img: np.ndarray | None = None
         self._prev_ts = 0.0
         self._tracks = Tracks.empty()
-        self._trajectory: list[tuple[float, int, np.ndarray]] = []  # (t, keyframe_id, cam_from_keyframe)
         self._last_pose = np.eye(4)
         self._velocity: np.ndarray | None = None  # cam_now_from_cam_previous
         self._kf_id, self._kf_frame, self._kf_ts, self._n_at_kf = -1, 0, 0.0, 0
-        self._ref: tuple | None = None  # (frame_index, t, image, reference pixels (N, 2))
+        self._ref: tuple | None = None  # (frame_index, t, image) of the initialisation reference
         self._lost_frames = 0
+        self._requested: list[DffReading] = []
         self._keyframe_requested = False
+        self._culled: list[np.ndarray] = []
+        # trajectory of the current map: per tracked frame (t, reference keyframe, cam_from_reference, unit epoch)
+        self._traj: list[tuple[float, int, np.ndarray, int]] = []
+        self._recent: deque = deque(maxlen=max(1, config.tracking.recent_frames))  # (frame, kf, rel, epoch)
+        self._unit_scale = [1.0]  # cumulative unit scale of each epoch of the current map
+        self._version = 0  # last MapUpdate applied
+        self._sent_keyframes: deque[int] = deque()
+        self._mapper_done_kf = -1
+        self.is_metric = False
+        self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
+        self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
+        self._solve_times: list[float] = []
+        self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
 
-    def request_keyframe(self) -> None:
-        """Make the next successfully tracked frame a keyframe (e.g. the frame of an autofocus lock, so that its
-        DFF observation refers to a pose in the map)."""
+    def request_keyframe(self, reading: DffReading | None = None) -> None:
+        """Make the next successfully tracked frame a keyframe (the frame of an autofocus lock, so that its DFF
+        reading refers to a pose in the map); ``reading`` goes to the mapper with that keyframe."""
         self._keyframe_requested = True
+        if reading is not None:
+            self._requested.append(reading)
 
     @property
     def state(self) -> TrackerState:
         return self._state
+
+    @property
+    def mapping_stats(self) -> MappingStats:
+        return MappingStats(self._n_sent, self._n_applied, self._max_merged, self._n_deferred, self._mapper_status,
+                            self._mapper_reason, tuple(self._solve_times))
 
     # ---- public -----------------------------------------------------------------------------------------------
     def process(self, image_grey: np.ndarray, timestamp_s: float) -> FrameResult:
         """Track one frame: image_grey (H, W) uint8 undistorted, timestamp_s strictly increasing."""
         t0 = time.perf_counter()
         self._frame_index += 1
+        n_updates = self._apply_updates(self._mapping.poll())
         img, status, reason = self._check_input(image_grey, timestamp_s)
         if status is not FrameStatus.OK:
             logger.info("frame %d skipped: %s", self._frame_index, reason)
             return self._result(float(timestamp_s) if np.isfinite(timestamp_s) else float("nan"), t0,
-                                frame_status=status, reason=reason)
+                                frame_status=status, reason=reason, map_updates=n_updates)
         ts = float(timestamp_s)
-        pyr = img  # the previous frame, which KLT tracks from
         handler = {TrackerState.WAITING: self._wait, TrackerState.INITIALISING: self._initialise,
                    TrackerState.TRACKING: self._track, TrackerState.LOST: self._relocalise}[self._state]
-        out = handler(img, pyr, ts)
-        self._prev_pyr, self._prev_ts = pyr, ts
-        return self._result(ts, t0, **out)
+        out = handler(img, ts)
+        self._prev_img, self._prev_ts = img, ts
+        return self._result(ts, t0, map_updates=n_updates, **out)
+
+    def finish(self) -> None:
+        """End of the sequence: every remaining mapper update (the batch mapper's final solve among them) applied."""
+        self._apply_updates(self._mapping.finish())
+        for reading in self._requested:
+            self._skip(reading, "the sequence ended before a keyframe could be made at the reading's frame")
+        self._requested = []
+
+    def close(self) -> None:
+        self._mapping.close()
 
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
         """Tracked frames of the current map: timestamps_s (N,), cam_from_world (N, 4, 4) (keyframe-relative poses
         composed with the keyframes' current, possibly optimised, poses)."""
-        if not self._trajectory:
+        if not self._traj:
             return np.zeros(0), np.zeros((0, 4, 4))
-        ts = np.array([t for t, _, _ in self._trajectory])
-        poses = np.stack([rel @ self.map.keyframes[k].cam_from_world for _, k, rel in self._trajectory])
-        return ts, poses
+        ts = np.array([e[0] for e in self._traj])
+        kfs = np.array([e[1] for e in self._traj], dtype=np.int64)
+        rel = np.stack([e[2] for e in self._traj])
+        ratio = self._unit_scale[-1] / np.array([self._unit_scale[e[3]] for e in self._traj])
+        rel[:, :3, 3] *= ratio[:, None]
+        return ts, rel @ self.map.poses(kfs)
+
+    # ---- map updates ------------------------------------------------------------------------------------------
+    def _apply_updates(self, updates: list[MapUpdate]) -> int:
+        for u in updates:
+            self._apply(u)
+        return len(updates)
+
+    def _apply(self, u: MapUpdate) -> None:
+        if u.status is not MapperStatus.OK:
+            logger.error("%s; tracking goes on without optimisation", u.reason)
+            self._mapper_status, self._mapper_reason = u.status, u.reason
+            self._mapping.close()
+            self._mapping = _no_optimisation(self.camera)
+            return
+        for r in u.dff:
+            self.dff_records[r.frame_index] = r
+        if u.generation != self.map.generation:
+            return
+        self._n_applied += 1
+        self._max_merged = max(self._max_merged, u.n_keyframes_merged)
+        if u.n_keyframes_merged:
+            self._solve_times.append(u.solve_time_s)
+        self._mapper_done_kf = max(self._mapper_done_kf, u.keyframes_done)
+        while self._sent_keyframes and self._sent_keyframes[0] <= self._mapper_done_kf:
+            self._sent_keyframes.popleft()
+        tracking = self._kf_id >= 0 and self._state in (TrackerState.TRACKING, TrackerState.LOST)
+        rel = self._last_pose @ invert_rigid(self.map.pose(self._kf_id)) if tracking else None
+        # keyframes the mapper has not taken in yet follow its correction of the last one it has (a chain
+        # relative to it), so that the tracker's map stays in one frame and one unit
+        anchor = u.keyframes_done
+        newer = [k for k in self.map.keyframe_ids if k > anchor]
+        newer_rel = self.map.poses(newer) @ invert_rigid(self.map.pose(anchor)) if newer and anchor >= 0 else None
+        self.map.set_poses(u.keyframe_ids, u.cam_from_world)
+        if u.unit_change != 1.0:
+            logger.info("map rescaled by %.4g (update %d)", u.unit_change, u.version)
+            self._unit_scale.append(self._unit_scale[-1] * u.unit_change)
+            if self._velocity is not None:
+                self._velocity = scale_translation(self._velocity, u.unit_change)
+            if rel is not None:
+                rel = scale_translation(rel, u.unit_change)
+            if newer_rel is not None:
+                newer_rel = scale_translation(newer_rel, u.unit_change)
+        if newer_rel is not None:
+            self.map.set_poses(newer, newer_rel @ self.map.pose(anchor))
+        self.map.kill(u.removed_point_ids)
+        self.map.kill(u.rejected_track_ids)
+        self.map.set_points(u.point_ids, u.points_world)
+        if rel is not None:
+            self._last_pose = rel @ self.map.pose(self._kf_id)
+        self._version = u.version
+        self.is_metric = u.is_metric
 
     # ---- input --------------------------------------------------------------------------------------------------
     def _check_input(self, image, timestamp_s) -> tuple[np.ndarray | None, FrameStatus, str]:
@@ -184,54 +310,56 @@ class Tracker:
         return np.ascontiguousarray(image), FrameStatus.OK, ""
 
     def _result(self, ts, t0, frame_status=FrameStatus.OK, reason="", pose=None, n_tracked=0, n_inliers=0,
-                keyframe=False, init_status=None, init_model=None) -> FrameResult:
+                keyframe=False, init_status=None, init_model=None, map_updates=0) -> FrameResult:
         return FrameResult(self._frame_index, ts, self._state, frame_status, reason,
                            None if pose is None else pose.copy(), int(n_tracked), int(n_inliers), bool(keyframe),
-                           init_status, (time.perf_counter() - t0) * 1e3, init_model)
+                           init_status, (time.perf_counter() - t0) * 1e3, init_model, map_updates)
 
     # ---- initialisation -----------------------------------------------------------------------------------------
-    def _wait(self, img, pyr, ts) -> dict:
+    def _wait(self, img, ts) -> dict:
         pts = detect_features(img, self.config.features)
         if len(pts) < self.config.two_view.min_tracks:
             self._state = TrackerState.WAITING
             return dict(reason=f"{len(pts)} features, need {self.config.two_view.min_tracks} to start")
-        self._ref = (self._frame_index, ts, img, pts)
-        self._tracks = Tracks.new(pts, origin_keyframe=-1)
+        self._ref = (self._frame_index, ts, img)
+        self._tracks = Tracks.new(pts, self.map.new_ids(len(pts)))
         self._state = TrackerState.INITIALISING
         return dict(reason="reference frame set", n_tracked=len(pts))
 
-    def _initialise(self, img, pyr, ts) -> dict:
-        r = track(self._prev_pyr, pyr, self._tracks.px, self.config.klt)
+    def _initialise(self, img, ts) -> dict:
+        r = track(self._prev_img, img, self._tracks.px, self.config.klt)
         self._tracks = self._tracks.moved(r.points_px).select(r.ok)
-        ref_px = self._tracks.origin_px
         cfg = self.config.two_view
-        if len(ref_px) < cfg.min_tracks:
-            out = self._wait(img, pyr, ts)
+        if len(self._tracks) < cfg.min_tracks:
+            out = self._wait(img, ts)
             return dict(out, init_status=InitStatus.TOO_FEW_TRACKS, reason="tracks lost; new reference frame")
+        ref_px = self._tracks.origin_px
         res = initialise_two_view(ref_px, self._tracks.px, self._K, cfg, seed=self._frame_index)
         if res.status is not InitStatus.OK:
             if self._frame_index - self._ref[0] >= self.config.tracking.max_init_frames:
-                self._wait(img, pyr, ts)
+                self._wait(img, ts)
             return dict(init_status=res.status, reason=res.reason, n_tracked=len(ref_px))
-        ref_index, ref_ts, ref_img, _ = self._ref
-        keep = self.config.tracking.relocalisation_keyframes
-        kf0 = self.map.add_keyframe(ref_index, ref_ts, np.eye(4), ref_img, keep)
-        kf1 = self.map.add_keyframe(self._frame_index, ts, res.cam2_from_cam1, img, keep)
-        good = np.flatnonzero(res.good)
-        pids = [self.map.add_point(res.points_world[i], {kf0.keyframe_id: tuple(ref_px[i]),
-                                                         kf1.keyframe_id: tuple(self._tracks.px[i])},
-                                   kf0.keyframe_id).point_id for i in good]
-        self._tracks = self._tracks.select(res.good).with_points(np.array(pids, dtype=int))
-        self._trajectory = [(ref_ts, kf0.keyframe_id, np.eye(4)), (ts, kf1.keyframe_id, np.eye(4))]
-        self._send_keyframe(kf0.keyframe_id, [self.map.points[p] for p in pids])
-        self._add_candidates(img, kf1.keyframe_id)
-        self._send_keyframe(kf1.keyframe_id, [])
+        ref_index, ref_ts, ref_img = self._ref
+        self._tracks = self._tracks.select(res.good)
+        ids = self._tracks.track_id
+        kf0 = self.map.add_keyframe(ref_index, ref_ts, np.eye(4), ref_img)
+        kf1 = self.map.add_keyframe(self._frame_index, ts, res.cam2_from_cam1, img)
+        points = res.points_world[res.good]
+        self.map.set_points(ids, points)
+        self.map.set_keyframe_points(kf0, ids, self._tracks.origin_px)
+        self._traj = [(ref_ts, kf0, np.eye(4), 0), (ts, kf1, np.eye(4), 0)]
+        self.map.set_keyframe_points(kf1, ids, self._tracks.px)
+        self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, self._tracks.origin_px)
+        self._add_candidates(img)
+        self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._tracks.px,
+                   new_points=(ids.copy(), points.copy()))
+        self._set_reference(kf1, ts)
+        self._last_pose = self.map.pose(kf1)
         self._velocity = None
         self._state = TrackerState.TRACKING
         logger.info("initialised at frame %d: %s", self._frame_index, res.reason)
         return dict(init_status=InitStatus.OK, init_model=res.model, reason=res.reason, pose=self._last_pose,
-                    n_tracked=len(pids),
-                    n_inliers=len(pids), keyframe=True)
+                    n_tracked=len(ids), n_inliers=len(ids), keyframe=True)
 
     # ---- tracking -----------------------------------------------------------------------------------------------
     def _predict(self, ts) -> np.ndarray:
@@ -239,144 +367,166 @@ class Tracker:
             return self._last_pose.copy()
         return self._velocity @ self._last_pose
 
-    def _predicted_px(self, pose: np.ndarray) -> np.ndarray | None:
+    def _predicted_px(self, pose: np.ndarray, mapped: np.ndarray) -> np.ndarray | None:
         """Where the motion model expects each track; None without a velocity (KLT then starts at the old px)."""
         if self._velocity is None or len(self._tracks) == 0:
             return None
         pred = self._tracks.px.copy()
-        mapped = np.flatnonzero(self._tracks.point_id >= 0)
-        X = self.map.positions(self._tracks.point_id[mapped])
-        pc = X @ pose[:3, :3].T + pose[:3, 3]
+        idx = np.flatnonzero(mapped)
+        pc = self.map.positions(self._tracks.track_id[idx]) @ pose[:3, :3].T + pose[:3, 3]
         front = pc[:, 2] > 1e-6
         if front.sum() < 3:
             return None
         uv = (pc[front] @ self._K.T)[:, :2] / pc[front, 2:3]
-        pred[mapped[front]] = uv
-        shift = np.median(uv - self._tracks.px[mapped[front]], axis=0)
-        other = np.setdiff1d(np.arange(len(pred)), mapped[front])
+        pred[idx[front]] = uv
+        shift = np.median(uv - self._tracks.px[idx[front]], axis=0)
+        other = np.ones(len(pred), dtype=bool)
+        other[idx[front]] = False
         pred[other] += shift
         return pred
 
-    def _track(self, img, pyr, ts) -> dict:
+    def _track(self, img, ts) -> dict:
         tcfg = self.config.tracking
-        self._tracks = self._tracks.select(self._tracks.alive(self.map))
+        self._tracks = self._tracks.select(~self.map.is_dead(self._tracks.track_id))
         pred_pose = self._predict(ts)
-        r = track(self._prev_pyr, pyr, self._tracks.px, self.config.klt, self._predicted_px(pred_pose))
+        mapped = self.map.is_point(self._tracks.track_id)
+        r = track(self._prev_img, img, self._tracks.px, self.config.klt, self._predicted_px(pred_pose, mapped))
         self._tracks = self._tracks.moved(r.points_px).select(r.ok)
-        mapped = self._tracks.point_id >= 0
+        mapped = self.map.is_point(self._tracks.track_id)
         n_tracked = int(mapped.sum())
         if n_tracked < tcfg.min_map_points:
-            return self._lose(img, pyr, ts, f"{n_tracked} map points tracked, need {tcfg.min_map_points}")
-        pids = self._tracks.point_id[mapped]
-        X = self.map.positions(pids)
+            return self._lose(img, ts, f"{n_tracked} map points tracked, need {tcfg.min_map_points}")
+        ids = self._tracks.track_id[mapped]
+        X = self.map.positions(ids)
         est = estimate_pose(X, self._tracks.px[mapped], self._K, self.config.pnp, pred_pose)
         if est.status is not PoseStatus.OK or est.n_inliers < tcfg.min_map_points:
-            return self._lose(img, pyr, ts, f"pose: {est.reason}")
-        for pid, inl in zip(pids, est.inliers):
-            p = self.map.points[int(pid)]
-            p.n_visible += 1
-            p.n_inlier += int(inl)
+            return self._lose(img, ts, f"pose: {est.reason}")
+        culled = self.map.record_visibility(ids, est.inliers, tcfg.cull_min_inlier_ratio, tcfg.cull_min_visible)
+        if len(culled):
+            self._culled.append(culled)
         keep = np.ones(len(self._tracks), dtype=bool)
-        keep[np.flatnonzero(mapped)[~est.inliers]] = False
-        self._tracks = self._tracks.select(keep)
+        keep[np.flatnonzero(mapped)[~est.inliers]] = False  # PnP outliers stop being tracked
+        self._tracks = self._tracks.select(keep & ~self.map.is_dead(self._tracks.track_id))
         pose = est.cam_from_world
         gap_ok = ts - self._prev_ts <= tcfg.max_motion_gap_s
-        self._velocity = pose @ np.linalg.inv(self._last_pose) if gap_ok else None
+        self._velocity = pose @ invert_rigid(self._last_pose) if gap_ok else None
         self._last_pose = pose
-        kf = self.map.keyframes[self._kf_id]
-        par = parallax_deg(X[est.inliers], camera_centre(kf.cam_from_world), camera_centre(pose))
+        ref_pose = self.map.pose(self._kf_id)
+        par = parallax_deg(X[est.inliers], camera_centre(ref_pose), camera_centre(pose))
         decision = decide_keyframe(est.n_inliers, self._n_at_kf, float(np.median(par)), ts - self._kf_ts,
                                    self._frame_index - self._kf_frame, self.config.keyframes)
-        create = decision.create or self._keyframe_requested
-        if create:
+        create = decision.create
+        if create and len(self._sent_keyframes) >= tcfg.max_keyframes_in_flight \
+                and est.n_inliers >= 2 * tcfg.min_map_points:
+            create = False  # the mapper is busy: wait for it (PTAM), unless tracking is about to fail
+            self._n_deferred += 1
+        requested = self._keyframe_requested and not create
+        if create or self._keyframe_requested:
             self._keyframe_requested = False
             self._create_keyframe(img, ts, pose)
-        self._trajectory.append((ts, self._kf_id, self._last_pose @ np.linalg.inv(
-            self.map.keyframes[self._kf_id].cam_from_world)))
-        self.map.cull_points(tcfg.cull_min_inlier_ratio, tcfg.cull_min_visible)
-        return dict(pose=self._last_pose, n_tracked=n_tracked, n_inliers=est.n_inliers, keyframe=create,
-                    reason=decision.reason.value if decision.create else "requested" if create else est.reason)
+        self._record_pose(ts, self._last_pose)
+        reason = decision.reason.value if create else "requested" if requested else est.reason
+        return dict(pose=self._last_pose, n_tracked=n_tracked, n_inliers=est.n_inliers, keyframe=create or requested,
+                    reason=reason)
+
+    def _record_pose(self, ts: float, pose: np.ndarray) -> None:
+        rel = pose @ invert_rigid(self.map.pose(self._kf_id))
+        epoch = len(self._unit_scale) - 1
+        self._traj.append((ts, self._kf_id, rel, epoch))
+        self._recent.append((self._frame_index, self._kf_id, rel, epoch))
+
+    def _pose_of_frame(self, frame_index: int) -> np.ndarray | None:
+        """cam_from_world of a recent tracked frame in the current unit (None when not tracked or too old)."""
+        for f, kf, rel, epoch in reversed(self._recent):
+            if f == frame_index:
+                return scale_translation(rel, self._unit_scale[-1] / self._unit_scale[epoch]) @ self.map.pose(kf)
+            if f < frame_index:
+                return None
+        return None
 
     def _create_keyframe(self, img, ts, pose) -> None:
-        kf = self.map.add_keyframe(self._frame_index, ts, pose, img, self.config.tracking.relocalisation_keyframes)
-        tr = self._tracks
-        for pid, xy in zip(tr.point_id[tr.point_id >= 0], tr.px[tr.point_id >= 0]):
-            self.map.add_observation(kf.keyframe_id, int(pid), tuple(xy))
-        new_pids = tr.point_id.copy()
-        drop = np.zeros(len(tr), dtype=bool)
-        cand = tr.point_id < 0
-        for origin in np.unique(tr.origin_keyframe[cand]):
-            sel = np.flatnonzero(cand & (tr.origin_keyframe == origin))
-            if origin not in self.map.keyframes:
-                drop[sel] = True
-                continue
-            tri = triangulate(self._K, self.map.keyframes[origin].cam_from_world, pose, tr.origin_px[sel],
-                              tr.px[sel], self.config.triangulation)
-            enough = tri.parallax_deg >= self.config.triangulation.min_parallax_deg
-            drop[sel[enough & ~tri.good]] = True  # enough baseline yet inconsistent: a bad track
-            for j in np.flatnonzero(tri.good):
-                i = sel[j]
-                p = self.map.add_point(tri.points_world[j], {int(origin): tuple(tr.origin_px[i]),
-                                                             kf.keyframe_id: tuple(tr.px[i])}, kf.keyframe_id)
-                new_pids[i] = p.point_id
-        created = [self.map.points[int(p)] for p in new_pids[(new_pids >= 0) & (tr.point_id < 0)]]
-        self._tracks = tr.with_points(new_pids).select(~drop)
-        self._kf_id, self._kf_frame, self._kf_ts = kf.keyframe_id, self._frame_index, ts
-        self._add_candidates(img, kf.keyframe_id)
-        self._send_keyframe(kf.keyframe_id, created)
+        ref = self._kf_id
+        kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
+        mapped = self.map.is_point(self._tracks.track_id)
+        self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
+        self._add_candidates(img)
+        reading, hunt = None, None
+        if self._requested:
+            reading = self._requested.pop()
+            for older in self._requested:
+                self._skip(older, f"a newer reading (frame {reading.frame_index}) took the keyframe")
+            self._requested = []
+            hunt = self._hunt_from_keyframe(reading, pose)
+        rel = pose @ invert_rigid(self.map.pose(ref))
+        self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._tracks.px, dff=reading,
+                   hunt_from_keyframe=hunt)
+        self._set_reference(kf, ts)
+        self._last_pose = self.map.pose(kf)  # this frame is the keyframe (its pose may just have been optimised)
 
-    def _add_candidates(self, img, keyframe_id: int) -> None:
+    def _hunt_from_keyframe(self, reading: DffReading, cam_from_world: np.ndarray) -> np.ndarray | None:
+        if reading.measured_frames is None:
+            return None
+        poses = [self._pose_of_frame(f) for f in reading.measured_frames]
+        if any(p is None for p in poses):
+            return None
+        return np.stack([p @ invert_rigid(cam_from_world) for p in poses])
+
+    def _set_reference(self, keyframe_id: int, ts: float) -> None:
+        self._kf_id, self._kf_frame, self._kf_ts = keyframe_id, self._frame_index, ts
+        self._n_at_kf = int(np.sum(self.map.is_point(self._tracks.track_id)))
+
+    def _send(self, kf: int, frame_index: int, ts: float, ref: int, cam_from_reference: np.ndarray,
+              track_ids: np.ndarray, points_px: np.ndarray, new_points=None, dff: DffReading | None = None,
+              hunt_from_keyframe: np.ndarray | None = None) -> None:
+        culled = np.concatenate(self._culled) if self._culled else np.zeros(0, np.int64)
+        self._culled = []
+        msg = KeyframeMessage(self.map.generation, kf, frame_index, ts, ref, np.asarray(cam_from_reference).copy(),
+                              self._version, np.asarray(track_ids, np.int64).copy(),
+                              np.asarray(points_px, np.float64).copy(), new_points, culled, dff, hunt_from_keyframe)
+        self._sent_keyframes.append(kf)
+        self._n_sent += 1
+        self._mapping.submit(msg)
+        self._apply_updates(self._mapping.poll())
+
+    def _add_candidates(self, img) -> None:
         new = detect_features(img, self.config.features, existing_px=self._tracks.px)
-        self._tracks = self._tracks.concat(Tracks.new(new, origin_keyframe=keyframe_id))
+        self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
 
-    def _send_keyframe(self, keyframe_id: int, new_points: list) -> None:
-        kf = self.map.keyframes[keyframe_id]
-        data = KeyframeData(kf.keyframe_id, kf.frame_index, kf.timestamp_s, kf.cam_from_world.copy(),
-                            dict(kf.observations))
-        points = [MapPointData(p.point_id, p.position_world.copy(),
-                               {k: xy for k, xy in p.observations.items() if k != keyframe_id}) for p in new_points]
-        state = self.mapper.add_keyframe(data, points)
-        scale = self.map.adopt(state)
-        if scale != 1.0:
-            # the map changed unit (map units -> metres): keyframe-relative translations follow
-            logger.info("map rescaled by %.4g at keyframe %d", scale, keyframe_id)
-            self._trajectory = [(t, k, _scale_translation(rel, scale)) for t, k, rel in self._trajectory]
-            self._velocity = None
-        self._kf_id, self._kf_frame, self._kf_ts = kf.keyframe_id, kf.frame_index, kf.timestamp_s
-        self._last_pose = self.map.keyframes[keyframe_id].cam_from_world.copy()
-        self._n_at_kf = int(np.sum(self._tracks.point_id >= 0))
+    def _skip(self, reading: DffReading, reason: str) -> None:
+        self.dff_records[reading.frame_index] = skipped(reading, reason)
 
     # ---- lost / re-localisation -----------------------------------------------------------------------------
-    def _lose(self, img, pyr, ts, reason: str) -> dict:
+    def _lose(self, img, ts, reason: str) -> dict:
         logger.info("frame %d lost: %s", self._frame_index, reason)
         self._state = TrackerState.LOST
         self._lost_frames = 0
         self._tracks = Tracks.empty()
         self._velocity = None
-        out = self._relocalise(img, pyr, ts)
+        for reading in self._requested:
+            self._skip(reading, f"tracking was lost at frame {self._frame_index} before the reading's keyframe")
+        self._requested, self._keyframe_requested = [], False
+        out = self._relocalise(img, ts)
         return out if out.get("pose") is not None else dict(out, reason=reason)
 
-    def _relocalise(self, img, pyr, ts) -> dict:
+    def _relocalise(self, img, ts) -> dict:
         tcfg = self.config.tracking
-        for kf in reversed(self.map.recent_keyframes(tcfg.relocalisation_keyframes)):
-            if kf.image is None:
+        for kf in self.map.recent_keyframes():
+            alive = self.map.is_point(kf.point_ids)
+            ids, obs = kf.point_ids[alive], kf.points_px[alive]
+            if len(ids) < tcfg.min_map_points:
                 continue
-            pids = np.array([p for p in kf.observations if p in self.map.points], dtype=int)
-            if len(pids) < tcfg.min_map_points:
-                continue
-            obs = np.array([kf.observations[int(p)] for p in pids])
             r = track(kf.image, img, obs, self.config.klt)
             if r.ok.sum() < tcfg.min_map_points:
                 continue
-            est = estimate_pose(self.map.positions(pids[r.ok]), r.points_px[r.ok], self._K, self.config.pnp,
-                                kf.cam_from_world)
+            kf_pose = self.map.pose(kf.keyframe_id)
+            est = estimate_pose(self.map.positions(ids[r.ok]), r.points_px[r.ok], self._K, self.config.pnp, kf_pose)
             if est.status is not PoseStatus.OK or est.n_inliers < tcfg.min_map_points:
                 continue
-            self._tracks = Tracks.new(r.points_px[r.ok][est.inliers], -1).with_points(pids[r.ok][est.inliers])
+            self._tracks = Tracks.new(r.points_px[r.ok][est.inliers], ids[r.ok][est.inliers])
             self._last_pose, self._velocity = est.cam_from_world, None
             self._kf_id, self._kf_frame, self._kf_ts = kf.keyframe_id, self._frame_index, ts
             self._n_at_kf = est.n_inliers
-            self._trajectory.append((ts, kf.keyframe_id, self._last_pose @ np.linalg.inv(kf.cam_from_world)))
+            self._record_pose(ts, self._last_pose)
             self._state = TrackerState.TRACKING
             logger.info("frame %d re-localised against keyframe %d", self._frame_index, kf.keyframe_id)
             return dict(pose=self._last_pose, n_tracked=int(r.ok.sum()), n_inliers=est.n_inliers,
@@ -384,14 +534,11 @@ class Tracker:
         self._lost_frames += 1
         if 0 < tcfg.reinitialise_after_lost_frames <= self._lost_frames:
             logger.warning("lost for %d frames: dropping the map and re-initialising", self._lost_frames)
-            self.map = Map(*self.map.next_ids)
-            self._trajectory = []
+            self.map = TrackerMap(self.map.generation + 1, *self.map.next_ids, keep_images=tcfg.relocalisation_keyframes)
+            self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
+            self._recent.clear()
+            self._sent_keyframes.clear()
+            self.is_metric = False
             self._state = TrackerState.WAITING
-            return dict(self._wait(img, pyr, ts), reason="re-initialising after being lost")
+            return dict(self._wait(img, ts), reason="re-initialising after being lost")
         return dict(reason=f"lost for {self._lost_frames} frames; re-localisation failed")
-
-
-def _scale_translation(transform: np.ndarray, scale: float) -> np.ndarray:
-    out = transform.copy()
-    out[:3, 3] *= scale
-    return out

@@ -33,6 +33,7 @@ from slamscale.calibration.models import (
     TwoPointThinLens,
 )
 from slamscale.errors import CalibrationError, InvalidInputError
+from slamscale.stats import MAD_TO_STD
 
 logger = logging.getLogger(__name__)
 
@@ -282,7 +283,7 @@ def fit_calibration(kind: str, distances_mm: Any, positions: Any, *, focal_lengt
     y_near, y_far = problem.predict(problem.initial, np.array([w.max(), w.min()]))
     _check_monotonic(kind, u, y, 1.0 if y_far > y_near else -1.0, sigma)
     span = float(np.ptp(y)) or 1.0
-    mad = 1.4826 * float(np.median(np.abs(r0 - np.median(r0))))
+    mad = MAD_TO_STD * float(np.median(np.abs(r0 - np.median(r0))))
     f_scale = sigma if sigma is not None else max(mad, 1e-9 * span)
     try:
         result = least_squares(lambda x: problem.predict(x, w) - y, problem.initial, loss=loss, f_scale=f_scale,

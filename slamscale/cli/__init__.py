@@ -53,6 +53,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, default=6.0, help="length of the simulated session")
     p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
+    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="parallel",
+                   help="parallel (default) or deterministic mapping (see slamscale run --help)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_common(p)
 
@@ -123,6 +125,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
     p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: all)")
+    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="parallel",
+                   help="parallel: mapping in a worker process beside tracking (real time); deterministic: each "
+                        "keyframe mapped before tracking goes on (reproducible)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 

@@ -10,12 +10,15 @@ from slamscale.cli._common import CliError, progress_bar
 
 def _pipeline_config(args):
     from slamscale.focus_events import LockObservationConfig
+    from tracker.local_mapping import BackendKind
+    from tracker.mapping_worker import MappingMode
     from tracker.pipeline import PipelineConfig, SyntheticFocusConfig
 
     synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
-    return PipelineConfig(mapping=getattr(args, "mapping", "incremental"),
-                          dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
-                          synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
+    config = PipelineConfig(mode=MappingMode(getattr(args, "mapping_mode", "parallel")),
+                            dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
+                            synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
+    return config.with_backend(BackendKind(getattr(args, "mapping", "incremental")))
 
 
 def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str, name: str | None = None):
@@ -98,7 +101,9 @@ def cmd_measure(args) -> int:
     if not result.is_metric:
         raise CliError("the map never became metric (no usable DFF observation up to the measured frames): "
                        "there is no scale to measure with")
-    used = [u for u in result.dff if u.status == "used"]
+    from slamscale.online_dff import DffReadingStatus
+
+    used = [u for u in result.dff if u.status is DffReadingStatus.USED]
     scale_rel_sigma = min(u.observation.relative_sigma for u in used)
     traj = result.trajectory
     poses = {float(t): np.linalg.inv(T) for t, T in zip(traj.timestamps_s, traj.world_from_cam())}

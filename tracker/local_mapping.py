@@ -1,0 +1,351 @@
+"""PTAM's map maker: keyframe messages in, map updates out. Runs in the mapping worker process (or in-process in
+the deterministic mode); it never touches the tracker's objects, only the messages of ``tracker.messages``.
+
+Per batch of queued keyframes (``LocalMapping.process``):
+
+1. each keyframe's initial pose: its pose relative to its reference keyframe (from the tracker, converted to the
+   mapper's current unit) composed with the reference keyframe's current optimised pose;
+2. candidate tracks (tracks that are not map points yet) collect their pixel in every keyframe; a candidate is
+   triangulated (OpenCV DLT, ``tracker.triangulation``) between its first keyframe and the newest one as soon as
+   their rays have ``min_parallax_deg``; a candidate with that parallax and no consistent point is rejected (a bad
+   track); candidates the tracker no longer tracks are forgotten;
+3. the DFF readings tied to the keyframe are attached (``slamscale.online_dff.attach_reading``: motion correction,
+   the points on the focused plane) and go to the back end with its observations (at most
+   ``max_observations_per_keyframe``, spread over the image);
+4. an update with the new points goes out at once (the tracker needs them to keep tracking), then the back end
+   optimises (iSAM2 or LM) and an update with what moved follows.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from slamscale.camera import PinholeCamera
+from slamscale.geometry import camera_centres, invert_rigid, scale_translation, transform_points
+from slamscale.lens import ThinLens
+from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
+from tracker.id_arrays import IdArray
+from tracker.interfaces import KeyframeData, MapPointData
+from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig,
+                             NoOptimisationMapper, MapperConfig, point_key)
+from tracker.messages import KeyframeMessage, MapUpdate, empty_ids
+from tracker.triangulation import TriangulationConfig, triangulate
+
+logger = logging.getLogger(__name__)
+
+
+class BackendKind(enum.Enum):
+    INCREMENTAL = "incremental"  # iSAM2
+    BATCH = "batch"  # Levenberg-Marquardt, local windows + global solves
+    NONE = "none"  # no optimisation: the tracker's poses, triangulated points
+
+
+@dataclass(frozen=True)
+class LocalMappingConfig:
+    """max_observations_per_keyframe: map-point observations of one keyframe put into the graph (spread over an
+    image grid; the tracker keeps tracking all of them); motion_tolerance: a pose or point moved by less than this
+    fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
+    this is not a change of unit."""
+
+    backend: BackendKind = BackendKind.INCREMENTAL
+    incremental: IncrementalMapperConfig = field(default_factory=IncrementalMapperConfig)
+    batch: BatchMapperConfig = field(default_factory=BatchMapperConfig)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    max_observations_per_keyframe: int = 400
+    grid_cols: int = 8
+    grid_rows: int = 6
+    motion_tolerance: float = 1e-4
+    unit_change_tolerance: float = 1e-3
+
+
+@dataclass(frozen=True)
+class DffContext:
+    """What attaching a DFF reading needs: the undistorted camera, its AF window (x, y, w, h) px, the thin lens
+    (None: unknown, +-10 % depth of field), the circle of confusion and the minimum number of focused points."""
+
+    camera: PinholeCamera
+    roi_px: tuple[float, float, float, float]
+    lens: ThinLens | None = None
+    coc_mm: float = 0.005
+    min_points: int = 3
+
+
+def _grid_pick(px: np.ndarray, n_keep: int, width: int, height: int, cols: int, rows: int) -> np.ndarray:
+    """Indices of at most ``n_keep`` of the (N, 2) pixels, taken round-robin over a cols x rows image grid (so the
+    kept observations stay spread over the image), lowest index first within a cell."""
+    if len(px) <= n_keep:
+        return np.arange(len(px))
+    cx = np.clip((px[:, 0] * cols / width).astype(int), 0, cols - 1)
+    cy = np.clip((px[:, 1] * rows / height).astype(int), 0, rows - 1)
+    cell = cy * cols + cx
+    order = np.lexsort((np.arange(len(px)), cell))
+    sorted_cells = cell[order]
+    starts = np.searchsorted(sorted_cells, sorted_cells, side="left")
+    rank = np.arange(len(px)) - starts  # position within its cell
+    pick = order[np.lexsort((sorted_cells, rank))][:n_keep]
+    return np.sort(pick)
+
+
+class LocalMapping:
+    """The mapping side of PTAM (module docstring). ``process`` a list of queued keyframe messages; ``finish`` at the
+    end of the sequence (batch: the final global solve)."""
+
+    def __init__(self, camera: PinholeCamera, config: LocalMappingConfig = LocalMappingConfig(),
+                 dff: DffContext | None = None) -> None:
+        self.camera, self.config = camera, config
+        self._K = camera.K
+        self.dff = dff
+        self._version = 0
+        self._unit_at_version: dict[int, float] = {0: 1.0}  # cumulative unit scale after each update
+        self._reset(generation=0)
+
+    # ---- state ------------------------------------------------------------------------------------------------
+    def _reset(self, generation: int) -> None:
+        cfg = self.config
+        if cfg.backend is BackendKind.BATCH:
+            self.backend = BatchMapper(self.camera, cfg.batch)
+        elif cfg.backend is BackendKind.INCREMENTAL:
+            self.backend = IncrementalMapper(self.camera, cfg.incremental)
+        else:
+            self.backend = NoOptimisationMapper(self.camera, MapperConfig())
+        self.generation = generation
+        self._poses: dict[int, np.ndarray] = {}  # keyframe -> cam_from_world, current unit
+        self._candidates: dict[int, list[tuple[int, float, float]]] = {}  # track -> [(keyframe, x, y)]
+        self._points: set[int] = set()
+        self._dead: set[int] = set()
+        self._readings: dict[int, DffReading] = {}  # keyframe -> reading (latest status)
+        self._reported: dict[int, tuple[DffReadingStatus, str]] = {}  # keyframe -> status sent last
+        self._sent_poses = IdArray((4, 4))  # what the tracker holds
+        self._sent_points = IdArray((3,))
+        self._scene_depth = 1.0
+        self._last_keyframe = -1
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    def _unit_ratio(self, map_version: int) -> float:
+        """Current units per unit of update ``map_version``."""
+        return self._unit_at_version[self._version] / self._unit_at_version.get(map_version, 1.0)
+
+    # ---- one batch --------------------------------------------------------------------------------------------
+    def process(self, messages: list[KeyframeMessage]) -> list[MapUpdate]:
+        """Take in the queued keyframes; returns the updates to send, in order."""
+        if not messages:
+            return []
+        if messages[-1].generation != self.generation:
+            logger.info("mapper: new map (generation %d)", messages[-1].generation)
+            self._reset(messages[-1].generation)
+        messages = [m for m in messages if m.generation == self.generation]
+        new_ids: list[np.ndarray] = []
+        new_pos: list[np.ndarray] = []
+        rejected: list[np.ndarray] = []
+        for msg in messages:
+            ids, pos, bad = self._ingest(msg)
+            new_ids.append(ids)
+            new_pos.append(pos)
+            rejected.append(bad)
+        updates = []
+        ids, pos, bad = np.concatenate(new_ids), np.concatenate(new_pos).reshape(-1, 3), np.concatenate(rejected)
+        if len(ids) or len(bad):
+            updates.append(self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad, merged=len(messages)))
+            self._sent_points.set(ids, pos)
+        start = time.perf_counter()
+        self.backend.solve()
+        updates.append(self._state_update(time.perf_counter() - start, len(messages)))
+        return updates
+
+    def finish(self) -> MapUpdate:
+        """The final update (batch: after the global solve), with every pose and point."""
+        start = time.perf_counter()
+        self.backend.finish()
+        return self._state_update(time.perf_counter() - start, 0, complete=True)
+
+    # ---- ingest -----------------------------------------------------------------------------------------------
+    def _initial_pose(self, msg: KeyframeMessage) -> np.ndarray:
+        if msg.reference_keyframe_id < 0 or msg.reference_keyframe_id not in self._poses:
+            return np.asarray(msg.cam_from_reference, dtype=np.float64)
+        rel = scale_translation(msg.cam_from_reference, self._unit_ratio(msg.map_version))
+        return rel @ self._poses[msg.reference_keyframe_id]
+
+    def _ingest(self, msg: KeyframeMessage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One keyframe into the back end; returns (new point ids, their positions, rejected track ids)."""
+        kf = int(msg.keyframe_id)
+        pose = self._initial_pose(msg)
+        self._poses[kf] = pose
+        self._last_keyframe = kf
+        self._dead.update(int(i) for i in msg.culled_point_ids)
+        ids = np.asarray(msg.track_ids, dtype=np.int64)
+        px = np.asarray(msg.points_px, dtype=np.float64).reshape(-1, 2)
+        alive = np.array([i not in self._dead for i in ids.tolist()], dtype=bool)
+        ids, px = ids[alive], px[alive]
+        is_point = np.array([i in self._points for i in ids.tolist()], dtype=bool)
+
+        new_points: dict[int, MapPointData] = {}
+        if msg.new_points_world is not None:
+            ratio = self._unit_ratio(msg.map_version)
+            for pid, X in zip(np.asarray(msg.new_points_world[0]).tolist(), np.asarray(msg.new_points_world[1])):
+                obs = {k: (x, y) for k, x, y in self._candidates.get(pid, ())}
+                new_points[pid] = MapPointData(pid, np.asarray(X, dtype=np.float64) * ratio, obs)
+        bad = self._triangulate_candidates(kf, pose, ids[~is_point], px[~is_point], new_points)
+        # the candidates' pixels in this keyframe; forget the ones no longer tracked
+        cand_ids, cand_px = ids[~is_point], px[~is_point]
+        store = {}
+        for i, (x, y) in zip(cand_ids.tolist(), cand_px.tolist()):
+            if i in new_points or i in self._dead:
+                continue
+            store[i] = self._candidates.get(i, []) + [(kf, x, y)]
+        self._candidates = store
+        for pid in new_points:
+            self._points.add(pid)
+        # observations for the graph: every new point, existing points up to the cap, spread over the image
+        is_new = np.array([i in new_points for i in ids.tolist()], dtype=bool)
+        old = np.flatnonzero(is_point)
+        n_keep = max(0, int(self.config.max_observations_per_keyframe) - int(is_new.sum()))
+        keep_old = old[_grid_pick(px[old], n_keep, self.camera.width_px, self.camera.height_px,
+                                  self.config.grid_cols, self.config.grid_rows)]
+        use = np.concatenate([keep_old, np.flatnonzero(is_new)])
+        observations = {int(ids[j]): (float(px[j, 0]), float(px[j, 1])) for j in use}
+        metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
+        self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations),
+                            list(new_points.values()), metric)
+        self._refresh_dff_statuses()
+        if len(new_points):
+            z = transform_points(pose, np.stack([p.position_world for p in new_points.values()]))[:, 2]
+            self._scene_depth = float(np.median(z[z > 0])) if np.any(z > 0) else self._scene_depth
+        pids = np.fromiter(new_points, dtype=np.int64, count=len(new_points))
+        positions = np.stack([p.position_world for p in new_points.values()]) if new_points else np.zeros((0, 3))
+        return pids, positions, bad
+
+    def _triangulate_candidates(self, kf: int, pose: np.ndarray, ids: np.ndarray, px: np.ndarray,
+                                new_points: dict[int, MapPointData]) -> np.ndarray:
+        """Triangulate candidates between their first keyframe and ``kf``; fills ``new_points``; returns the ids
+        of candidates rejected as inconsistent."""
+        origin = np.array([self._candidates[i][0][0] if i in self._candidates else -1 for i in ids.tolist()])
+        rejected: list[int] = []
+        cfg = self.config.triangulation
+        for o in np.unique(origin[origin >= 0]).tolist():
+            if o not in self._poses:
+                continue
+            sel = np.flatnonzero(origin == o)
+            sel = np.array([j for j in sel if int(ids[j]) not in new_points], dtype=int)
+            if len(sel) == 0:
+                continue
+            first_px = np.array([self._candidates[int(ids[j])][0][1:] for j in sel])
+            tri = triangulate(self._K, self._poses[o], pose, first_px, px[sel], cfg)
+            enough = tri.parallax_deg >= cfg.min_parallax_deg
+            for j in np.flatnonzero(enough & ~tri.good):
+                rejected.append(int(ids[sel[j]]))
+            for j in np.flatnonzero(tri.good):
+                pid = int(ids[sel[j]])
+                obs = {k: (x, y) for k, x, y in self._candidates[pid] if self.backend.has_keyframe(k)}
+                new_points[pid] = MapPointData(pid, tri.points_world[j], obs)
+        self._dead.update(rejected)
+        return np.asarray(rejected, dtype=np.int64)
+
+    def _positions_of(self, ids: np.ndarray, new_points: dict[int, MapPointData]) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, positions) of the given points with a current position (the back end's estimate or just
+        triangulated)."""
+        out_ids, out = [], []
+        values = self.backend._current_values()
+        for pid in ids.tolist():
+            if pid in new_points:
+                out_ids.append(pid)
+                out.append(new_points[pid].position_world)
+            elif values.exists(point_key(pid)):
+                out_ids.append(pid)
+                out.append(np.asarray(values.atPoint3(point_key(pid))))
+        return np.asarray(out_ids, dtype=np.int64), np.asarray(out, dtype=np.float64).reshape(-1, 3)
+
+    def _attach_dff(self, msg: KeyframeMessage, kf: int, pose: np.ndarray, seen_ids: np.ndarray,
+                    new_points: dict[int, MapPointData]) -> list:
+        if msg.dff is None:
+            return []
+        if self.dff is None:
+            self._readings[kf] = msg.dff.rejected("the mapper has no DFF context (camera, AF window)")
+            return []
+        ids, X = self._positions_of(seen_ids, new_points)
+        hunt = None
+        if msg.hunt_from_keyframe is not None:
+            rel = scale_translation(msg.hunt_from_keyframe, self._unit_ratio(msg.map_version))
+            hunt = [T @ pose for T in rel]
+        ctx = self.dff
+        att = attach_reading(msg.dff, keyframe_id=kf, cam_from_world=pose, point_ids=ids, points_world=X,
+                             camera=ctx.camera, roi_px=ctx.roi_px, lens=ctx.lens, coc_mm=ctx.coc_mm,
+                             min_points=ctx.min_points, hunt_cam_from_world=hunt)
+        self._readings[kf] = att.reading
+        return [att.observation] if att.observation is not None else []
+
+    def _refresh_dff_statuses(self) -> None:
+        """The back end's reading-level gate may reject a used reading (or re-admit a rejected one)."""
+        gated = {r.keyframe_id: r.reason for r in self.backend.rejected_dff}
+        for kf, reading in self._readings.items():
+            if reading.status is DffReadingStatus.USED and kf in gated:
+                self._readings[kf] = replace(reading, status=DffReadingStatus.REJECTED,
+                                             reason=f"mapper gate: {gated[kf]}")
+            elif (reading.status is DffReadingStatus.REJECTED and reading.reason.startswith("mapper gate:")
+                  and kf not in gated):
+                self._readings[kf] = replace(reading, status=DffReadingStatus.USED, reason="")
+
+    # ---- updates ----------------------------------------------------------------------------------------------
+    def _update(self, kf_ids, poses, pt_ids, points, rejected, merged=0, **kw) -> MapUpdate:
+        self._version += 1
+        unit = kw.pop("unit_change", 1.0)
+        self._unit_at_version[self._version] = self._unit_at_version[self._version - 1] * unit
+        return MapUpdate(self._version, self.generation, self._last_keyframe, np.asarray(kf_ids, np.int64), poses,
+                         np.asarray(pt_ids, np.int64), points, kw.pop("removed", empty_ids()),
+                         np.asarray(rejected, np.int64), unit_change=unit, is_metric=self.backend.is_metric,
+                         n_keyframes_merged=merged, graph_keyframes=self.backend.n_keyframes,
+                         graph_points=self.backend.n_points, **kw)
+
+    def _state_update(self, solve_time_s: float, merged: int, complete: bool = False) -> MapUpdate:
+        state = self.backend.state()
+        kf_ids, poses, pt_ids, points = state.keyframe_ids, state.poses, state.point_ids, state.positions
+        self._poses.update(zip(kf_ids.tolist(), poses))
+        unit = self._unit_change(kf_ids, poses)
+        complete = complete or unit != 1.0
+        removed = np.asarray(self.backend.take_removed_points(), dtype=np.int64)
+        self._dead.update(removed.tolist())
+        self._points.difference_update(removed.tolist())
+        if not complete:
+            tol = self.config.motion_tolerance * self._scene_depth
+            last = self._sent_poses.get(kf_ids)
+            moved_k = ~((np.abs(last[:, :3, 3] - poses[:, :3, 3]).max(axis=1) <= tol)
+                        & (np.abs(last[:, :3, :3] - poses[:, :3, :3]).max(axis=(1, 2)) <= self.config.motion_tolerance))
+            kf_ids, poses = kf_ids[moved_k], poses[moved_k]
+            moved_p = ~(np.abs(self._sent_points.get(pt_ids) - points).max(axis=1) <= tol)
+            pt_ids, points = pt_ids[moved_p], points[moved_p]
+        self._sent_poses.set(kf_ids, poses)
+        self._sent_points.set(pt_ids, points)
+        return self._update(kf_ids, poses, pt_ids, points, empty_ids(), merged, unit_change=unit, complete=complete,
+                            removed=removed, dff=self._changed_readings(), solve_time_s=solve_time_s)
+
+    def _changed_readings(self) -> tuple[DffReading, ...]:
+        out = []
+        for kf, r in self._readings.items():
+            if self._reported.get(kf) != (r.status, r.reason):
+                self._reported[kf] = (r.status, r.reason)
+                out.append(r)
+        return tuple(out)
+
+    def _unit_change(self, kf_ids: np.ndarray, poses: np.ndarray) -> float:
+        """The map's scale change since the last update (median ratio of consecutive keyframe baselines), 1.0 when
+        below the tolerance."""
+        old_poses = self._sent_poses.get(kf_ids)
+        common = np.flatnonzero(np.isfinite(old_poses[:, 3, 3]))
+        if len(common) < 2:
+            return 1.0
+        new = camera_centres(poses[common])
+        old = camera_centres(old_poses[common])
+        d_old = np.linalg.norm(np.diff(old, axis=0), axis=1)
+        ok = d_old > 1e-12
+        if not np.any(ok):
+            return 1.0
+        ratio = float(np.median(np.linalg.norm(np.diff(new, axis=0), axis=1)[ok] / d_old[ok]))
+        return ratio if abs(math.log(ratio)) > self.config.unit_change_tolerance else 1.0
