@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["camera_centre", "camera_centres", "invert_rigid", "scale_translation", "transform_points"]
+__all__ = ["camera_centre", "camera_centres", "invert_rigid", "orthonormalised", "scale_translation", "transform_points"]
 
 
 def transform_points(b_from_a: np.ndarray, points_a: np.ndarray) -> np.ndarray:
@@ -42,4 +42,17 @@ def scale_translation(transform: np.ndarray, scale: float) -> np.ndarray:
     """A copy of (4, 4) or (N, 4, 4) ``transform`` with its translation multiplied by ``scale`` (a change of unit)."""
     out = np.array(transform, dtype=np.float64, copy=True)
     out[..., :3, 3] *= scale
+    return out
+
+
+def orthonormalised(transform: np.ndarray) -> np.ndarray:
+    """A copy of (4, 4) or (N, 4, 4) ``transform`` whose rotation is projected onto SO(3) (nearest rotation, SVD).
+
+    Poses composed again and again with rotations that are orthonormal only to rounding (R^T as the inverse of a
+    slightly non-orthonormal R) drift away from SO(3); project them back wherever they are composed."""
+    out = np.array(transform, dtype=np.float64, copy=True)
+    u, _, vt = np.linalg.svd(out[..., :3, :3])
+    d = np.sign(np.linalg.det(u @ vt))
+    u[..., :, 2] *= d[..., None]
+    out[..., :3, :3] = u @ vt
     return out

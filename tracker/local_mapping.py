@@ -27,7 +27,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slamscale.camera import PinholeCamera
-from slamscale.geometry import camera_centres, invert_rigid, scale_translation, transform_points
+from slamscale.geometry import camera_centres, orthonormalised, scale_translation, transform_points
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
 from tracker.id_arrays import IdArray
@@ -103,6 +103,7 @@ class LocalMapping:
         self.dff = dff
         self._version = 0
         self._unit_at_version: dict[int, float] = {0: 1.0}  # cumulative unit scale after each update
+        self.current_keyframe = -1  # the keyframe being taken in (or the last one, during the optimisation)
         self._reset(generation=0)
 
     # ---- state ------------------------------------------------------------------------------------------------
@@ -172,11 +173,12 @@ class LocalMapping:
         if msg.reference_keyframe_id < 0 or msg.reference_keyframe_id not in self._poses:
             return np.asarray(msg.cam_from_reference, dtype=np.float64)
         rel = scale_translation(msg.cam_from_reference, self._unit_ratio(msg.map_version))
-        return rel @ self._poses[msg.reference_keyframe_id]
+        return orthonormalised(rel @ self._poses[msg.reference_keyframe_id])
 
     def _ingest(self, msg: KeyframeMessage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One keyframe into the back end; returns (new point ids, their positions, rejected track ids)."""
         kf = int(msg.keyframe_id)
+        self.current_keyframe = kf
         pose = self._initial_pose(msg)
         self._poses[kf] = pose
         self._last_keyframe = kf
@@ -266,6 +268,10 @@ class LocalMapping:
     def _attach_dff(self, msg: KeyframeMessage, kf: int, pose: np.ndarray, seen_ids: np.ndarray,
                     new_points: dict[int, MapPointData]) -> list:
         if msg.dff is None:
+            return []
+        if self.config.backend is BackendKind.NONE:
+            self._readings[kf] = msg.dff.rejected("the map is not optimised (mapping without a back end, e.g. after "
+                                                  "a mapper failure): no metric scale from it")
             return []
         if self.dff is None:
             self._readings[kf] = msg.dff.rejected("the mapper has no DFF context (camera, AF window)")

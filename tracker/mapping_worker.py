@@ -17,6 +17,7 @@ from __future__ import annotations
 import enum
 import logging
 import queue
+import signal
 import socket
 import subprocess
 import sys
@@ -73,9 +74,9 @@ class SynchronousMapping:
         try:
             self._updates.extend(self._core.process([message]))
         except Exception as exc:  # noqa: BLE001  the mapper's failure is a status, the run goes on
-            logger.error("mapping failed at keyframe %d: %s", message.keyframe_id, _short(exc))
+            logger.error("mapping failed at keyframe %d: %s", self._core.current_keyframe, _short(exc))
             logger.debug("%s", traceback.format_exc())
-            self._fail(f"mapping failed at keyframe {message.keyframe_id}: {_short(exc)}")
+            self._fail(f"mapping failed at keyframe {self._core.current_keyframe}: {_short(exc)}")
 
     def _fail(self, reason: str) -> None:
         self._failed = True
@@ -102,7 +103,6 @@ def _worker_main(conn) -> None:
     spec: MappingSpec = conn.recv()
     core = spec.build()
     conn.send(_READY)
-    last_kf = -1
     try:
         while True:
             batch = [conn.recv()]
@@ -111,7 +111,6 @@ def _worker_main(conn) -> None:
             finishing = batch[-1] == _FINISH
             messages = [m for m in batch if m != _FINISH]
             if messages:
-                last_kf = messages[-1].keyframe_id
                 for update in core.process(messages):
                     conn.send(update)
             if finishing:
@@ -121,7 +120,7 @@ def _worker_main(conn) -> None:
         return
     except Exception as exc:  # noqa: BLE001  reported to the tracking loop as a FAILED update
         conn.send(failure_update(core.version + 1, core.generation,
-                                 f"mapping failed at keyframe {last_kf}: {_short(exc)}"))
+                                 f"mapping failed at keyframe {core.current_keyframe}: {_short(exc)}"))
         conn.send(traceback.format_exc())
     conn.send(_DONE)
 
@@ -190,9 +189,13 @@ class ProcessMapping:
         if self._failed:
             return []
         self._failed = True
-        code = self._process.poll()
-        return [failure_update(self._last_version + 1, self._generation,
-                               f"the mapping worker died (exit code {code})")]
+        try:
+            code = self._process.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:  # its socket closed but it lives on: stop it
+            self._process.kill()
+            code = self._process.wait()
+        how = f"killed by {signal.Signals(-code).name}" if code < 0 else f"exit code {code}"
+        return [failure_update(self._last_version + 1, self._generation, f"the mapping worker died ({how})")]
 
     def _receive(self, timeout_s: float) -> list[MapUpdate]:
         out: list[MapUpdate] = []
@@ -263,4 +266,7 @@ def open_mapping(mode: MappingMode, spec: MappingSpec):
 
 if __name__ == "__main__":  # the worker process (ProcessMapping starts it)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s (mapping worker): %(message)s")
+    import cv2
+
+    cv2.setNumThreads(1)  # one core for the worker; the tracking loop has the other
     _worker_main(Connection(int(sys.argv[1])))

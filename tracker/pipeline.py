@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable
 
+import cv2
 import numpy as np
 
 from slamscale.camera import PinholeCamera
@@ -44,7 +45,9 @@ __all__ = ["PipelineConfig", "PipelineResult", "ScaleSample", "SyntheticFocusCon
 class PipelineConfig:
     """mapping: the map maker and its GTSAM back end (``mapping.backend``: incremental iSAM2 or batch LM); mode:
     parallel (a worker process: real time) or deterministic (in-process, reproducible); history_interval_s: the
-    map's state is sampled for the scale-over-time evaluation at most this often (and after each DFF reading)."""
+    map's state is sampled for the scale-over-time evaluation at most this often (and after each DFF reading);
+    opencv_threads: OpenCV's thread count in the tracking loop during the run (1: the mapping worker has the other
+    core; 0: OpenCV's default)."""
 
     tracker: TrackerConfig = TrackerConfig()
     mapping: LocalMappingConfig = field(default_factory=LocalMappingConfig)
@@ -54,6 +57,7 @@ class PipelineConfig:
     min_focused_points: int = 3
     max_frames: int = 0  # 0 = all
     history_interval_s: float = 1.0
+    opencv_threads: int = 1
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, MappingMode):
@@ -82,8 +86,8 @@ class ScaleSample:
 
 @dataclass(frozen=True, eq=False)
 class PipelineResult:
-    """frame_times_ms: tracking latency per frame (map updates applied, tracking, keyframe sent); io_times_ms:
-    reading each frame; mapping_stats: what the tracker saw of the mapper (status FAILED with the reason when the
+    """frame_times_ms: tracking latency per frame (map updates applied, tracking, keyframe sent); frame_cpu_ms: the
+    tracking thread's CPU time for it (the latency without the waits for a core); io_times_ms: reading each frame; mapping_stats: what the tracker saw of the mapper (status FAILED with the reason when the
     mapper failed: the trajectory is then tracked without optimisation from there on)."""
 
     camera: PinholeCamera
@@ -102,6 +106,7 @@ class PipelineResult:
     elapsed_s: float
     mapping_stats: MappingStats
     io_times_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    frame_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     skipped_frames: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
 
@@ -170,12 +175,16 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
     readings = _Readings()
     loop = _TrackingLoop(sequence, tracker, readings, locks, synth, camera, config.history_interval_s)
+    threads = cv2.getNumThreads()
     try:
+        if config.opencv_threads > 0:
+            cv2.setNumThreads(config.opencv_threads)
         loop.run(n, progress)
         tracker.finish()
         loop.sample(force=True)
     finally:
         tracker.close()
+        cv2.setNumThreads(threads)
     if synth.enabled:
         notes.append(loop.synthetic_note())
     if loop.init_frame is None:
@@ -195,7 +204,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         dff=readings.final(tracker), scale_history=tuple(loop.history), n_frames=n, n_tracked=loop.n_tracked,
         init_frame=loop.init_frame, frame_times_ms=np.asarray(loop.times), mapping=config.mapping.backend,
         mode=config.mode, elapsed_s=time.perf_counter() - t_start, mapping_stats=stats,
-        io_times_ms=np.asarray(loop.io_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes))
+        io_times_ms=np.asarray(loop.io_times), frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes))
 
 
 def _keyframe_trajectory(tracker: Tracker) -> Trajectory | None:
@@ -203,7 +212,8 @@ def _keyframe_trajectory(tracker: Tracker) -> Trajectory | None:
     if not ids:
         return None
     times = np.array([tracker.map.keyframe_time(k)[1] for k in ids])
-    return Trajectory.from_matrices(times, invert_rigid(tracker.map.poses(ids)))
+    order = np.argsort(times, kind="stable")  # a keyframe placed at a DFF lock during initialisation comes later
+    return Trajectory.from_matrices(times[order], invert_rigid(tracker.map.poses(np.asarray(ids)[order])))
 
 
 class _TrackingLoop:
@@ -214,6 +224,7 @@ class _TrackingLoop:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
         self.synth, self.camera, self.history_interval_s = synth, camera, history_interval_s
         self.times: list[float] = []
+        self.cpu_times: list[float] = []
         self.io_times: list[float] = []
         self.skipped_frames: list[tuple[int, str]] = []
         self.history: list[ScaleSample] = []
@@ -238,6 +249,7 @@ class _TrackingLoop:
             self._feed_focus(i, t)
             result = self.tracker.process(image, t)
             self.times.append(result.timing_ms)
+            self.cpu_times.append(result.cpu_ms)
             if result.init_status is not None and result.init_status.name != "OK":
                 count, _ = self.init_reasons.get(result.init_status.value, (0, ""))
                 self.init_reasons[result.init_status.value] = (count + 1, result.reason)
@@ -264,7 +276,7 @@ class _TrackingLoop:
             return
         if reading.status is not DffReadingStatus.PENDING:
             self.readings.add(reading)
-        elif self.tracker.state is TrackerState.TRACKING:
+        elif self.tracker.state in (TrackerState.TRACKING, TrackerState.INITIALISING):
             self.readings.add(reading)
             self.tracker.request_keyframe(reading)
         else:

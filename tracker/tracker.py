@@ -31,7 +31,7 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
-from slamscale.geometry import camera_centre, invert_rigid, scale_translation
+from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
 from tracker.keyframes import KeyframeConfig, decide_keyframe
@@ -113,6 +113,7 @@ class FrameResult:
     timing_ms: float
     init_model: TwoViewModel | None = None  # the two-view model chosen when this frame initialised the map
     map_updates: int = 0
+    cpu_ms: float = 0.0  # CPU time of the tracking thread for this frame (timing_ms minus waiting for a core)
 
 
 @dataclass(frozen=True)
@@ -159,6 +160,8 @@ class Tracker:
         self._ref: tuple | None = None  # (frame_index, t, image) of the initialisation reference
         self._lost_frames = 0
         self._requested: list[DffReading] = []
+        self._init_readings: list[DffReading] = []
+        self._init_frames: list[tuple[int, float, np.ndarray, np.ndarray]] = []  # (frame, t, track ids, px)
         self._keyframe_requested = False
         self._culled: list[np.ndarray] = []
         # trajectory of the current map: per tracked frame (t, reference keyframe, cam_from_reference, unit epoch)
@@ -171,12 +174,20 @@ class Tracker:
         self.is_metric = False
         self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
         self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
+        self._updates_this_frame = 0
         self._solve_times: list[float] = []
         self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
 
     def request_keyframe(self, reading: DffReading | None = None) -> None:
         """Make the next successfully tracked frame a keyframe (the frame of an autofocus lock, so that its DFF
-        reading refers to a pose in the map); ``reading`` goes to the mapper with that keyframe."""
+        reading refers to a pose in the map); ``reading`` goes to the mapper with that keyframe.
+
+        While INITIALISING, a reading waits for the initialisation: its lock frame then gets a keyframe of its own,
+        placed by PnP against the new map from the tracks stored since the reference frame (the autofocus usually
+        locks right at the start of a session, before the map exists)."""
+        if self._state is TrackerState.INITIALISING and reading is not None:
+            self._init_readings.append(reading)
+            return
         self._keyframe_requested = True
         if reading is not None:
             self._requested.append(reading)
@@ -193,20 +204,21 @@ class Tracker:
     # ---- public -----------------------------------------------------------------------------------------------
     def process(self, image_grey: np.ndarray, timestamp_s: float) -> FrameResult:
         """Track one frame: image_grey (H, W) uint8 undistorted, timestamp_s strictly increasing."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         self._frame_index += 1
-        n_updates = self._apply_updates(self._mapping.poll())
+        self._updates_this_frame = 0
+        self._apply_updates(self._mapping.poll())
         img, status, reason = self._check_input(image_grey, timestamp_s)
         if status is not FrameStatus.OK:
             logger.info("frame %d skipped: %s", self._frame_index, reason)
-            return self._result(float(timestamp_s) if np.isfinite(timestamp_s) else float("nan"), t0,
-                                frame_status=status, reason=reason, map_updates=n_updates)
+            return self._result(float(timestamp_s) if np.isfinite(timestamp_s) else float("nan"), (t0, c0),
+                                frame_status=status, reason=reason, map_updates=self._updates_this_frame)
         ts = float(timestamp_s)
         handler = {TrackerState.WAITING: self._wait, TrackerState.INITIALISING: self._initialise,
                    TrackerState.TRACKING: self._track, TrackerState.LOST: self._relocalise}[self._state]
         out = handler(img, ts)
         self._prev_img, self._prev_ts = img, ts
-        return self._result(ts, t0, map_updates=n_updates, **out)
+        return self._result(ts, (t0, c0), map_updates=self._updates_this_frame, **out)
 
     def finish(self) -> None:
         """End of the sequence: every remaining mapper update (the batch mapper's final solve among them) applied."""
@@ -231,10 +243,10 @@ class Tracker:
         return ts, rel @ self.map.poses(kfs)
 
     # ---- map updates ------------------------------------------------------------------------------------------
-    def _apply_updates(self, updates: list[MapUpdate]) -> int:
+    def _apply_updates(self, updates: list[MapUpdate]) -> None:
         for u in updates:
             self._apply(u)
-        return len(updates)
+        self._updates_this_frame += len(updates)
 
     def _apply(self, u: MapUpdate) -> None:
         if u.status is not MapperStatus.OK:
@@ -272,12 +284,12 @@ class Tracker:
             if newer_rel is not None:
                 newer_rel = scale_translation(newer_rel, u.unit_change)
         if newer_rel is not None:
-            self.map.set_poses(newer, newer_rel @ self.map.pose(anchor))
+            self.map.set_poses(newer, orthonormalised(newer_rel @ self.map.pose(anchor)))
         self.map.kill(u.removed_point_ids)
         self.map.kill(u.rejected_track_ids)
         self.map.set_points(u.point_ids, u.points_world)
         if rel is not None:
-            self._last_pose = rel @ self.map.pose(self._kf_id)
+            self._last_pose = orthonormalised(rel @ self.map.pose(self._kf_id))
         self._version = u.version
         self.is_metric = u.is_metric
 
@@ -305,15 +317,18 @@ class Tracker:
             return None, FrameStatus.BAD_TIMESTAMP, (f"timestamp {t!r} is not finite or not after the previous "
                                                      f"{self._last_input_ts!r}")
         self._last_input_ts = t
-        if float(image.std()) < self.config.tracking.min_image_std:
-            return None, FrameStatus.BLANK_FRAME, f"image contrast (std {float(image.std()):.2f}) too low"
+        std = float(cv2.meanStdDev(image)[1][0, 0])
+        if std < self.config.tracking.min_image_std:
+            return None, FrameStatus.BLANK_FRAME, f"image contrast (std {std:.2f}) too low"
         return np.ascontiguousarray(image), FrameStatus.OK, ""
 
-    def _result(self, ts, t0, frame_status=FrameStatus.OK, reason="", pose=None, n_tracked=0, n_inliers=0,
+    def _result(self, ts, start, frame_status=FrameStatus.OK, reason="", pose=None, n_tracked=0, n_inliers=0,
                 keyframe=False, init_status=None, init_model=None, map_updates=0) -> FrameResult:
+        t0, c0 = start
         return FrameResult(self._frame_index, ts, self._state, frame_status, reason,
                            None if pose is None else pose.copy(), int(n_tracked), int(n_inliers), bool(keyframe),
-                           init_status, (time.perf_counter() - t0) * 1e3, init_model, map_updates)
+                           init_status, (time.perf_counter() - t0) * 1e3, init_model, map_updates,
+                           (time.thread_time() - c0) * 1e3)
 
     # ---- initialisation -----------------------------------------------------------------------------------------
     def _wait(self, img, ts) -> dict:
@@ -323,12 +338,18 @@ class Tracker:
             return dict(reason=f"{len(pts)} features, need {self.config.two_view.min_tracks} to start")
         self._ref = (self._frame_index, ts, img)
         self._tracks = Tracks.new(pts, self.map.new_ids(len(pts)))
+        self._init_frames = []
+        for reading in self._init_readings:
+            self._skip(reading, f"AF locked at frame {reading.frame_index}, before the tracker's initialisation "
+                                f"reference frame {self._frame_index}: the reading has no pose in the map")
+        self._init_readings = []
         self._state = TrackerState.INITIALISING
         return dict(reason="reference frame set", n_tracked=len(pts))
 
     def _initialise(self, img, ts) -> dict:
         r = track(self._prev_img, img, self._tracks.px, self.config.klt)
         self._tracks = self._tracks.moved(r.points_px).select(r.ok)
+        self._init_frames.append((self._frame_index, ts, self._tracks.track_id, self._tracks.px))
         cfg = self.config.two_view
         if len(self._tracks) < cfg.min_tracks:
             out = self._wait(img, ts)
@@ -357,9 +378,41 @@ class Tracker:
         self._last_pose = self.map.pose(kf1)
         self._velocity = None
         self._state = TrackerState.TRACKING
+        self._place_initialisation_frames(kf0, kf1, ids, points)
         logger.info("initialised at frame %d: %s", self._frame_index, res.reason)
         return dict(init_status=InitStatus.OK, init_model=res.model, reason=res.reason, pose=self._last_pose,
                     n_tracked=len(ids), n_inliers=len(ids), keyframe=True)
+
+    def _place_initialisation_frames(self, kf0: int, kf1: int, point_ids: np.ndarray, points: np.ndarray) -> None:
+        """The frames between the reference and the initialisation frame, placed by PnP against the new points, join
+        the trajectory; each DFF reading taken meanwhile gets a keyframe at its lock frame (sent after kf1)."""
+        row = {pid: k for k, pid in enumerate(point_ids.tolist())}
+        placed: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray]] = {}
+        for frame, t, tids, px in self._init_frames[:-1]:  # the last one is the initialisation frame (kf1)
+            keep = np.array([i in row for i in tids.tolist()], dtype=bool)
+            if keep.sum() < self.config.tracking.min_map_points:
+                continue
+            X = points[[row[i] for i in tids[keep].tolist()]]
+            est = estimate_pose(X, px[keep], self._K, self.config.pnp, np.eye(4))
+            if est.status is PoseStatus.OK and est.n_inliers >= self.config.tracking.min_map_points:
+                placed[frame] = (t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers])
+        ref_entry, init_entry = self._traj
+        self._traj = [ref_entry] + [(t, kf0, T, 0) for _, (t, T, _, _) in sorted(placed.items())] + [init_entry]
+        self._recent.extend((f, kf0, T, 0) for f, (_, T, _, _) in sorted(placed.items()))
+        self._recent.append((self._frame_index, kf1, np.eye(4), 0))
+        readings, self._init_readings, self._init_frames = self._init_readings, [], []
+        for reading in readings:
+            f = reading.frame_index
+            if f == self._frame_index:  # locked at the initialisation frame: the next keyframe carries it
+                self.request_keyframe(reading)
+            elif f in placed:
+                t, T, tids, px = placed[f]
+                kf = self.map.add_keyframe(f, t, T)
+                self._send(kf, f, t, kf0, T, tids, px, dff=reading, hunt_from_keyframe=self._hunt_from_keyframe(
+                    reading, T))
+            else:
+                self._skip(reading, f"AF locked at frame {f} during the initialisation, but that frame could not be "
+                                    "placed in the new map (too few of its tracks became map points)")
 
     # ---- tracking -----------------------------------------------------------------------------------------------
     def _predict(self, ts) -> np.ndarray:

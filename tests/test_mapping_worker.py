@@ -1,0 +1,164 @@
+"""The tracking <-> mapping protocol: messages in order, queued keyframes merged, the worker process, its failures.
+
+Keyframe messages are made from a simulated geometric session (true poses with noise, noisy pixels): keyframe 1
+carries the two-view points, later keyframes are relative to the previous one.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from slamscale.geometry import invert_rigid
+from slamscale.sim.geometric import initial_map_estimate, simulate_session
+from tracker.local_mapping import BackendKind, LocalMapping, LocalMappingConfig
+from tracker.mapping_worker import MappingSpec, ProcessMapping, SynchronousMapping
+from tracker.messages import KeyframeMessage, MapperStatus
+
+
+def _messages(n_keyframes: int = 10, seed: int = 3) -> tuple[list[KeyframeMessage], object]:
+    rng = np.random.default_rng(seed)
+    session = simulate_session(rng, n_keyframes=n_keyframes, pixel_sigma_px=0.3, baseline_m=0.15)
+    poses, points = initial_map_estimate(session, rng, map_scale=0.37)
+    out = []
+    for k in range(session.n_keyframes):
+        ids = np.array(sorted(session.observations[k]), dtype=np.int64)
+        px = np.array([session.observations[k][i] for i in ids])
+        rel = poses[k] @ invert_rigid(poses[k - 1]) if k else np.eye(4)
+        new = None
+        if k == 1:  # the two-view initialisation's points: those seen in both keyframes
+            both = np.array([i for i in ids if i in session.observations[0]], dtype=np.int64)
+            new = (both, points[both])
+        out.append(KeyframeMessage(0, k, k, 0.1 * k, k - 1, rel, 0, ids, px, new))
+    return out, session
+
+
+def _final_points(updates) -> dict[int, np.ndarray]:
+    points: dict[int, np.ndarray] = {}
+    for u in updates:
+        points.update(zip(u.point_ids.tolist(), u.points_world))
+        for pid in u.removed_point_ids.tolist():
+            points.pop(pid, None)
+    return points
+
+
+def _check_protocol(updates) -> None:
+    versions = [u.version for u in updates]
+    assert versions == list(range(versions[0], versions[0] + len(versions))), versions
+    done = [u.keyframes_done for u in updates]
+    assert done == sorted(done)
+    assert all(u.status is MapperStatus.OK for u in updates)
+    assert updates[-1].complete
+
+
+def test_deterministic_transport_maps_each_keyframe_at_once():
+    messages, _ = _messages()
+    mapping = SynchronousMapping(MappingSpec(messages[0] and _camera()))
+    updates = []
+    for msg in messages:
+        mapping.submit(msg)
+        got = mapping.poll()
+        assert got and got[-1].keyframes_done == msg.keyframe_id  # mapped before tracking goes on
+        updates += got
+    updates += mapping.finish()
+    _check_protocol(updates)
+    assert max(u.n_keyframes_merged for u in updates) == 1
+
+
+def _camera():
+    return simulate_session(np.random.default_rng(0), n_keyframes=2).camera
+
+
+def test_queued_keyframes_are_merged_into_one_optimisation_with_the_same_map():
+    messages, session = _messages()
+    one_by_one = LocalMapping(session.camera)
+    updates_1 = [u for m in messages for u in one_by_one.process([m])] + [one_by_one.finish()]
+    merged = LocalMapping(session.camera)
+    updates_m = merged.process(messages[:2]) + merged.process(messages[2:]) + [merged.finish()]
+    # one optimisation for the 8 queued keyframes (before it, an update with the new points when there are any)
+    solved = [u for u in updates_m if u.n_keyframes_merged == len(messages) - 2]
+    assert len(solved) == 1 and solved[0].keyframes_done == messages[-1].keyframe_id
+    assert len(updates_m) <= 5
+    _check_protocol(updates_1)
+    _check_protocol(updates_m)
+    a, b = _final_points(updates_1), _final_points(updates_m)
+    common = sorted(set(a) & set(b))
+    assert len(common) > 0.9 * max(len(a), len(b))
+    diff = np.linalg.norm(np.array([a[i] - b[i] for i in common]), axis=1)
+    assert np.median(diff) < 1e-3 * session.plane_depth_m * 0.37  # the same map, to well below a pixel
+
+
+def test_parallel_transport_gives_the_deterministic_map():
+    messages, session = _messages()
+    mapping = ProcessMapping(MappingSpec(session.camera))
+    try:
+        for msg in messages:
+            mapping.submit(msg)
+        updates = mapping.poll() + mapping.finish()
+    finally:
+        mapping.close()
+    _check_protocol(updates)
+    reference = LocalMapping(session.camera)
+    ref_updates = [u for m in messages for u in reference.process([m])] + [reference.finish()]
+    a, b = _final_points(updates), _final_points(ref_updates)
+    common = sorted(set(a) & set(b))
+    assert len(common) > 0.9 * max(len(a), len(b))
+    diff = np.linalg.norm(np.array([a[i] - b[i] for i in common]), axis=1)
+    # the worker's batches depend on timing, and iSAM2's answer on its linearisation points: the same map up to
+    # a fraction of the pixel noise (0.3 px, i.e. ~0.06 % of the depth per view), not bit for bit
+    assert np.median(diff) < 5e-3 * session.plane_depth_m * 0.37
+
+
+def test_a_killed_worker_is_a_failed_status_not_a_hang():
+    messages, session = _messages()
+    mapping = ProcessMapping(MappingSpec(session.camera))
+    try:
+        mapping.submit(messages[0])
+        os.kill(mapping._process.pid, signal.SIGKILL)
+        for msg in messages[1:]:
+            mapping.submit(msg)  # never blocks, also with the worker gone
+        t0 = time.perf_counter()
+        updates = mapping.poll() + mapping.finish()
+        assert time.perf_counter() - t0 < 10.0
+    finally:
+        mapping.close()
+    failed = [u for u in updates if u.status is MapperStatus.FAILED]
+    assert len(failed) == 1 and "died (killed by SIGKILL)" in failed[0].reason
+
+
+@pytest.mark.parametrize("transport", [SynchronousMapping, ProcessMapping])
+def test_an_exception_in_the_mapper_is_reported_with_its_reason(transport):
+    messages, session = _messages()
+    bad = KeyframeMessage(0, 2, 2, 0.2, 1, messages[2].cam_from_reference, 0, messages[2].track_ids,
+                          messages[2].points_px[:-5])  # 5 pixels short: a corrupt message
+    mapping = transport(MappingSpec(session.camera))
+    try:
+        for msg in (messages[0], messages[1], bad, messages[3]):
+            mapping.submit(msg)
+        updates = mapping.poll() + mapping.finish()
+    finally:
+        mapping.close()
+    failed = [u for u in updates if u.status is MapperStatus.FAILED]
+    assert len(failed) == 1 and "keyframe 2" in failed[0].reason and "IndexError" in failed[0].reason
+    assert all(u.status is MapperStatus.OK for u in updates[:updates.index(failed[0])])
+
+
+def test_a_new_generation_starts_a_new_map():
+    messages, session = _messages()
+    mapping = LocalMapping(session.camera, LocalMappingConfig(backend=BackendKind.NONE))
+    for m in messages[:4]:
+        mapping.process([m])
+    restart = [KeyframeMessage(1, 100 + m.keyframe_id, m.frame_index, m.timestamp_s,
+                               -1 if m.keyframe_id == 0 else 100 + m.reference_keyframe_id, m.cam_from_reference, 0,
+                               m.track_ids + 10_000, m.points_px,
+                               None if m.new_points_world is None else (m.new_points_world[0] + 10_000,
+                                                                        m.new_points_world[1]))
+               for m in messages[:3]]
+    updates = [u for m in restart for u in mapping.process([m])]
+    assert mapping.generation == 1 and all(u.generation == 1 for u in updates)
+    assert mapping.backend.n_keyframes == 3
+    assert min(_final_points(updates)) >= 10_000
