@@ -10,7 +10,8 @@ from slamscale.focused_plane import select_focused_points
 from slamscale.lens import ThinLens
 from slamscale.sim.geometric import initial_map_estimate, simulate_session
 from tracker.interfaces import KeyframeData, MapPointData
-from tracker.mapping import BatchMapper, IncrementalMapper, IncrementalMapperConfig, MapperConfig, BatchMapperConfig
+from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig,
+                            MappingState)
 
 LENS = ThinLens(5.2, 2.8)
 COC_MM = 0.005
@@ -190,3 +191,43 @@ def test_consistent_readings_pass_and_repeated_disagreement_is_finally_accepted(
     assert abs(_scale_and_errors(session, state)[0] - 1) < 0.04  # 4 right readings, 1 wrong, all in the graph
     with pytest.raises(InvalidInputError, match="dff_max_consecutive_rejections"):
         MapperConfig(dff_max_consecutive_rejections=0)
+
+
+# ---- degenerate systems ----------------------------------------------------------------------------------------
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_an_unconstrained_point_and_pose_are_removed_or_held_and_the_update_goes_on(mapper_cls, clean_session):
+    """Keyframe 8 sees only one new point, which keyframe 7 also sees: 3 + 6 unknowns, 4 measurements. GTSAM
+    raises IndeterminantLinearSystemException (iSAM2); the mapper removes the point / holds the pose with a weak
+    prior, says so, and the rest of the map is as good as before."""
+    session, poses0, points0 = clean_session
+    mapper = mapper_cls(session.camera)
+    before = _run(mapper, session, poses0, points0, dff_at=(0,))[-1]
+    bad_id = 10_000
+    pose = before.cam_from_world[7]  # the map is metric now: the point and the pose in its unit
+    X = before.points_world[0] + np.array([0.0, 0.0, 0.05])
+    px = session.camera.project((X @ pose[:3, :3].T + pose[:3, 3])[None])[0]
+    pose8 = pose.copy()
+    pose8[0, 3] += 0.01
+    px8 = session.camera.project((X @ pose8[:3, :3].T + pose8[:3, 3])[None])[0]
+    mapper.ingest(KeyframeData(8, 8, 0.8, pose8, {bad_id: tuple(px8)}), [MapPointData(bad_id, X, {7: tuple(px)})])
+    mapper.solve()
+    state = mapper.state()
+    if mapper_cls is IncrementalMapper:
+        assert mapper.n_recoveries >= 1
+    assert set(mapper.take_removed_points()) <= {bad_id} and mapper.take_removed_points() == []
+    real = state.point_ids != bad_id
+    scale, cam_err, pt_err = _scale_and_errors(session, MappingState(
+        state.keyframe_ids[:-1], state.poses[:-1], state.point_ids[real], state.positions[real]))
+    assert abs(scale - 1) < 0.002 and pt_err < 1e-3  # the rest of the map as good as before
+    assert np.all(np.isfinite(state.cam_from_world[8]))
+
+
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_a_keyframe_that_sees_nothing_is_not_fatal(mapper_cls, clean_session):
+    session, poses0, points0 = clean_session
+    mapper = mapper_cls(session.camera)
+    _run(mapper, session, poses0, points0, dff_at=(0,))
+    mapper.ingest(KeyframeData(8, 8, 0.8, poses0[-1], {}))
+    mapper.solve()
+    state = mapper.state()
+    np.testing.assert_allclose(state.cam_from_world[8], poses0[-1], atol=1e-6)  # it stays where it was put
