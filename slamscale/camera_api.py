@@ -28,7 +28,8 @@ from slamscale._validate import finite_float
 from slamscale.errors import CalibrationError, InvalidInputError
 
 __all__ = [
-    "AfState", "CalibrationLevel", "FocusModel", "FocusReading", "FocusSource", "FocusUnit", "reading_to_distance",
+    "AfState", "CalibrationLevel", "FocusModel", "FocusReading", "FocusSource", "FocusUnit", "dioptre_sigma_for_level",
+    "reading_to_distance",
 ]
 
 
@@ -149,6 +150,21 @@ class FocusReading:
                 "source": self.source.value, "timestamp_s": self.timestamp_s, "af_state": self.af_state.value}
 
 
+def dioptre_sigma_for_level(level: CalibrationLevel, dioptres: float, *, calibrated_sigma_fraction: float = 0.03,
+                            calibrated_sigma_floor_d: float = 0.02, approximate_sigma_fraction: float = 0.10,
+                            approximate_sigma_floor_d: float = 0.1) -> float | None:
+    """The 1-sigma (dioptres) of a dioptre reading of ``dioptres`` at a Camera2 calibration ``level``: the one
+    policy of this module (see the module docstring), max(fraction * D, floor) per level; None for UNCALIBRATED
+    (no physical unit, so no dioptre sigma)."""
+    level = _enum(CalibrationLevel, level, "calibration level")
+    d = finite_float("dioptres", dioptres)
+    if level is CalibrationLevel.CALIBRATED:
+        return max(calibrated_sigma_fraction * d, calibrated_sigma_floor_d)
+    if level is CalibrationLevel.APPROXIMATE:
+        return max(approximate_sigma_fraction * d, approximate_sigma_floor_d)
+    return None
+
+
 def reading_to_distance(reading: FocusReading, model: FocusModel | None = None, *,
                         position_sigma: float | None = None,
                         calibrated_sigma_fraction: float = 0.03, calibrated_sigma_floor_d: float = 0.02,
@@ -166,10 +182,10 @@ def reading_to_distance(reading: FocusReading, model: FocusModel | None = None, 
     d = reading.value
     dioptre_sigma = None
     if reading.unit is FocusUnit.DIOPTRES:
-        if reading.calibration_level is CalibrationLevel.CALIBRATED:
-            dioptre_sigma = max(calibrated_sigma_fraction * d, calibrated_sigma_floor_d)
-        elif reading.calibration_level is CalibrationLevel.APPROXIMATE:
-            dioptre_sigma = max(approximate_sigma_fraction * d, approximate_sigma_floor_d)
+        dioptre_sigma = dioptre_sigma_for_level(
+            reading.calibration_level, d, calibrated_sigma_fraction=calibrated_sigma_fraction,
+            calibrated_sigma_floor_d=calibrated_sigma_floor_d, approximate_sigma_fraction=approximate_sigma_fraction,
+            approximate_sigma_floor_d=approximate_sigma_floor_d)
     if model is not None:
         if position_sigma is None:
             defaults = {FocusUnit.MOTOR_COUNT: 1.0, FocusUnit.NORMALIZED: 0.01}

@@ -250,6 +250,14 @@ class LinearDioptreModel(LensPositionModel):
         return cls(gain, p_inf, (p_inf, p_inf + 20.0 / gain))
 
     @classmethod
+    def physical_dioptres(cls, max_dioptres: float = 100.0) -> LinearDioptreModel:
+        """The identity map for readings that already are physical dioptres (Android Camera2 CALIBRATED or
+        APPROXIMATE ``LENS_FOCUS_DISTANCE``, libcamera ``LensPosition``): u = 1000 / reading, over 0 (infinity) to
+        ``max_dioptres`` (default 100 D = 10 mm, nearer than any phone's close focus, so a larger reading is refused
+        as out of range rather than read)."""
+        return cls(1.0, 0.0, (0.0, positive_float("max_dioptres", max_dioptres)))
+
+    @classmethod
     def from_libcamera_map(
         cls, dioptre_code_pairs: Sequence[tuple[float, float]], *, dioptre_range: tuple[float, float] | None = None
     ) -> LinearDioptreModel:

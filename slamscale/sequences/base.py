@@ -20,7 +20,7 @@ from slamscale._validate import positive_float
 from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
-from slamscale.camera_api import FocusReading
+from slamscale.camera_api import CalibrationLevel, FocusReading, dioptre_sigma_for_level
 from slamscale.focus import Roi
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.trajectory import Trajectory
@@ -66,6 +66,11 @@ class FocusSetup:
     calibration_sigma: the model's lens-position standard deviation in use, in the reading's unit (None: the
     observation's default); compensation: the unit's measured hysteresis and gravity sag (the model then reads
     compensated positions); af_roi: the autofocus window in frame pixels (None: the centre quarter).
+    calibration_level: for readings that are physical dioptres read through
+    :meth:`~slamscale.calibration.LinearDioptreModel.physical_dioptres` (Android Camera2, libcamera), their
+    calibration level (CALIBRATED or APPROXIMATE); :meth:`position_sigma_for` then gives the reading's sigma by the
+    one policy of :func:`slamscale.camera_api.dioptre_sigma_for_level`, which depends on the reading (a fraction of
+    it, with a floor), so it cannot be a single ``calibration_sigma``. None for every other recording.
     """
 
     calibration: LensPositionModel | None = None
@@ -73,6 +78,7 @@ class FocusSetup:
     compensation: ActuatorCompensation | None = None
     af_roi: Roi | None = None
     no_calibration_reason: str = "the recording has no focus readings"
+    calibration_level: CalibrationLevel | None = None
 
     def __post_init__(self) -> None:
         if self.calibration is not None and not isinstance(self.calibration, LensPositionModel):
@@ -87,10 +93,25 @@ class FocusSetup:
                                     f"{type(self.compensation).__name__}")
         if self.af_roi is not None and not isinstance(self.af_roi, Roi):
             raise InvalidInputError(f"FocusSetup.af_roi must be a slamscale.focus.Roi, got {type(self.af_roi).__name__}")
+        if self.calibration_level is not None:
+            if self.calibration_level not in (CalibrationLevel.CALIBRATED, CalibrationLevel.APPROXIMATE):
+                raise InvalidInputError("FocusSetup.calibration_level must be CalibrationLevel.CALIBRATED or "
+                                        f"APPROXIMATE (physical dioptres), got {self.calibration_level!r}")
+            if self.calibration is None or self.calibration_sigma is not None:
+                raise InvalidInputError("FocusSetup.calibration_level needs the physical-dioptre calibration and no "
+                                        "calibration_sigma (the level gives the sigma per reading)")
 
     @property
     def has_calibration(self) -> bool:
         return self.calibration is not None
+
+    def position_sigma_for(self, position: float) -> float | None:
+        """The lens-position standard deviation (reading units) of a reading at ``position``: ``calibration_sigma``
+        when set; for physical dioptres at a ``calibration_level``, that level's dioptre sigma
+        (:func:`slamscale.camera_api.dioptre_sigma_for_level`); None otherwise (the observation's default)."""
+        if self.calibration_level is not None:
+            return dioptre_sigma_for_level(self.calibration_level, position)
+        return self.calibration_sigma
 
 
 def read_image_file(path: Path, grey: bool, index_file: Path | None = None, line: int | None = None) -> np.ndarray:
@@ -150,6 +171,15 @@ class Sequence(abc.ABC):
 
     def focus(self, index: int) -> FocusReading | None:
         """The focus reading of frame ``index``, or None when the recording has none."""
+        self._check_index(index)
+        return None
+
+    def focal_length_px(self, index: int) -> float | None:
+        """The horizontal focal length in pixels of frame ``index`` as the recording reports it per frame (phone
+        recorders report it from the lens's focus distance: focus breathing, the image magnifies as the lens moves
+        near; the vertical focal length scales by the same factor), or None when the recording reports none (then
+        ``camera.fx_px`` holds for every frame). The scale unit (:func:`slamscale.dff.scale_unit_mm_per_px`) needs
+        it at the frame of a DFF reading."""
         self._check_index(index)
         return None
 

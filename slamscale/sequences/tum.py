@@ -4,6 +4,7 @@ The benchmark download has no calibration file: write ``camera.yaml`` (keys widt
 distortion [k1, k2, p1, p2, k3], depth_scale) as documented in datasets/README.md. Depth maps are associated to
 colour frames by nearest timestamp within ``max_difference_s`` (TUM's tools use 20 ms); ``groundtruth`` is the
 full motion-capture trajectory (world_from_cam) and ``groundtruth_world_from_cam(i)`` the sample nearest frame i.
+TUM RGB-D carries no focus readings. :func:`write_tum_rgbd` writes this layout from any Sequence.
 """
 
 from __future__ import annotations
@@ -14,13 +15,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from slamscale._validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.sequences._write import staged_folder, write_png
 from slamscale.sequences._yaml import read_simple_yaml
-from slamscale.sequences.base import Sequence, nearest_indices, read_image_file
+from slamscale.sequences.base import FocusSetup, Sequence, nearest_indices, read_image_file
 from slamscale.trajectory import Trajectory
 
-__all__ = ["TumRgbdSequence", "read_tum_rgbd", "read_tum_index"]
+__all__ = ["TumRgbdSequence", "camera_yaml_text", "read_camera_yaml", "read_tum_index", "read_tum_rgbd",
+           "write_tum_rgbd"]
 
 
 def read_tum_index(path: Path, root: Path) -> tuple[np.ndarray, list[str]]:
@@ -55,7 +59,9 @@ def read_tum_index(path: Path, root: Path) -> tuple[np.ndarray, list[str]]:
     return np.asarray(times), names
 
 
-def _camera_from_yaml(path: Path) -> tuple[PinholeCamera, float]:
+def read_camera_yaml(path: Path) -> tuple[PinholeCamera, float]:
+    """A ``camera.yaml`` (keys width, height, fx, fy, cx, cy, optional distortion [k1, k2, p1, p2, k3] and
+    depth_scale) -> (camera, depth_scale, 5000 when absent); DataFormatError naming the file otherwise."""
     if not path.is_file():
         raise DataFormatError("camera.yaml missing: write it as documented in datasets/README.md", path)
     data = read_simple_yaml(path)
@@ -77,7 +83,7 @@ class TumRgbdSequence(Sequence):
         super().__init__()
         self.path = Path(path)
         self.name = self.path.name
-        self.camera, self.depth_scale = _camera_from_yaml(self.path / "camera.yaml")
+        self.camera, self.depth_scale = read_camera_yaml(self.path / "camera.yaml")
         self._timestamps, self._images = read_tum_index(self.path / "rgb.txt", self.path)
         self._timestamps.setflags(write=False)
         self._depth: list[str | None] = [None] * len(self._images)
@@ -97,6 +103,11 @@ class TumRgbdSequence(Sequence):
         return read_image_file(self.path / self._images[index], grey, self.path / "rgb.txt")
 
     @property
+    def focus_setup(self) -> FocusSetup:
+        return FocusSetup(no_calibration_reason="TUM RGB-D records no focus readings (a Kinect's fixed-focus "
+                                                "camera); try --synthetic-focus to synthesize one from the depth")
+
+    @property
     def groundtruth(self) -> Trajectory | None:
         return self._groundtruth
 
@@ -112,3 +123,42 @@ class TumRgbdSequence(Sequence):
 
 def read_tum_rgbd(path: str | Path) -> TumRgbdSequence:
     return TumRgbdSequence(path)
+
+
+def camera_yaml_text(camera: PinholeCamera, depth_scale: float | None = None) -> str:
+    """The ``camera.yaml`` that :func:`read_camera_yaml` reads back to ``camera`` (full float precision)."""
+    lines = [f"width: {int(camera.width_px)}", f"height: {int(camera.height_px)}"]
+    lines += [f"{k}: {float(getattr(camera, k + '_px'))!r}" for k in ("fx", "fy", "cx", "cy")]
+    lines.append("distortion: [" + ", ".join(repr(float(d)) for d in camera.distortion) + "]")
+    if depth_scale is not None:
+        lines.append(f"depth_scale: {float(depth_scale)!r}")
+    return "\n".join(lines) + "\n"
+
+
+def write_tum_rgbd(sequence: Sequence, out_dir: str | Path, depth_scale: float = 5000.0) -> Path:
+    """Write ``sequence`` as a TUM RGB-D folder: rgb/ (BGR PNG, as stored: distorted, with the distortion in
+    camera.yaml), rgb.txt, depth/ + depth.txt when the sequence has depth (16-bit PNG, metres x ``depth_scale``),
+    groundtruth.txt when it has ground truth, camera.yaml. TUM carries no focus readings. Whole or not at all."""
+    scale = positive_float("depth_scale", depth_scale)
+    with staged_folder(out_dir) as tmp:
+        (tmp / "rgb").mkdir()
+        rgb_lines, depth_lines = ["# timestamp filename"], ["# timestamp filename"]
+        for i, t in enumerate(sequence.timestamps_s):
+            name = f"rgb/{i:06d}.png"
+            write_png(tmp / name, sequence.image(i, grey=False, undistort=False))
+            rgb_lines.append(f"{float(t)!r} {name}")
+            depth = sequence.depth_m(i)
+            if depth is not None:
+                raw = np.round(depth * scale)
+                if raw.max(initial=0) > 65535:
+                    raise InvalidInputError(f"depth {depth.max():.3f} m of frame {i} exceeds 65535 / depth_scale")
+                (tmp / "depth").mkdir(exist_ok=True)
+                write_png(tmp / f"depth/{i:06d}.png", raw.astype(np.uint16))
+                depth_lines.append(f"{float(t)!r} depth/{i:06d}.png")
+        (tmp / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
+        if len(depth_lines) > 1:
+            (tmp / "depth.txt").write_text("\n".join(depth_lines) + "\n")
+        if sequence.groundtruth is not None:
+            sequence.groundtruth.write_tum(tmp / "groundtruth.txt")
+        (tmp / "camera.yaml").write_text(camera_yaml_text(sequence.camera, scale))
+    return Path(out_dir)
