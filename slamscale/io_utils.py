@@ -1,13 +1,16 @@
-"""Atomic file writing: outputs are written whole or not at all (temporary file + rename)."""
+"""Atomic file writing: outputs are written whole or not at all (temporary file or folder + rename)."""
 
 from __future__ import annotations
 
 import json
 import os
+import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
+
+from slamscale.errors import InvalidInputError
 
 
 @contextmanager
@@ -33,3 +36,20 @@ def write_text_atomic(path: str | Path, text: str) -> None:
 
 def write_json_atomic(path: str | Path, data: Any) -> None:
     write_text_atomic(path, json.dumps(data, indent=2, sort_keys=False) + "\n")
+
+
+@contextmanager
+def staged_folder(out_dir: str | Path) -> Iterator[Path]:
+    """A hidden temporary folder next to ``out_dir``, renamed to ``out_dir`` when the block succeeds and deleted
+    when it fails: an interrupted write leaves nothing that reads as a complete output. ``out_dir`` must not exist."""
+    out = Path(out_dir)
+    if out.exists():
+        raise InvalidInputError(f"output folder {out} already exists; choose a new path or remove it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".partial", dir=out.parent))
+    try:
+        yield tmp
+        tmp.rename(out)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)

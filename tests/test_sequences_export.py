@@ -248,3 +248,13 @@ def test_pitch_from_the_accelerometer():
     # flat on a table, screen up: the rear camera looks down; upright: level; tilted back 30 deg: looks up 30 deg
     a = np.array([[0, 0, g], [0, g, 0], [0, g * math.cos(math.radians(30)), -g * math.sin(math.radians(30))]])
     np.testing.assert_allclose(pitch_deg_from_accelerometer(a), [-90.0, 0.0, 30.0], atol=1e-9)
+
+
+def test_export_command(native, tmp_path, capsys):
+    from slamscale.cli import main
+
+    out = tmp_path / "tum"
+    assert main(["export", str(native.path), "--format", "tum", "--out", str(out)]) == 0
+    assert f"wrote {out} (tum, {len(native)} frames" in capsys.readouterr().out
+    assert main(["export", str(native.path), "--format", "tum", "--out", str(out)]) == 1
+    assert "already exists" in capsys.readouterr().err

@@ -16,6 +16,7 @@ from typing import Callable, Sequence
 from slamscale.cli._common import CliError
 from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
 from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
+from slamscale.cli.record_commands import add_record_parsers, cmd_export, cmd_preset, cmd_sweep
 from slamscale.errors import SlamScaleError
 
 log = logging.getLogger("slamscale")
@@ -41,6 +42,9 @@ def _parser() -> argparse.ArgumentParser:
               slamscale simulate --trajectory groundtruth.txt --out session/
               slamscale run session/ --mapping incremental --out report/
               slamscale measure session/ --frame 40 --points 300,200,420,260
+              slamscale export session/ --format mars --out session-mars/
+              slamscale sweep --device 0 --out sweep/
+              slamscale preset fcam-n900 --out n900.json
             """),
     )
     _add_common(parser)
@@ -137,6 +141,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="also write the measurements as JSON")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
+    add_record_parsers(sub, _add_common)
     return parser
 
 
@@ -150,6 +155,9 @@ COMMANDS: dict[str, Callable] = {
     "eval": cmd_eval,
     "calibrate": cmd_calibrate,
     "dff": cmd_dff,
+    "export": cmd_export,
+    "sweep": cmd_sweep,
+    "preset": cmd_preset,
 }
 
 

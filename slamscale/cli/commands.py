@@ -12,6 +12,8 @@ from slamscale.errors import SlamScaleError
 
 def cmd_calibrate(args) -> int:
     from slamscale import calibration
+    from slamscale.cli.record_commands import sweep_samples_for_fit
+    from slamscale.sweep_calibration import is_sweep_samples_csv
 
     if args.model not in calibration.MODEL_NAMES:
         raise CliError(f"unknown model {args.model!r}; choose one of {', '.join(calibration.MODEL_NAMES)}")
@@ -21,6 +23,8 @@ def cmd_calibrate(args) -> int:
         kwargs["reference_distance_mm"] = args.reference_mm
         kwargs["reference_positions"] = calibration.per_unit_reference_positions(
             distances, positions, units, reference_distance_mm=args.reference_mm)
+    elif is_sweep_samples_csv(args.samples):  # distance_mm,sweep_dir: each sweep's own peak is a sample
+        distances, positions = sweep_samples_for_fit(args.samples)
     else:
         distances, positions = calibration.read_samples_csv(args.samples)
     if args.model == "two-point":

@@ -22,7 +22,8 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
-from slamscale.sequences._write import poses_at_frames, staged_folder, write_png
+from slamscale.io_utils import staged_folder
+from slamscale.sequences._write import poses_at_frames, write_png
 from slamscale.sequences.base import FocusSetup, Sequence, read_image_file
 from slamscale.trajectory import Trajectory
 

@@ -41,7 +41,7 @@ from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading
 from slamscale.errors import DataFormatError
 from slamscale.sequences._camera2_export import camera2_stream, write_camera2_sidecars, write_video
-from slamscale.sequences._write import staged_folder
+from slamscale.io_utils import staged_folder
 from slamscale.sequences.base import FocusSetup, Sequence, nearest_indices
 from slamscale.sequences.camera2 import (ImuSamples, camera2_focus_setup, frame_pitch_deg, infer_af_states,
                                          read_focus_sidecar)

@@ -18,7 +18,8 @@ import numpy as np
 from slamscale._validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
-from slamscale.sequences._write import staged_folder, write_png
+from slamscale.io_utils import staged_folder
+from slamscale.sequences._write import write_png
 from slamscale.sequences._yaml import read_simple_yaml
 from slamscale.sequences.base import FocusSetup, Sequence, nearest_indices, read_image_file
 from slamscale.trajectory import Trajectory

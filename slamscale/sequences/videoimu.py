@@ -38,7 +38,7 @@ from slamscale.camera_api import AfState, CalibrationLevel, FocusReading
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.sequences._camera2_export import camera2_stream, write_camera2_sidecars, write_video
 from slamscale.sequences._videoimu_proto import messages
-from slamscale.sequences._write import staged_folder
+from slamscale.io_utils import staged_folder
 from slamscale.sequences.base import FocusSetup, Sequence
 from slamscale.sequences.camera2 import (ImuSamples, android_distortion_to_opencv, camera2_focus_setup,
                                          check_level_agrees, frame_pitch_deg, opencv_distortion_to_android,
