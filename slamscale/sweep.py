@@ -123,6 +123,10 @@ class PeakFitConfig:
         peak's height (and by flat_noise_factor noise sigmas), so shoulders and noise wiggles do not count.
     sigma_floor_steps: the reported peak sigma is never below this fraction of the median position step.
     model: "gaussian" (Gaussian plus offset, the default) or "quadratic".
+    min_side_drop: PEAK_AT_EDGE unless the curve falls, on each side of its maximum, by at least this fraction of
+        its height (max - min) before the range ends: a maximum on a flat stretch that runs to an end of the range
+        (a real webcam's lens that does not move over its first focus values) is no peak, the true focus may lie at
+        or beyond that end. 0 turns the test off.
     """
 
     window_half_width: int = 4
@@ -133,6 +137,7 @@ class PeakFitConfig:
     secondary_min_prominence: float = 0.2
     sigma_floor_steps: float = 0.01
     model: str = "gaussian"
+    min_side_drop: float = 0.05
 
     def __post_init__(self) -> None:
         if isinstance(self.window_half_width, bool) or not isinstance(self.window_half_width, int) \
@@ -141,7 +146,7 @@ class PeakFitConfig:
         if isinstance(self.min_samples, bool) or not isinstance(self.min_samples, int) or self.min_samples < 3:
             raise InvalidInputError(f"min_samples must be an integer >= 3, got {self.min_samples!r}")
         for name in ("flat_relative_threshold", "flat_noise_factor", "secondary_min_prominence",
-                     "sigma_floor_steps"):
+                     "sigma_floor_steps", "min_side_drop"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
                 raise InvalidInputError(f"{name} must be a finite number >= 0, got {value!r}")
@@ -319,6 +324,14 @@ def find_peak(curve: FocusCurve, config: PeakFitConfig = PeakFitConfig()) -> Swe
         return _reject(PeakStatus.PEAK_AT_EDGE,
                        f"the maximum is at the {end} lens position {x[i_max]:g}: the true focus may lie outside "
                        f"the swept range [{x[0]:g}, {x[-1]:g}]", curve, config)
+    height = peak - float(y.min())
+    for side, values, end in (("first", y[:i_max], x[0]), ("last", y[i_max + 1:], x[-1])):
+        drop = (peak - float(values.min())) / height
+        if drop < config.min_side_drop:
+            return _reject(PeakStatus.PEAK_AT_EDGE,
+                           f"the curve falls by only {drop:.1%} of its height between its maximum at {x[i_max]:g} and "
+                           f"the {side} lens position {end:g} (need {config.min_side_drop:.0%}): a flat stretch to "
+                           "the end of the range, the true focus may lie at or beyond it", curve, config)
     secondary = _secondary_peak(y, i_max, noise, config)
     if secondary is not None:
         return _reject(PeakStatus.MULTIPLE_PEAKS, secondary, curve, config)

@@ -265,3 +265,24 @@ def test_peak_fit_config_loads_strictly_from_a_mapping():
         from_mapping(PeakFitConfig, {"half_width": 3})
     with pytest.raises(DataFormatError, match="model"):
         from_mapping(PeakFitConfig, {"model": "spline"})
+
+
+def test_a_maximum_on_a_flat_stretch_to_the_range_end_is_no_peak():
+    # a real webcam's lens does not move over its first focus values: the curve is flat there, then falls
+    x = np.arange(0.0, 100.0, 5.0)
+    y = np.where(x < 40, 1.0, np.exp(-0.5 * ((x - 40) / 15) ** 2)) + 0.002 * np.sin(x)
+    peak = find_peak(FocusCurve(x, y))
+    assert peak.status is PeakStatus.PEAK_AT_EDGE and "flat stretch" in peak.reason
+    assert find_peak(FocusCurve(x, y), PeakFitConfig(min_side_drop=0.0)).ok  # the test off: a spurious "peak"
+    # a real peak inside the range is unaffected
+    y2 = np.exp(-0.5 * ((x - 47.0) / 12) ** 2)
+    assert find_peak(FocusCurve(x, y2)).peak_position == pytest.approx(47.0, abs=0.05)
+
+
+def test_region_grid_covers_the_frame():
+    from slamscale.sweep_regions import grid_rois
+
+    cells = grid_rois((481, 641), 4, 4)
+    assert len(cells) == 16
+    assert sum(roi.width * roi.height for _, _, roi in cells) == 481 * 641
+    assert cells[-1][2].x + cells[-1][2].width == 641 and cells[-1][2].y + cells[-1][2].height == 481
