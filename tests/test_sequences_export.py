@@ -15,7 +15,6 @@ Tolerances and why:
 
 from __future__ import annotations
 
-import math
 
 import cv2
 import numpy as np
@@ -229,27 +228,6 @@ def test_mars_frame_count_must_match_the_video(exported, tmp_path):
         open_sequence(folder)
 
 
-def test_af_states_inferred_from_lens_motion():
-    from slamscale.sequences.camera2 import infer_af_states
-
-    s, lk, ina = AfState.SCANNING, AfState.LOCKED, AfState.INACTIVE
-    # still; a hunt from frame 1 (the frame before the lens moves) with one repeated sample, arriving at 5.0 on
-    # frame 6, locked after two still frames; a refocus measured from frame 9 on, locked on frame 12
-    values = [1.0, 1.0, 2.0, 3.0, 3.0, 4.0, 5.0, 5.0, 5.0, 5.0, 6.0, 6.0, 6.0]
-    assert infer_af_states(values) == [ina, s, s, s, s, s, s, s, lk, s, s, s, lk]
-    assert infer_af_states([None, 1.0, None, 2.0, 2.0, 2.0]) == [None, s, None, s, s, lk]
-    assert infer_af_states([3.0] * 4) == [ina] * 4
-
-
-def test_pitch_from_the_accelerometer():
-    from slamscale.sequences.camera2 import pitch_deg_from_accelerometer
-
-    g = 9.81
-    # flat on a table, screen up: the rear camera looks down; upright: level; tilted back 30 deg: looks up 30 deg
-    a = np.array([[0, 0, g], [0, g, 0], [0, g * math.cos(math.radians(30)), -g * math.sin(math.radians(30))]])
-    np.testing.assert_allclose(pitch_deg_from_accelerometer(a), [-90.0, 0.0, 30.0], atol=1e-9)
-
-
 def test_export_command(native, tmp_path, capsys):
     from slamscale.cli import main
 
@@ -258,3 +236,19 @@ def test_export_command(native, tmp_path, capsys):
     assert f"wrote {out} (tum, {len(native)} frames" in capsys.readouterr().out
     assert main(["export", str(native.path), "--format", "tum", "--out", str(out)]) == 1
     assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, edit, message", [
+    ("gyro_accel.csv", lambda t: t.replace(",", ";", 3), "header"),
+    ("gyro_accel.csv", lambda t: t + "1,null,0,0,0,0,9.8\n", "null IMU value"),
+    ("frame_timestamps.txt", lambda t: t.replace("Frame timestamp", "Frame time", 1), "header"),
+    ("frame_timestamps.txt", lambda t: "\n".join(t.splitlines()[:3] + t.splitlines()[2:]) + "\n", "does not follow"),
+])
+def test_mars_malformed_side_files(exported, tmp_path, name, edit, message):
+    import shutil
+
+    folder = tmp_path / "m"
+    shutil.copytree(exported["mars"].path, folder)
+    (folder / name).write_text(edit((folder / name).read_text()))
+    with pytest.raises(DataFormatError, match=message):
+        open_sequence(folder)

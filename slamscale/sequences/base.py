@@ -1,7 +1,9 @@
-"""The common interface of every recorded sequence (session folder, TUM RGB-D, EuRoC, video).
+"""The common interface of every recorded sequence (session folder, TUM RGB-D, EuRoC, KITTI, MARS logger,
+VideoIMUCapture, video).
 
 A reader gives a :class:`Sequence`: ``camera`` (the calibrated, possibly distorted camera), ``len(seq)`` frames
-with ``timestamps_s`` (N,) strictly increasing, lazily loaded images, and optionally focus readings, a ground-truth
+with ``timestamps_s`` (N,) strictly increasing, lazily loaded images, and optionally focus readings (with the
+:class:`FocusSetup` that turns them into distances), per-frame focal lengths (focus breathing), a ground-truth
 trajectory (world_from_cam, metres), depth maps (metres) and lens data. ``image(i, undistort=True)`` returns the
 image remapped to the pinhole camera ``camera.without_distortion()`` (same K, no distortion).
 """

@@ -38,13 +38,14 @@ import numpy as np
 
 from slamscale.calibration import LensPositionModel, LinearDioptreModel, load_calibration
 from slamscale.camera import PinholeCamera
-from slamscale.camera_api import AfState, CalibrationLevel
+from slamscale.camera_api import AfState, CalibrationLevel, FocusReading
 from slamscale.errors import DataFormatError
 from slamscale.focus import Roi
 from slamscale.sequences._session_meta import parse_af_roi, parse_focus_calibration, parse_focus_calibration_sigma
-from slamscale.sequences.base import FocusSetup
+from slamscale.sequences.base import FocusSetup, Sequence
+from slamscale.trajectory import Trajectory
 
-__all__ = ["FOCUS_SIDECAR", "GRAVITY_M_S2", "ImuSamples", "SidecarFocus", "android_distortion_to_opencv",
+__all__ = ["FOCUS_SIDECAR", "GRAVITY_M_S2", "Camera2Sequence", "ImuSamples", "SidecarFocus", "android_distortion_to_opencv",
            "camera2_focus_setup", "check_level_agrees", "device_from_cam", "frame_pitch_deg", "infer_af_states",
            "opencv_distortion_to_android", "pitch_deg_from_accelerometer", "read_focus_sidecar"]
 
@@ -221,3 +222,42 @@ def opencv_distortion_to_android(distortion: tuple[float, ...]) -> list[float]:
     k1, k2, p1, p2 = distortion[:4]
     k3 = distortion[4] if len(distortion) == 5 else 0.0
     return [k1, k2, k3, p1, p2]
+
+
+class Camera2Sequence(Sequence):
+    """What the phone-recorder readers share once they have parsed their files: the per-frame focus readings, focal
+    lengths and IMU pitch, the FocusSetup, and the ``groundtruth.txt`` sidecar of the folder ``self.path``.
+    Subclasses call :meth:`_set_frames` and implement ``_read``."""
+
+    path: Path
+
+    def _set_frames(self, time_ns: np.ndarray, readings: list[FocusReading | None], fx_px: list[float | None],
+                    imu: ImuSamples | None, focus_setup: FocusSetup) -> None:
+        self._timestamps = np.asarray(time_ns, dtype=np.int64).astype(np.float64) * 1e-9
+        self._timestamps.setflags(write=False)
+        self._focus, self._fx, self._focus_setup = readings, fx_px, focus_setup
+        half = int(np.median(np.diff(time_ns)) // 2) if len(time_ns) > 1 else 16_000_000
+        self._pitch = frame_pitch_deg(imu, time_ns, half)
+        gt_path = self.path / "groundtruth.txt"
+        self._groundtruth = Trajectory.read_tum(gt_path) if gt_path.is_file() else None
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        return self._timestamps
+
+    def focus(self, index: int) -> FocusReading | None:
+        return self._focus[self._check_index(index)]
+
+    def focal_length_px(self, index: int) -> float | None:
+        return self._fx[self._check_index(index)]
+
+    def pitch_deg(self, index: int) -> float | None:
+        return self._pitch[self._check_index(index)]
+
+    @property
+    def groundtruth(self) -> Trajectory | None:
+        return self._groundtruth
+
+    @property
+    def focus_setup(self) -> FocusSetup:
+        return self._focus_setup

@@ -42,12 +42,11 @@ from slamscale.camera_api import AfState, CalibrationLevel, FocusReading
 from slamscale.errors import DataFormatError
 from slamscale.sequences._camera2_export import camera2_stream, write_camera2_sidecars, write_video
 from slamscale.io_utils import staged_folder
-from slamscale.sequences.base import FocusSetup, Sequence, nearest_indices
-from slamscale.sequences.camera2 import (ImuSamples, camera2_focus_setup, frame_pitch_deg, infer_af_states,
+from slamscale.sequences.base import Sequence, nearest_indices
+from slamscale.sequences.camera2 import (Camera2Sequence, ImuSamples, camera2_focus_setup, infer_af_states,
                                          read_focus_sidecar)
 from slamscale.sequences.tum import camera_yaml_text, read_camera_yaml
 from slamscale.sequences.video import VideoSequence
-from slamscale.trajectory import Trajectory
 
 __all__ = ["METADATA_HEADER", "MarsSequence", "is_mars_folder", "read_mars", "write_mars"]
 
@@ -136,7 +135,7 @@ def read_imu_csv(path: Path) -> ImuSamples:
     return ImuSamples(t_ns, data[:, :3], data[:, 3:])
 
 
-class MarsSequence(Sequence):
+class MarsSequence(Camera2Sequence):
     """A MARS logger recording folder (see the module docstring)."""
 
     def __init__(self, path: str | Path) -> None:
@@ -177,22 +176,15 @@ class MarsSequence(Sequence):
             af_modes[i] = _number(row[10], meta_path, n, "AF mode", int)
         self.camera = self._camera(fx, fy)
         self._video = VideoSequence(self.path / "movie.mp4", self.camera, t_ns * 1e-9, name=self.name)
-        self._timestamps = self._video.timestamps_s
-        self._timestamps.setflags(write=False)
-        self._fx = fx
         sidecar = read_focus_sidecar(self.path, self.camera)
         level = sidecar.calibration_level or CalibrationLevel.UNCALIBRATED
-        self._focus_setup = camera2_focus_setup(level, sidecar, "MARS logger")
         states = infer_af_states(dioptres)
-        self._focus = [None if d is None else FocusReading.from_camera2(
-            d, level, timestamp_s=float(t), af_state=AfState.INACTIVE if mode == AF_MODE_OFF else state)
-            for d, t, mode, state in zip(dioptres, self._timestamps, af_modes, states)]
+        readings = [None if d is None else FocusReading.from_camera2(
+            d, level, timestamp_s=float(t) * 1e-9, af_state=AfState.INACTIVE if mode == AF_MODE_OFF else state)
+            for d, t, mode, state in zip(dioptres, t_ns, af_modes, states)]
         imu_path = self.path / "gyro_accel.csv"
         imu = read_imu_csv(imu_path) if imu_path.is_file() else None
-        half = int(np.median(np.diff(t_ns)) // 2) if len(t_ns) > 1 else 16_000_000
-        self._pitch = frame_pitch_deg(imu, t_ns, half)
-        gt_path = self.path / "groundtruth.txt"
-        self._groundtruth = Trajectory.read_tum(gt_path) if gt_path.is_file() else None
+        self._set_frames(t_ns, readings, fx, imu, camera2_focus_setup(level, sidecar, "MARS logger"))
 
     def _camera(self, fx: list, fy: list) -> PinholeCamera:
         yaml_path = self.path / "camera.yaml"
@@ -207,29 +199,8 @@ class MarsSequence(Sequence):
                                   "with the phone's intrinsics", self.path)
         return PinholeCamera(width, height, fx[first], fy[first], (width - 1) / 2.0, (height - 1) / 2.0)
 
-    @property
-    def timestamps_s(self) -> np.ndarray:
-        return self._timestamps
-
     def _read(self, index: int, grey: bool) -> np.ndarray:
         return self._video._read(index, grey)
-
-    def focus(self, index: int) -> FocusReading | None:
-        return self._focus[self._check_index(index)]
-
-    def focal_length_px(self, index: int) -> float | None:
-        return self._fx[self._check_index(index)]
-
-    def pitch_deg(self, index: int) -> float | None:
-        return self._pitch[self._check_index(index)]
-
-    @property
-    def groundtruth(self) -> Trajectory | None:
-        return self._groundtruth
-
-    @property
-    def focus_setup(self) -> FocusSetup:
-        return self._focus_setup
 
 
 def read_mars(path: str | Path) -> MarsSequence:

@@ -106,7 +106,8 @@ class TumRgbdSequence(Sequence):
     @property
     def focus_setup(self) -> FocusSetup:
         return FocusSetup(no_calibration_reason="TUM RGB-D records no focus readings (a Kinect's fixed-focus "
-                                                "camera); try --synthetic-focus to synthesize one from the depth")
+                                                "camera; `slamscale run --synthetic-focus` synthesizes one from the "
+                                                "depth maps)")
 
     @property
     def groundtruth(self) -> Trajectory | None:

@@ -39,12 +39,11 @@ from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.sequences._camera2_export import camera2_stream, write_camera2_sidecars, write_video
 from slamscale.sequences._videoimu_proto import messages
 from slamscale.io_utils import staged_folder
-from slamscale.sequences.base import FocusSetup, Sequence
-from slamscale.sequences.camera2 import (ImuSamples, android_distortion_to_opencv, camera2_focus_setup,
-                                         check_level_agrees, frame_pitch_deg, opencv_distortion_to_android,
+from slamscale.sequences.base import Sequence
+from slamscale.sequences.camera2 import (Camera2Sequence, ImuSamples, android_distortion_to_opencv,
+                                         camera2_focus_setup, check_level_agrees, opencv_distortion_to_android,
                                          read_focus_sidecar)
 from slamscale.sequences.video import VideoSequence
-from slamscale.trajectory import Trajectory
 
 __all__ = ["VideoImuSequence", "is_videoimu_folder", "read_videoimu", "write_videoimu"]
 
@@ -69,7 +68,7 @@ def _read_proto(path: Path):
         raise DataFormatError(f"not a VideoCaptureData protobuf (truncated or another file?): {exc}", path) from None
 
 
-class VideoImuSequence(Sequence):
+class VideoImuSequence(Camera2Sequence):
     """A VideoIMUCapture recording folder (see the module docstring)."""
 
     def __init__(self, path: str | Path) -> None:
@@ -100,26 +99,20 @@ class VideoImuSequence(Sequence):
             log.info("%s: %d of %d video frames have no metadata and are left out", self.name,
                      len(self._video) - len(numbers), len(self._video))
         self._numbers = numbers
-        self._timestamps = t_ns.astype(np.float64) * 1e-9
-        self._timestamps.setflags(write=False)
         level = CalibrationLevel(int(proto.camera_meta.focus_calibration))
         sidecar = read_focus_sidecar(self.path, self.camera)
         check_level_agrees(level, sidecar, self.path)
-        self._focus_setup = camera2_focus_setup(level, sidecar, "VideoIMUCapture")
-        self._focus = []
-        for f, t in zip(frames, self._timestamps):
+        readings = []
+        for f in frames:
             try:
-                self._focus.append(FocusReading.from_camera2(
-                    f.focus_distance_diopters, level, timestamp_s=float(t),
+                readings.append(FocusReading.from_camera2(
+                    f.focus_distance_diopters, level, timestamp_s=f.time_ns * 1e-9,
                     af_state=AfState.LOCKED if f.focus_locked else AfState.SCANNING))
             except InvalidInputError as exc:
                 raise DataFormatError(f"frame {f.frame_number}: {exc}", meta_path) from None
-        self._fx = [float(f.est_focal_length_pix) if f.est_focal_length_pix > 1.0 else None for f in frames]
-        imu = self._imu(proto.imu, meta_path)
-        half = int(np.median(np.diff(t_ns)) // 2) if len(t_ns) > 1 else 16_000_000
-        self._pitch = frame_pitch_deg(imu, t_ns, half)
-        gt_path = self.path / "groundtruth.txt"
-        self._groundtruth = Trajectory.read_tum(gt_path) if gt_path.is_file() else None
+        fx = [float(f.est_focal_length_pix) if f.est_focal_length_pix > 1.0 else None for f in frames]
+        self._set_frames(t_ns, readings, fx, self._imu(proto.imu, meta_path),
+                         camera2_focus_setup(level, sidecar, "VideoIMUCapture"))
 
     def _camera(self, info, frames, path: Path) -> PinholeCamera:
         capture = cv2.VideoCapture(str(self.path / VIDEO_FILE))
@@ -164,29 +157,8 @@ class VideoImuSequence(Sequence):
         return ImuSamples(np.array([s.time_ns for s in rows], dtype=np.int64),
                           np.array([list(s.gyro) for s in rows], dtype=np.float64), accel)
 
-    @property
-    def timestamps_s(self) -> np.ndarray:
-        return self._timestamps
-
     def _read(self, index: int, grey: bool) -> np.ndarray:
         return self._video._read(int(self._numbers[index]), grey)
-
-    def focus(self, index: int) -> FocusReading | None:
-        return self._focus[self._check_index(index)]
-
-    def focal_length_px(self, index: int) -> float | None:
-        return self._fx[self._check_index(index)]
-
-    def pitch_deg(self, index: int) -> float | None:
-        return self._pitch[self._check_index(index)]
-
-    @property
-    def groundtruth(self) -> Trajectory | None:
-        return self._groundtruth
-
-    @property
-    def focus_setup(self) -> FocusSetup:
-        return self._focus_setup
 
 
 def read_videoimu(path: str | Path) -> VideoImuSequence:
