@@ -24,7 +24,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -118,12 +118,15 @@ class LockReadings:
     """AF lock events in a stream of per-frame focus readings -> :class:`DffReading` (PENDING or REJECTED).
 
     calibration: the lens-position model of the camera unit; config: how a lock becomes an observation (sweep peak
-    or AF-lock position, sigmas); calibration_sigma: the model's lens-position sigma in use (None: the config's);
-    compensation: the unit's measured hysteresis and gravity sag (the model then reads compensated positions).
+    or AF-lock position, sigmas); calibration_sigma: the model's lens-position sigma in use (None: the config's),
+    or a function of the lock position giving it (a camera API whose sigma depends on the reading, e.g.
+    ``FocusSetup.position_sigma_for``); compensation: the unit's measured hysteresis and gravity sag (the model
+    then reads compensated positions).
     """
 
     def __init__(self, calibration, config: LockObservationConfig = LockObservationConfig(), *,
-                 calibration_sigma: float | None = None, compensation: ActuatorCompensation | None = None) -> None:
+                 calibration_sigma: float | Callable[[float], float | None] | None = None,
+                 compensation: ActuatorCompensation | None = None) -> None:
         self._calibration, self._config = calibration, config
         self._calibration_sigma, self._compensation = calibration_sigma, compensation
         self._detector = AfLockDetector()
@@ -133,9 +136,11 @@ class LockReadings:
         event = self._detector.feed(frame_index, timestamp_s, reading, fom, pitch_deg)
         if event is None:
             return None
+        sigma = self._calibration_sigma
+        if callable(sigma):
+            sigma = sigma(event.lock_position)
         obs, how = observation_from_lock_event(event, self._calibration, self._config,
-                                               calibration_position_sigma=self._calibration_sigma,
-                                               compensation=self._compensation)
+                                               calibration_position_sigma=sigma, compensation=self._compensation)
         out = DffReading(int(frame_index), obs, how, curve=(event.hunt_positions, event.hunt_foms or ()),
                          measured_frames=measured_frames(event, obs))
         return out if obs.status is DffStatus.OK else out.rejected(obs.reason)
@@ -187,10 +192,13 @@ def depth_of_field_for(distance_mm: float, lens: ThinLens | None, coc_mm: float)
 
 def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.ndarray, point_ids: Sequence[int],
                    points_world: np.ndarray, camera: PinholeCamera, roi_px, lens: ThinLens | None, coc_mm: float,
-                   min_points: int = 3, hunt_cam_from_world: Sequence[np.ndarray] | None = None) -> DffAttachment:
+                   min_points: int = 3, hunt_cam_from_world: Sequence[np.ndarray] | None = None,
+                   map_is_metric: bool = False, scale_tolerance: float = 0.05) -> DffAttachment:
     """Tie a PENDING reading to keyframe ``keyframe_id``: motion correction, then the focused-plane selection among
-    the ``point_ids`` / ``points_world`` (N, 3) the keyframe sees. Never raises for an unusable reading: it comes
-    back REJECTED with the reason (focus beyond the hyperfocal distance, no or too few points on the plane)."""
+    the ``point_ids`` / ``points_world`` (N, 3) the keyframe sees (by absolute depth once ``map_is_metric``: the map
+    is in metres, its scale good to ``scale_tolerance``; :func:`slamscale.focused_plane.select_focused_points`).
+    Never raises for an unusable reading: it comes back REJECTED with the reason (focus beyond the hyperfocal
+    distance, no or too few points on the plane)."""
     if reading.status is not DffReadingStatus.PENDING:
         return DffAttachment(reading, None)
     ids = np.asarray(point_ids, dtype=np.int64).reshape(-1)
@@ -207,7 +215,8 @@ def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.
     sel = select_focused_points(keyframe_id=int(keyframe_id), cam_from_world=cam_from_world,
                                 points_world=dict(zip(ids.tolist(), X)), camera=camera, roi_px=roi_px,
                                 distance_mm=obs.distance_mm, sigma_mm=obs.sigma_mm, depth_of_field_mm=(near, far),
-                                min_points=min_points)
+                                min_points=min_points, metres_per_map_unit=1.0 if map_is_metric else None,
+                                scale_tolerance=scale_tolerance)
     if sel.observation is None:
         return DffAttachment(reading.rejected(f"{sel.status.value}: {sel.reason}"), None)
     used = replace(reading, status=DffReadingStatus.USED, n_points=len(sel.observation.point_ids))

@@ -114,3 +114,24 @@ def test_observation_validation_and_point_sigma():
         DffMetricObservation(1, (3, 4), 250.0, 3.0, pixels_px=((1.0, 2.0),))
     with pytest.raises(InvalidInputError, match="sigma_mm"):
         DffMetricObservation(1, (3, 4), 250.0, 0.0)
+
+
+def test_on_a_metric_map_the_plane_is_found_by_absolute_depth():
+    """The AF window holds a near object (0.15 m, most of the points) and the background (0.30 m); the lens focused
+    on the background. The scale-free test takes the window's median (the object) for the focused plane; on a
+    metric map the absolute test ties the reading to the background points."""
+    cam = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    rng = np.random.default_rng(2)
+    px = np.column_stack([rng.uniform(250, 390, 60), rng.uniform(190, 290, 60)])
+    depth = np.where(np.arange(60) < 40, 0.15, 0.30)
+    points = {i: p for i, p in enumerate(cam.unproject(px, depth))}
+    lens = ThinLens(5.2, 2.8)
+    kw = dict(keyframe_id=0, cam_from_world=np.eye(4), points_world=points, camera=cam, roi_px=(240, 180, 160, 120),
+              distance_mm=300.0, sigma_mm=3.0, depth_of_field_mm=lens.depth_of_field_mm(300.0, 0.005))
+    relative = select_focused_points(**kw)
+    assert relative.ok and set(relative.observation.point_ids) == set(range(40))  # the median's plane
+    absolute = select_focused_points(**kw, metres_per_map_unit=1.0)
+    assert absolute.ok and set(absolute.observation.point_ids) == set(range(40, 60))
+    # a map whose scale is 20 % off has no points in the widened depth of field: nothing to tie the reading to
+    off = select_focused_points(**kw, metres_per_map_unit=0.8)
+    assert not off.ok and off.status is FocusedPlaneStatus.TOO_FEW_POINTS

@@ -20,10 +20,16 @@ class KltConfig:
     epsilon: float = 0.01
     forward_backward_px: float = 1.0  # max distance between a point and its forward-then-backward track
     min_eigen_threshold: float = 1e-4
+    # which tracks get the forward-backward check: "all", or "candidates" (tracks that are not map points yet:
+    # map points are checked by PnP RANSAC and the tracker's inlier statistics, and skipping the backward pass for
+    # them halves the tracking cost)
+    backward_check: str = "candidates"
 
     def __post_init__(self) -> None:
         if int(self.window_px) < 3 or int(self.max_level) < 0:
             raise InvalidInputError(f"KltConfig: window_px >= 3 and max_level >= 0 needed, got {self}")
+        if self.backward_check not in ("all", "candidates"):
+            raise InvalidInputError(f"KltConfig.backward_check must be 'all' or 'candidates', got {self.backward_check!r}")
 
 
 @dataclass(frozen=True)
@@ -36,9 +42,11 @@ class KltResult:
 
 
 def track(prev_image: np.ndarray, next_image: np.ndarray, points_px: np.ndarray, config: KltConfig = KltConfig(),
-          predicted_px: np.ndarray | None = None) -> KltResult:
+          predicted_px: np.ndarray | None = None, backward: np.ndarray | None = None) -> KltResult:
     """Track (N, 2) ``points_px`` from the previous to the next (H, W) uint8 image; ``predicted_px`` (N, 2) seeds
-    the search. (OpenCV 5's Python binding no longer accepts prebuilt pyramids, so LK builds its own.)"""
+    the search; ``backward`` (N,) bool: the points that get the forward-backward check (None: all of them). The
+    others' forward_backward_px is 0. (OpenCV 5's Python binding no longer accepts prebuilt pyramids, so LK builds
+    its own.)"""
     pts = np.asarray(points_px, dtype=np.float32).reshape(-1, 1, 2)
     n = pts.shape[0]
     if n == 0:
@@ -53,13 +61,18 @@ def track(prev_image: np.ndarray, next_image: np.ndarray, points_px: np.ndarray,
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     nxt, st, _ = cv2.calcOpticalFlowPyrLK(prev_image, next_image, pts, guess, winSize=win, maxLevel=level,
                                           criteria=crit, flags=flags, minEigThreshold=config.min_eigen_threshold)
-    back, st_b, _ = cv2.calcOpticalFlowPyrLK(next_image, prev_image, nxt, pts.copy(), winSize=win,
-                                             maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-                                             minEigThreshold=config.min_eigen_threshold)
-    fb = np.linalg.norm((back - pts).reshape(-1, 2), axis=1)
+    check = np.ones(n, dtype=bool) if backward is None else np.asarray(backward, dtype=bool).reshape(n)
+    fb = np.zeros(n)
+    back_ok = np.ones(n, dtype=bool)
+    if check.any():
+        back, st_b, _ = cv2.calcOpticalFlowPyrLK(next_image, prev_image, nxt[check], pts[check].copy(), winSize=win,
+                                                 maxLevel=level, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+                                                 minEigThreshold=config.min_eigen_threshold)
+        fb[check] = np.linalg.norm((back - pts[check]).reshape(-1, 2), axis=1)
+        back_ok[check] = st_b.ravel() == 1
     out = nxt.reshape(-1, 2).astype(np.float64)
     h, w = next_image.shape[:2]
     inside = (out[:, 0] >= 0) & (out[:, 0] <= w - 1) & (out[:, 1] >= 0) & (out[:, 1] <= h - 1)
-    ok = (st.ravel() == 1) & (st_b.ravel() == 1) & np.isfinite(fb) & (fb <= config.forward_backward_px) & inside
+    ok = (st.ravel() == 1) & back_ok & np.isfinite(fb) & (fb <= config.forward_backward_px) & inside
     fb = np.where(ok, fb, np.inf)
     return KltResult(out, ok, fb)

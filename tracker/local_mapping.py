@@ -14,6 +14,14 @@ Per batch of queued keyframes (``LocalMapping.process``):
    ``max_observations_per_keyframe``, spread over the image);
 4. an update with the new points goes out at once (the tracker needs them to keep tracking), then the back end
    optimises (iSAM2 or LM) and an update with what moved follows.
+
+A graph that stays small: a keyframe is *redundant* (ORB-SLAM's local-mapping criterion, applied when the keyframe
+arrives) when at least ``redundant_fraction`` of the map points it sees are already seen by
+``redundant_observed_by`` keyframes of the graph, it makes no new point, carries no DFF reading and adds no
+viewpoint (its camera centre is within ``redundant_baseline`` x the scene depth of a keyframe of the graph, PTAM's
+distance test: a keyframe that widens the baseline is never redundant): it then stays out of the graph (its pose follows its reference keyframe's; its candidates' pixels still count for triangulation).
+The observations a keyframe puts into the graph are capped (``max_observations_per_keyframe``), and a point enters
+the graph only once triangulated with parallax from two keyframes.
 """
 
 from __future__ import annotations
@@ -27,7 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slamscale.camera import PinholeCamera
-from slamscale.geometry import camera_centres, orthonormalised, scale_translation, transform_points
+from slamscale.geometry import camera_centres, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
 from tracker.id_arrays import IdArray
@@ -62,18 +70,24 @@ class LocalMappingConfig:
     grid_rows: int = 6
     motion_tolerance: float = 1e-4
     unit_change_tolerance: float = 1e-3
+    cull_redundant_keyframes: bool = True
+    redundant_observed_by: int = 3
+    redundant_fraction: float = 0.9
+    redundant_baseline: float = 0.05
 
 
 @dataclass(frozen=True)
 class DffContext:
     """What attaching a DFF reading needs: the undistorted camera, its AF window (x, y, w, h) px, the thin lens
-    (None: unknown, +-10 % depth of field), the circle of confusion and the minimum number of focused points."""
+    (None: unknown, +-10 % depth of field), the circle of confusion, the minimum number of focused points and, once
+    the map is metric, the scale error allowed for when points are chosen by their absolute depth."""
 
     camera: PinholeCamera
     roi_px: tuple[float, float, float, float]
     lens: ThinLens | None = None
     coc_mm: float = 0.005
     min_points: int = 3
+    scale_tolerance: float = 0.05  # a metric map's scale error allowed for when its points are tied to a reading
 
 
 def _grid_pick(px: np.ndarray, n_keep: int, width: int, height: int, cols: int, rows: int) -> np.ndarray:
@@ -117,6 +131,7 @@ class LocalMapping:
             self.backend = NoOptimisationMapper(self.camera, MapperConfig())
         self.generation = generation
         self._poses: dict[int, np.ndarray] = {}  # keyframe -> cam_from_world, current unit
+        self._culled: dict[int, tuple[int, np.ndarray]] = {}  # redundant keyframe -> (reference, cam_from_reference)
         self._candidates: dict[int, list[tuple[int, float, float]]] = {}  # track -> [(keyframe, x, y)]
         self._points: set[int] = set()
         self._dead: set[int] = set()
@@ -214,6 +229,9 @@ class LocalMapping:
                                   self.config.grid_cols, self.config.grid_rows)]
         use = np.concatenate([keep_old, np.flatnonzero(is_new)])
         observations = {int(ids[j]): (float(px[j, 0]), float(px[j, 1])) for j in use}
+        if self._redundant(msg, ids[old], new_points):
+            self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
+            return np.zeros(0, np.int64), np.zeros((0, 3)), bad
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
         self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations),
                             list(new_points.values()), metric)
@@ -224,6 +242,24 @@ class LocalMapping:
         pids = np.fromiter(new_points, dtype=np.int64, count=len(new_points))
         positions = np.stack([p.position_world for p in new_points.values()]) if new_points else np.zeros((0, 3))
         return pids, positions, bad
+
+    def _redundant(self, msg: KeyframeMessage, point_ids: np.ndarray, new_points: dict) -> bool:
+        cfg = self.config
+        if (not cfg.cull_redundant_keyframes or msg.dff is not None or new_points or msg.new_points_world is not None
+                or self.backend.n_keyframes < 3 or len(point_ids) == 0
+                or msg.reference_keyframe_id not in self._poses):
+            return False
+        seen_by = self.backend.observation_counts(point_ids)
+        if float(np.mean(seen_by >= cfg.redundant_observed_by)) < cfg.redundant_fraction:
+            return False
+        graph = [k for k in self._poses if k not in self._culled and self.backend.has_keyframe(k)]
+        centres = camera_centres(np.stack([self._poses[k] for k in graph]))
+        here = camera_centres(self._initial_pose(msg)[None])[0]
+        return float(np.min(np.linalg.norm(centres - here, axis=1))) < cfg.redundant_baseline * self._scene_depth
+
+    @property
+    def n_culled_keyframes(self) -> int:
+        return len(self._culled)
 
     def _triangulate_candidates(self, kf: int, pose: np.ndarray, ids: np.ndarray, px: np.ndarray,
                                 new_points: dict[int, MapPointData]) -> np.ndarray:
@@ -284,7 +320,8 @@ class LocalMapping:
         ctx = self.dff
         att = attach_reading(msg.dff, keyframe_id=kf, cam_from_world=pose, point_ids=ids, points_world=X,
                              camera=ctx.camera, roi_px=ctx.roi_px, lens=ctx.lens, coc_mm=ctx.coc_mm,
-                             min_points=ctx.min_points, hunt_cam_from_world=hunt)
+                             min_points=ctx.min_points, hunt_cam_from_world=hunt, map_is_metric=self.backend.estimate_is_metric,
+                             scale_tolerance=ctx.scale_tolerance)
         self._readings[kf] = att.reading
         return [att.observation] if att.observation is not None else []
 
@@ -314,6 +351,13 @@ class LocalMapping:
         state = self.backend.state()
         kf_ids, poses, pt_ids, points = state.keyframe_ids, state.poses, state.point_ids, state.positions
         self._poses.update(zip(kf_ids.tolist(), poses))
+        if self._culled:  # the redundant keyframes follow their references (in id order: a reference comes first)
+            culled = sorted(self._culled)
+            for k in culled:
+                ref, rel = self._culled[k]
+                self._poses[k] = orthonormalised(rel @ self._poses[ref])
+            kf_ids = np.concatenate([kf_ids, np.asarray(culled, np.int64)])
+            poses = np.concatenate([poses, np.stack([self._poses[k] for k in culled])])
         unit = self._unit_change(kf_ids, poses)
         complete = complete or unit != 1.0
         removed = np.asarray(self.backend.take_removed_points(), dtype=np.int64)

@@ -262,6 +262,11 @@ class _MapperBase:
         return self._n_dff_factors > 0
 
     @property
+    def estimate_is_metric(self) -> bool:
+        """True once a solve has included DFF factors: the current estimate is in metres."""
+        return self._solved_metric
+
+    @property
     def n_dff_factors(self) -> int:
         return self._n_dff_factors
 
@@ -287,6 +292,11 @@ class _MapperBase:
         """Points removed from the graph by recoveries since the last call."""
         out, self._removed_points = self._removed_points, []
         return out
+
+    def observation_counts(self, point_ids) -> np.ndarray:
+        """(N,) how many factors of the graph each point is in (its keyframe observations; 0: not in the graph)."""
+        return np.array([len(self._point_factors.get(int(p), ())) for p in np.asarray(point_ids).reshape(-1)],
+                        dtype=np.int64)
 
     def has_keyframe(self, keyframe_id: int) -> bool:
         return int(keyframe_id) in self._keyframe_set

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import cv2
@@ -68,8 +68,6 @@ class PipelineConfig:
             raise InvalidInputError(f"max_frames must be an integer >= 0 (0: all), got {self.max_frames!r}")
 
     def with_backend(self, backend: BackendKind) -> "PipelineConfig":
-        from dataclasses import replace
-
         return replace(self, mapping=replace(self.mapping, backend=backend))
 
 
@@ -164,7 +162,12 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     locks = None
     if calibration is None and not synth.enabled:
         calibration = setup.calibration
-        if calibration is not None:
+        if calibration is not None and setup.calibration_level is not None:
+            # a camera API's own distances (Camera2 dioptres): their sigma is the API level's, per reading, and
+            # the hill-climb step sigma (lens-driver units) does not apply
+            locks = LockReadings(calibration, replace(config.dff, lock_position_sigma=0.0),
+                                 calibration_sigma=setup.position_sigma_for, compensation=setup.compensation)
+        elif calibration is not None:
             locks = LockReadings(calibration, config.dff, calibration_sigma=setup.calibration_sigma,
                                  compensation=setup.compensation)
         else:

@@ -443,7 +443,9 @@ class Tracker:
         self._tracks = self._tracks.select(~self.map.is_dead(self._tracks.track_id))
         pred_pose = self._predict(ts)
         mapped = self.map.is_point(self._tracks.track_id)
-        r = track(self._prev_img, img, self._tracks.px, self.config.klt, self._predicted_px(pred_pose, mapped))
+        backward = ~mapped if self.config.klt.backward_check == "candidates" else None
+        r = track(self._prev_img, img, self._tracks.px, self.config.klt, self._predicted_px(pred_pose, mapped),
+                  backward)
         self._tracks = self._tracks.moved(r.points_px).select(r.ok)
         mapped = self.map.is_point(self._tracks.track_id)
         n_tracked = int(mapped.sum())
