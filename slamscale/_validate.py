@@ -10,8 +10,14 @@ import numpy as np
 from slamscale.errors import InvalidInputError
 
 
+def _not_bool(name: str, value: Any) -> None:
+    if isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{name} must be a number, got the boolean {value!r}")
+
+
 def positive_float(name: str, value: Any) -> float:
-    """Return ``value`` as a finite float > 0, or raise naming ``name``."""
+    """Return ``value`` as a finite float > 0, or raise naming ``name`` (a boolean is not a number)."""
+    _not_bool(name, value)
     try:
         out = float(value)
     except (TypeError, ValueError):
@@ -22,7 +28,8 @@ def positive_float(name: str, value: Any) -> float:
 
 
 def finite_float(name: str, value: Any) -> float:
-    """Return ``value`` as a finite float, or raise naming ``name``."""
+    """Return ``value`` as a finite float, or raise naming ``name`` (a boolean is not a number)."""
+    _not_bool(name, value)
     try:
         out = float(value)
     except (TypeError, ValueError):
@@ -32,8 +39,26 @@ def finite_float(name: str, value: Any) -> float:
     return out
 
 
+def positive_int(name: str, value: Any) -> int:
+    """Return ``value`` as an int > 0 (an integral number, not a boolean), or raise naming ``name``."""
+    _not_bool(name, value)
+    if isinstance(value, (int, np.integer)):
+        out = int(value)
+    elif isinstance(value, (float, np.floating)) and math.isfinite(value) and float(value).is_integer():
+        out = int(value)
+    else:
+        raise InvalidInputError(f"{name} must be an integer, got {value!r}")
+    if out <= 0:
+        raise InvalidInputError(f"{name} must be > 0, got {value!r}")
+    return out
+
+
 def finite_array(name: str, value: Any, shape: tuple[int | None, ...] | None = None) -> np.ndarray:
-    """Return ``value`` as a float64 array, checking finiteness and (``None`` = any) the shape."""
+    """Return ``value`` as a float64 array, checking finiteness and (``None`` = any) the shape. Booleans are not
+    numbers."""
+    _not_bool(name, value)
+    if isinstance(value, np.ndarray) and value.dtype == bool:
+        raise InvalidInputError(f"{name} must be numeric, got a boolean array")
     try:
         arr = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slamscale._validate import finite_array, positive_float
+from slamscale._validate import finite_array, finite_float, positive_float, positive_int
 from slamscale.errors import InvalidInputError
 
 
@@ -27,11 +27,22 @@ class PinholeCamera:
     distortion: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
-        if int(self.width_px) <= 0 or int(self.height_px) <= 0:
-            raise InvalidInputError(f"image size must be positive, got {self.width_px}x{self.height_px}")
-        positive_float("fx_px", self.fx_px)
-        positive_float("fy_px", self.fy_px)
-        object.__setattr__(self, "distortion", tuple(float(d) for d in self.distortion))
+        try:
+            width, height = positive_int("width_px", self.width_px), positive_int("height_px", self.height_px)
+        except InvalidInputError:
+            raise InvalidInputError(f"image size must be positive integers, got {self.width_px!r}x{self.height_px!r}") \
+                from None
+        object.__setattr__(self, "width_px", width)
+        object.__setattr__(self, "height_px", height)
+        for name in ("fx_px", "fy_px"):
+            object.__setattr__(self, name, positive_float(name, getattr(self, name)))
+        for name in ("cx_px", "cy_px"):
+            object.__setattr__(self, name, finite_float(name, getattr(self, name)))
+        try:
+            coefficients = tuple(self.distortion)
+        except TypeError:
+            raise InvalidInputError(f"distortion must be a list of numbers, got {self.distortion!r}") from None
+        object.__setattr__(self, "distortion", tuple(finite_float("distortion", d) for d in coefficients))
         if len(self.distortion) not in (0, 4, 5, 8):
             raise InvalidInputError(f"distortion must have 0, 4, 5 or 8 coefficients, got {len(self.distortion)}")
 

@@ -99,12 +99,15 @@ def observation_from_position(
     source: DffSource = DffSource.AF_LOCK,
     roi=None,
     timestamp_s: float | None = None,
+    focal_length_mm: float | None = None,
 ) -> DffObservation:
     """Distance and sigma from a lens position through a calibration model (first-order propagation).
 
     A position outside the model's calibrated range is a REJECTED observation, not an exception: an autofocus
-    that locked at the end of its travel says nothing reliable about the distance.
+    that locked at the end of its travel says nothing reliable about the distance. So is a distance not beyond
+    ``focal_length_mm`` (when given): no real lens focuses there, the calibration does not describe this camera.
     """
+    f_mm = None if focal_length_mm is None else positive_float("focal_length_mm", focal_length_mm)
     position = finite_float("lens_position", lens_position)
     position_sigma = finite_float("lens_position_sigma", lens_position_sigma)
     if position_sigma < 0:
@@ -118,6 +121,10 @@ def observation_from_position(
     if not (math.isfinite(distance_mm) and distance_mm > 0):
         return _rejected(f"lens position {position:g} maps to no finite distance (focused at infinity)", source,
                          position, roi_t, timestamp_s)
+    if f_mm is not None and distance_mm <= f_mm:
+        return _rejected(f"lens position {position:g} maps to {distance_mm:.6g} mm, not beyond the focal length "
+                         f"{f_mm:g} mm: that is no distance a lens focuses at; the calibration does not describe this "
+                         "camera", source, position, roi_t, timestamp_s)
     return DffObservation(DffStatus.OK, "", float(distance_mm), float(sigma_mm), position, position_sigma, source,
                           roi_t, timestamp_s)
 
@@ -129,6 +136,7 @@ def observation_from_af_lock(
     lens_position_sigma: float,
     roi=None,
     timestamp_s: float | None = None,
+    focal_length_mm: float | None = None,
 ) -> DffObservation:
     """The paper's reading: the lens position reported after a successful autofocus lock.
 
@@ -137,7 +145,7 @@ def observation_from_af_lock(
     :func:`af_lock_position_sigma`. There is no default because a made-up one would be a dishonest sigma.
     """
     return observation_from_position(lens_position, lens_position_sigma, model, source=DffSource.AF_LOCK, roi=roi,
-                                     timestamp_s=timestamp_s)
+                                     timestamp_s=timestamp_s, focal_length_mm=focal_length_mm)
 
 
 def af_lock_position_sigma(fine_step: float, hysteresis: float = 0.0, calibration_rms: float = 0.0) -> float:
@@ -155,6 +163,7 @@ def observation_from_peak(
     extra_position_sigma: float = 0.0,
     roi=None,
     timestamp_s: float | None = None,
+    focal_length_mm: float | None = None,
 ) -> DffObservation:
     """Distance from a fitted sweep peak. A rejected peak gives a rejected observation carrying its reason.
 
@@ -166,7 +175,7 @@ def observation_from_peak(
                          timestamp_s=timestamp_s)
     sigma = math.hypot(float(peak.peak_sigma), float(extra_position_sigma))
     return observation_from_position(peak.peak_position, sigma, model, source=DffSource.SWEEP, roi=roi,
-                                     timestamp_s=timestamp_s)
+                                     timestamp_s=timestamp_s, focal_length_mm=focal_length_mm)
 
 
 def observation_from_sweep(
@@ -179,8 +188,10 @@ def observation_from_sweep(
     method: str | None = None,
     config: "PeakFitConfig | None" = None,
     extra_position_sigma: float = 0.0,
+    focal_length_mm: float | None = None,
 ) -> DffObservation:
-    """Focus sweep (frames at known lens positions) -> sub-step peak -> distance and sigma."""
+    """Focus sweep (frames at known lens positions) -> sub-step peak -> distance and sigma (a distance not beyond
+    ``focal_length_mm``, when given, is rejected)."""
     from slamscale import sweep as sweep_mod
 
     kwargs = {"timestamps_s": timestamps_s, "roi": roi}
@@ -190,7 +201,8 @@ def observation_from_sweep(
         kwargs["config"] = config
     peak = sweep_mod.analyse_sweep(frames, lens_positions, **kwargs)
     t = None if timestamps_s is None or len(timestamps_s) == 0 else float(np.median(np.asarray(timestamps_s)))
-    return observation_from_peak(peak, model, extra_position_sigma=extra_position_sigma, roi=roi, timestamp_s=t)
+    return observation_from_peak(peak, model, extra_position_sigma=extra_position_sigma, roi=roi, timestamp_s=t,
+                                 focal_length_mm=focal_length_mm)
 
 
 # --- eq. (2): the scale unit -------------------------------------------------------------------------------------

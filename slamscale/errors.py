@@ -36,3 +36,8 @@ class DataFormatError(SlamScaleError, ValueError):
         super().__init__(where + message)
         self.path = path
         self.line = line
+
+
+class OutputError(SlamScaleError):
+    """An output cannot be written without destroying something (an existing path that is not a slamscale output of
+    the same kind, an output that is, contains or lies inside an input), or cannot be written at all."""

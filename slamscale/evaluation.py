@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import logging
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -62,41 +63,91 @@ class Association(_ToDict):
     max_difference_s: float
 
 
-def associate(gt: Trajectory, est: Trajectory, max_difference_s: float = 0.01) -> Association:
-    """Match poses by nearest timestamp, one-to-one, as TUM's ``associate.py`` does.
+_CHUNK = 1 << 16  # candidate pairs turned into Python objects at a time
 
-    All pairs with |t_gt - t_est| < max_difference_s are candidates; the closest pairs are taken first and each
-    pose is used at most once. Raises InvalidInputError when no pair matches (no overlap in time).
+
+def associate(gt: Trajectory, est: Trajectory, max_difference_s: float = 0.01) -> Association:
+    """Match poses by nearest timestamp, one-to-one: the poses TUM's ``associate.py`` matches, paired in time order.
+
+    TUM's tool takes all pairs with |t_gt - t_est| < max_difference_s as candidates and accepts them greedily,
+    closest first (ties by gt index, then estimate index), each pose used at most once. When the tolerance spans
+    several poses its pairs can cross in time (g1 with e2 and g2 with e1); the matched poses are then re-paired in
+    time order (k-th matched gt pose with the k-th matched estimate pose), which on a line never increases the
+    largest time difference, so every pair stays within the tolerance, and both index lists increase. Listing every candidate
+    costs memory in proportion to (rate x tolerance) per pose (9 GB for 1e5 poses at 33 kHz); this does the same in
+    O((N + M) log(N + M)) time and O(N + M) memory: on a time line the closest remaining pair is always *adjacent*
+    among the poses not yet matched (a pose between them would be closer to one of them), so it suffices to keep
+    the adjacent gt/estimate pairs in a priority queue and, after each match, add the one pair the removal makes
+    adjacent. Raises InvalidInputError when no pair matches (no overlap in time).
     """
-    max_difference_s = positive_float("max_difference_s", max_difference_s)
+    import heapq
+
+    max_d = positive_float("max_difference_s", max_difference_s)
     tg, te = gt.timestamps_s, est.timestamps_s
-    cand: list[tuple[float, int, int]] = []
-    lo = np.searchsorted(tg, te - max_difference_s, side="left")
-    hi = np.searchsorted(tg, te + max_difference_s, side="right")
-    for j, (a, b) in enumerate(zip(lo, hi)):
-        for i in range(a, b):
-            diff = abs(tg[i] - te[j])
-            if diff < max_difference_s:
-                cand.append((diff, i, j))
-    cand.sort()
-    used_g: set[int] = set()
-    used_e: set[int] = set()
-    pairs = []
-    for _, i, j in cand:
-        if i not in used_g and j not in used_e:
-            used_g.add(i)
-            used_e.add(j)
-            pairs.append((i, j))
-    if not pairs:
+    ng, ne = len(tg), len(te)
+    times = np.concatenate([tg, te])
+    order = np.argsort(times, kind="stable")
+    t_sorted = times[order]
+    is_est = order >= ng
+    own = np.where(is_est, order - ng, order)  # index within its own trajectory
+    m = len(order)
+    # the initial adjacent gt/estimate pairs within the tolerance, sorted by (difference, gt index, est index)
+    left = np.flatnonzero((is_est[:-1] != is_est[1:]) & (t_sorted[1:] - t_sorted[:-1] < max_d))
+    diff = t_sorted[left + 1] - t_sorted[left]
+    gi = np.where(is_est[left], own[left + 1], own[left])
+    ej = np.where(is_est[left], own[left], own[left + 1])
+    first = np.lexsort((ej, gi, diff))
+    left, diff, gi, ej = left[first], diff[first], gi[first], ej[first]
+    del first
+
+    prev = array("q", range(-1, m - 1))
+    nxt = array("q", range(1, m + 1))
+    alive = bytearray(b"\x01") * m
+    est_flags = is_est.tobytes()
+    t_list = t_sorted  # read element-wise only on the (few) new adjacencies
+    own_list = own
+    pairs_g, pairs_e = array("q"), array("q")
+    pushed: list[tuple[float, int, int, int, int]] = []  # adjacencies created by matches
+
+    def initial_entries():
+        for start in range(0, len(left), _CHUNK):
+            sl = slice(start, start + _CHUNK)
+            lk = left[sl]
+            yield from zip(diff[sl].tolist(), gi[sl].tolist(), ej[sl].tolist(), lk.tolist(), (lk + 1).tolist())
+
+    stream = initial_entries()
+    head = next(stream, None)
+    while head is not None or pushed:
+        if head is not None and (not pushed or head < pushed[0]):
+            d, g, e, k, kr = head
+            head = next(stream, None)
+        else:
+            d, g, e, k, kr = heapq.heappop(pushed)
+        if not (alive[k] and alive[kr]):
+            continue
+        alive[k] = alive[kr] = 0
+        pairs_g.append(g)
+        pairs_e.append(e)
+        p, n = prev[k], nxt[kr]
+        if p >= 0:
+            nxt[p] = n
+        if n < m:
+            prev[n] = p
+        if p >= 0 and n < m and est_flags[p] != est_flags[n]:
+            dn = float(t_list[n] - t_list[p])
+            if dn < max_d:
+                a, b = int(own_list[p]), int(own_list[n])
+                heapq.heappush(pushed, (dn, b, a, p, n) if est_flags[p] else (dn, a, b, p, n))
+    if not pairs_g:
         raise InvalidInputError(
             f"no timestamps match within {max_difference_s} s: ground truth spans "
             f"[{tg[0]:.6f}, {tg[-1]:.6f}] s, estimate [{te[0]:.6f}, {te[-1]:.6f}] s; check that both come from "
             "the same sequence and clock, or raise max_difference_s"
         )
-    pairs.sort(key=lambda p: p[1])
-    g = np.array([p[0] for p in pairs], dtype=np.intp)
-    e = np.array([p[1] for p in pairs], dtype=np.intp)
-    return Association(g, e, max_difference_s)
+    # re-pair the matched poses in time order (see the docstring): both index lists increase
+    g_idx = np.sort(np.frombuffer(pairs_g, dtype=np.int64)).astype(np.intp)
+    e_idx = np.sort(np.frombuffer(pairs_e, dtype=np.int64)).astype(np.intp)
+    return Association(g_idx, e_idx, max_difference_s)
 
 
 def matched(gt: Trajectory, est: Trajectory, max_difference_s: float = 0.01) -> tuple[Trajectory, Trajectory]:
@@ -233,13 +284,24 @@ def rpe(gt: Trajectory, est_aligned: Trajectory, delta: float = 1, delta_unit: s
     i, j = _pairs(gt, delta, delta_unit)
     if i.size == 0:
         raise InvalidInputError(f"no pose pairs {delta} {delta_unit} apart in a trajectory of {len(gt)} poses")
-    g, p = gt.world_from_cam(), est_aligned.world_from_cam()
-    g_rel = np.linalg.inv(g[i]) @ g[j]
-    p_rel = np.linalg.inv(p[i]) @ p[j]
-    e = np.linalg.inv(g_rel) @ p_rel
-    trans = np.linalg.norm(e[:, :3, 3], axis=1)
-    cos = np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return RpeResult(float(delta), delta_unit, ErrorStats.of(trans), ErrorStats.of(np.degrees(np.arccos(cos))))
+    trans, angle = np.empty(i.size), np.empty(i.size)
+    for start in range(0, i.size, _CHUNK):  # in chunks: memory stays bounded for a million poses
+        sl = slice(start, start + _CHUNK)
+        g_rel = np.linalg.inv(_world_from_cam(gt, i[sl])) @ _world_from_cam(gt, j[sl])
+        p_rel = np.linalg.inv(_world_from_cam(est_aligned, i[sl])) @ _world_from_cam(est_aligned, j[sl])
+        e = np.linalg.inv(g_rel) @ p_rel
+        trans[sl] = np.linalg.norm(e[:, :3, 3], axis=1)
+        cos = np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+        angle[sl] = np.degrees(np.arccos(cos))
+    return RpeResult(float(delta), delta_unit, ErrorStats.of(trans), ErrorStats.of(angle))
+
+
+def _world_from_cam(traj: Trajectory, idx: np.ndarray) -> np.ndarray:
+    """(len(idx), 4, 4) world_from_cam of the poses at ``idx``."""
+    out = np.tile(np.eye(4), (len(idx), 1, 1))
+    out[:, :3, :3] = Rotation.from_quat(traj.quaternions_xyzw[idx]).as_matrix()
+    out[:, :3, 3] = traj.positions_m[idx]
+    return out
 
 
 # --- scale drift -----------------------------------------------------------------------------------------

@@ -98,6 +98,7 @@ class FocusedPlaneStatus(enum.Enum):
     OK = "ok"
     NO_POINTS_IN_ROI = "no_points_in_roi"
     TOO_FEW_POINTS = "too_few_points"
+    BEYOND_HYPERFOCAL = "beyond_hyperfocal"  # focused so far that the depth of field reaches infinity
 
 
 class ExclusionReason(enum.Enum):
@@ -155,17 +156,23 @@ def select_focused_points(
 
     cam_from_world: (4, 4) float64; points_world: point_id -> (3,) in map units; roi_px: (x, y, w, h) in undistorted
     pixels of ``camera``; depth_of_field_mm: (near, far) from ``slamscale.lens.ThinLens.depth_of_field_mm``.
+    A reading at or beyond the hyperfocal distance (far = inf) comes back with status BEYOND_HYPERFOCAL.
     """
     t = finite_array("cam_from_world", cam_from_world, (4, 4))
     x0, y0, w, h = _check_roi(roi_px)
     u = positive_float("distance_mm", distance_mm)
     positive_float("sigma_mm", sigma_mm)
     near, far = (float(v) for v in depth_of_field_mm)
-    if not (0.0 < near <= u <= far) or not math.isfinite(far):
+    if not (0.0 < near <= u <= far) or math.isnan(far):
         raise InvalidInputError(
-            f"depth_of_field_mm must satisfy 0 < near <= distance_mm <= far < inf, got ({near}, {far}) with "
-            f"distance_mm={u}; focus closer than the hyperfocal distance to get a bounded depth of field"
+            f"depth_of_field_mm must satisfy 0 < near <= distance_mm <= far, got ({near}, {far}) with "
+            f"distance_mm={u}"
         )
+    if math.isinf(far):  # an expected outcome of a far reading, not a caller error: one rejected reading
+        return FocusedPlaneSelection(
+            FocusedPlaneStatus.BEYOND_HYPERFOCAL,
+            f"focused at {u:.0f} mm, at or beyond the hyperfocal distance: the depth of field reaches from "
+            f"{near:.0f} mm to infinity, so the reading says nothing about the depth of the points in focus")
     if int(min_points) < 1:
         raise InvalidInputError(f"min_points must be >= 1, got {min_points}")
     ids = [int(k) for k in points_world]

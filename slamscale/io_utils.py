@@ -1,29 +1,48 @@
-"""Atomic file writing: outputs are written whole or not at all (temporary file + rename)."""
+"""Atomic file writing: a file is written whole or not at all (temporary sibling + rename), with the user's umask.
+
+The temporary sibling of ``NAME`` is ``.NAME.slamscale-new-TOKEN[suffix]``: hidden, recognisable as a leftover
+(:mod:`slamscale.outputs` removes those of interrupted runs), and created with mode 0666 minus the umask like any
+file the user's programs write (``tempfile.mkstemp`` would make it 0600).
+"""
 
 from __future__ import annotations
 
 import json
 import os
-import tempfile
+import secrets
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
 
+#: the infix of every temporary or leftover sibling slamscale creates next to an output ``NAME``:
+#: ``.NAME.slamscale-new-*`` (being written), ``.NAME.slamscale-old-*`` (being replaced), ``.NAME.slamscale-work-*``
+LEFTOVER_INFIX = ".slamscale-"
+
+
+def sibling_name(path: Path, role: str, suffix: str = "") -> Path:
+    """A fresh hidden sibling ``.NAME.slamscale-ROLE-TOKEN[suffix]`` of ``path`` (not created)."""
+    return path.parent / f".{path.name}{LEFTOVER_INFIX}{role}-{secrets.token_hex(4)}{suffix}"
+
 
 @contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success rename it over ``path``, on error delete it."""
+    """Yield a fresh temporary path next to ``path`` (an empty file, mode 0666 minus the umask); on success rename
+    it over ``path``, on error delete it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
+    while True:
+        tmp = sibling_name(path, "new", path.suffix)
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            break
+        except FileExistsError:  # pragma: no cover - 32 random bits collided
+            continue
     try:
-        yield tmp_path
-        os.replace(tmp_path, path)
+        yield tmp
+        os.replace(tmp, path)
     finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
+        if tmp.exists():
+            tmp.unlink()
 
 
 def write_text_atomic(path: str | Path, text: str) -> None:

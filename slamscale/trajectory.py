@@ -11,7 +11,7 @@ Positions are in metres for metric trajectories and in map units for up-to-scale
 from __future__ import annotations
 
 import logging
-import math
+from array import array
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,59 +131,68 @@ class Trajectory:
     # --- TUM file format ---------------------------------------------------------------------------------
     @classmethod
     def read_tum(cls, path: str | Path, *, quaternion_tolerance: float = 1e-3,
-                 duplicates: str = "error") -> "Trajectory":
+                 duplicates: str = "keep_first") -> "Trajectory":
         """Read a TUM trajectory file. Malformed content raises DataFormatError naming the file and line.
 
-        A repeated timestamp is an error unless ``duplicates="keep_first"``, which keeps the first pose and logs a
-        warning (the published TUM fr2/desk ground truth repeats one timestamp with two different poses).
-        Backwards timestamps are always an error.
+        A repeated timestamp keeps the first pose, with one warning for the file (as evo, which matches each
+        timestamp to the first of equal ones; the published TUM fr2/desk ground truth repeats one timestamp with two
+        different poses); ``duplicates="error"`` (strict mode) refuses it. Backwards timestamps are always an error.
 
         Quaternions whose norm differs from one by at most ``quaternion_tolerance`` are normalised (files
-        written with 4 decimals are off by ~1e-4); larger deviations are an error.
+        written with 4 decimals are off by ~1e-4); larger deviations are an error. The file is read line by line
+        into flat arrays (memory ~ 70 bytes per pose), so a million-pose file is fine.
         """
         if duplicates not in ("error", "keep_first"):
             raise InvalidInputError(f"duplicates must be 'error' or 'keep_first', got {duplicates!r}")
         path = Path(path)
+        values, line_numbers = array("d"), array("q")
+        number = 0
         try:
-            text = path.read_text()
+            with path.open("r", encoding="utf-8") as fh:
+                for number, raw in enumerate(fh, start=1):
+                    line = raw.strip()
+                    if not line or line.startswith("#"):
+                        continue
+                    fields = line.replace(",", " ").split()
+                    if len(fields) != 8:
+                        raise DataFormatError(
+                            f"expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(fields)}", path, number)
+                    try:
+                        values.extend(float(f) for f in fields)
+                    except ValueError:
+                        raise DataFormatError(f"non-numeric value in {line[:120]!r}", path, number) from None
+                    line_numbers.append(number)
         except (OSError, UnicodeDecodeError) as exc:
-            raise DataFormatError(f"cannot read TUM trajectory: {exc}", path) from None
-        rows: list[list[float]] = []
-        line_numbers: list[int] = []
-        for number, raw in enumerate(text.splitlines(), start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            fields = line.replace(",", " ").split()
-            if len(fields) != 8:
-                raise DataFormatError(
-                    f"expected 8 columns 'timestamp tx ty tz qx qy qz qw', got {len(fields)}", path, number
-                )
-            try:
-                values = [float(f) for f in fields]
-            except ValueError:
-                raise DataFormatError(f"non-numeric value in {line!r}", path, number) from None
-            if not all(math.isfinite(v) for v in values):
-                raise DataFormatError(f"NaN or infinite value in {line!r}", path, number)
-            norm = math.sqrt(sum(v * v for v in values[4:]))
-            if abs(norm - 1.0) > quaternion_tolerance:
-                raise DataFormatError(
-                    f"quaternion norm {norm:.6g} is not 1 (tolerance {quaternion_tolerance:g})", path, number
-                )
-            if rows and values[0] == rows[-1][0] and duplicates == "keep_first":
-                logger.warning("%s:%d: duplicate timestamp %s, keeping the first pose", path, number, fields[0])
-                continue
-            if rows and values[0] <= rows[-1][0]:
-                kind = "duplicate" if values[0] == rows[-1][0] else "backwards"
-                raise DataFormatError(
-                    f"{kind} timestamp {fields[0]} (previous {rows[-1][0]!r}); timestamps must increase",
-                    path, number,
-                )
-            rows.append(values)
-            line_numbers.append(number)
-        if not rows:
+            where = f" (line {number + 1})" if isinstance(exc, UnicodeDecodeError) else ""
+            raise DataFormatError(f"cannot read TUM trajectory{where}: {exc}", path) from None
+        if not line_numbers:
             raise DataFormatError("no poses found (empty file or only comments)", path)
-        data = np.asarray(rows, dtype=np.float64)
+        data = np.frombuffer(values, dtype=np.float64).reshape(-1, 8)
+        lines = np.frombuffer(line_numbers, dtype=np.int64)
+        bad = np.flatnonzero(~np.isfinite(data).all(axis=1))
+        if bad.size:
+            raise DataFormatError(f"NaN or infinite value in {data[bad[0]].tolist()}", path, int(lines[bad[0]]))
+        norms = np.linalg.norm(data[:, 4:8], axis=1)
+        bad = np.flatnonzero(np.abs(norms - 1.0) > quaternion_tolerance)
+        if bad.size:
+            raise DataFormatError(f"quaternion norm {norms[bad[0]]:.6g} is not 1 (tolerance {quaternion_tolerance:g})",
+                                  path, int(lines[bad[0]]))
+        steps = np.diff(data[:, 0])
+        bad = np.flatnonzero(steps < 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise DataFormatError(f"backwards timestamp {float(data[i, 0])!r} (previous {float(data[i - 1, 0])!r}); "
+                                  "timestamps must increase", path, int(lines[i]))
+        repeated = np.flatnonzero(steps == 0) + 1
+        if repeated.size:
+            i = int(repeated[0])
+            if duplicates == "error":
+                raise DataFormatError(
+                    f"duplicate timestamp {float(data[i, 0])!r} (strict mode; read without it to keep the first pose, as "
+                    "evo does: slamscale eval without --strict-timestamps, duplicates='keep_first')", path, int(lines[i]))
+            logger.warning("%s: %d repeated timestamp(s), the first %r at line %d: kept the first pose of each (as evo "
+                           "does)", path, repeated.size, float(data[i, 0]), int(lines[i]))
+            data = np.delete(data, repeated, axis=0)
         return cls(data[:, 0], data[:, 1:4], data[:, 4:8])
 
     def to_tum_text(self, header: str | None = None) -> str:

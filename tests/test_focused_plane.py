@@ -86,10 +86,23 @@ def test_too_few_points_and_empty_roi(rng):
     assert _select({}).status is FocusedPlaneStatus.NO_POINTS_IN_ROI
 
 
+def test_a_reading_beyond_the_hyperfocal_distance_is_a_rejection_not_an_error(rng):
+    from slamscale.lens import ThinLens
+
+    points, _ = _scene(rng)
+    lens = ThinLens(5.2, 2.8)
+    far_mm = 1.5 * lens.hyperfocal_distance_mm(0.01)
+    dof = lens.depth_of_field_mm(far_mm, 0.01)
+    assert dof[1] == float("inf")
+    sel = _select(points, distance_mm=far_mm, dof=dof)
+    assert sel.status is FocusedPlaneStatus.BEYOND_HYPERFOCAL and "hyperfocal" in sel.reason
+    assert sel.observation is None
+
+
 def test_malformed_input(rng):
     points, _ = _scene(rng)
     with pytest.raises(InvalidInputError, match="depth_of_field_mm"):
-        _select(points, dof=(200.0, float("inf")))
+        _select(points, dof=(300.0, 400.0))  # the focused distance (250 mm) lies outside its own depth of field
     with pytest.raises(InvalidInputError, match="roi_px"):
         select_focused_points(keyframe_id=0, cam_from_world=np.eye(4), points_world=points, camera=CAMERA,
                               roi_px=(0, 0, -5, 10), distance_mm=250, sigma_mm=3, depth_of_field_mm=DOF)

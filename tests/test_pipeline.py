@@ -10,7 +10,7 @@ from slamscale.cli import main
 from slamscale.sequences import read_tum_rgbd
 from tests.conftest import shared_path
 from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
-from tracker.report import evaluate_result, write_report
+from tracker.report import evaluate_result, format_summary, summary_dict, write_report
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,11 @@ def test_without_focus_the_map_stays_up_to_scale(tum):
     assert any("up to scale" in n for n in r.notes)
     ev = evaluate_result(r, tum.groundtruth)
     # the initialisation normalises the median depth to 1: the real scene is ~1.2 m away, so it is not metric
-    assert abs(ev["scale_error"]) > 0.10
+    assert abs(ev["sim3_scale"] - 1.0) > 0.10
+    # and the evaluation says so instead of reporting a "metric scale error" of an up-to-scale map
+    assert ev["scale_error"] is None and ev["ate_se3_mm"] is None and "up to scale" in ev["note"]
+    text = format_summary(summary_dict(r, ev, [], tum.name))
+    assert "metric scale error" not in text and "(metric)" not in text and "up to scale" in text
 
 
 def test_batch_and_incremental_agree_on_the_scale(tum, metric_run):

@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
-from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.errors import DataFormatError, InvalidInputError, OutputError
 from slamscale.sequences import LensInfo, SessionWriter, VideoSequence, open_sequence, read_session
 
 CAM = PinholeCamera(64, 48, 60.0, 61.0, 31.5, 23.5, (0.1, -0.05, 0.001, 0.002, 0.0))
@@ -76,14 +76,34 @@ def test_interrupted_write_leaves_nothing(tmp_path, rng):
             writer.add_frame(0.0, np.zeros((48, 64), np.uint8))
             raise RuntimeError("simulated crash")
     assert list(tmp_path.iterdir()) == []
-    writer = SessionWriter(path, CAM, None, "none")  # never closed: only a hidden partial folder
+    writer = SessionWriter(path, CAM, None, "none")  # not closed yet: a hidden partial folder and the lock
     writer.add_frame(0.0, np.zeros((48, 64), np.uint8))
     assert not path.exists()
-    (partial,) = list(tmp_path.iterdir())
-    assert partial.name.startswith(".") and not (partial / "session.json").exists()
+    (partial,) = [p for p in tmp_path.iterdir() if p.is_dir()]
+    assert partial.name.startswith(".s.slamscale-new-") and not (partial / "session.json").exists()
     with pytest.raises(DataFormatError, match="session.json missing"):
         read_session(partial)
+    with pytest.raises(OutputError, match="another slamscale command is writing"):
+        SessionWriter(path, CAM, None, "none")
     writer.abort()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_killed_writers_leftovers_are_removed_by_the_next_writer(tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "s"
+    code = ("import os, numpy as np; from slamscale.camera import PinholeCamera; "
+            "from slamscale.sequences import SessionWriter; "
+            "w = SessionWriter(%r, PinholeCamera(64, 48, 50.0, 50.0, 31.5, 23.5), None, 'none'); "
+            "w.add_frame(0.0, np.zeros((48, 64), np.uint8)); os._exit(9)" % str(path))
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 9
+    assert len(list(tmp_path.iterdir())) == 2  # the partial folder and the lock file of the dead writer
+    with SessionWriter(path, CAM, None, "none") as writer:
+        writer.add_frame(0.0, np.zeros((48, 64), np.uint8))
+    assert [p.name for p in tmp_path.iterdir()] == ["s"]
+    assert read_session(path).timestamps_s.tolist() == [0.0]
 
 
 def test_writer_input_errors(tmp_path):

@@ -19,7 +19,7 @@ from slamscale.sim.scene_render import (
     DefocusConfig, NoiseConfig, add_sensor_noise, apply_layered_defocus, blur_diameter_px, render_view,
 )
 from slamscale.sim.trajectories import (
-    look_at_world_from_cam, make_trajectory, place_trajectory, planar_trajectory, read_tum_dropping_duplicates,
+    look_at_world_from_cam, make_trajectory, place_trajectory, planar_trajectory,
     resample, rotation_trajectory,
 )
 from slamscale.trajectory import Trajectory
@@ -234,8 +234,8 @@ def test_real_trajectory_is_placed_looking_at_the_table(scene):
 def test_fr2_desk_duplicates_are_dropped():
     path = shared_path("trajectories", "fr2_desk_groundtruth.txt")
     with pytest.raises(DataFormatError, match="duplicate"):
-        Trajectory.read_tum(path)
-    traj = read_tum_dropping_duplicates(path)
+        Trajectory.read_tum(path, duplicates="error")
+    traj = Trajectory.read_tum(path)
     assert len(traj) > 20000 and np.all(np.diff(traj.timestamps_s) > 0)
 
 

@@ -76,7 +76,6 @@ def test_small_quaternion_deviation_is_normalised(tmp_path):
         ("1 0 0 0 0 0 0 1\n2 0 0 x 0 0 0 1\n", 2, "non-numeric"),
         ("1 0 0 nan 0 0 0 1\n", 1, "NaN"),
         ("# h\n1 0 0 0 0 0 0 1.1\n", 2, "quaternion norm"),
-        ("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", 2, "duplicate"),
         ("2 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n", 2, "backwards"),
         ("# only a comment\n", None, "no poses"),
         ("", None, "no poses"),
@@ -91,11 +90,21 @@ def test_malformed_tum(tmp_path, content, line, match):
     assert str(path) in str(info.value)
 
 
-def test_duplicates_keep_first(tmp_path):
+def test_duplicates_keep_first_by_default_with_one_warning(tmp_path, caplog):
     path = tmp_path / "dup.txt"
-    path.write_text("1 0 0 0 0 0 0 1\n1 5 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n")
-    traj = Trajectory.read_tum(path, duplicates="keep_first")
-    assert len(traj) == 2 and traj.positions_m[0, 0] == 0.0
+    path.write_text("1 0 0 0 0 0 0 1\n1 5 0 0 0 0 0 1\n1 6 0 0 0 0 0 1\n2 0 0 0 0 0 0 1\n2 7 0 0 0 0 0 1\n")
+    with caplog.at_level("WARNING", logger="slamscale.trajectory"):
+        traj = Trajectory.read_tum(path)
+    assert len(traj) == 2 and traj.positions_m[:, 0].tolist() == [0.0, 0.0]
+    assert len(caplog.records) == 1 and "3 repeated" in caplog.records[0].getMessage()
+
+
+def test_duplicates_refused_in_strict_mode(tmp_path):
+    path = tmp_path / "dup.txt"
+    path.write_text("1 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 1\n")
+    with pytest.raises(DataFormatError, match="duplicate timestamp .*strict-timestamps") as info:
+        Trajectory.read_tum(path, duplicates="error")
+    assert info.value.line == 2
 
 
 def test_missing_file(tmp_path):

@@ -1,38 +1,54 @@
 """The report of a pipeline run: metric trajectory (TUM), keyframes (TUM), map (PLY), plots and a JSON summary,
-written into a folder whole or not at all (built in a temporary sibling folder, then renamed into place)."""
+written as one slamscale output folder (``slamscale.outputs``): built beside the path, then swapped into place
+atomically, so the path always holds a complete old or a complete new report, and only ever replaces a report."""
 
 from __future__ import annotations
 
 import json
 import logging
 import math
-import shutil
-import tempfile
+import os
 from pathlib import Path
+from typing import Mapping
 
 import numpy as np
 
-from slamscale.errors import SlamScaleError
+from slamscale.errors import InvalidInputError, SlamScaleError
 from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
+from slamscale.outputs import OutputKind, claim_output
 from slamscale.trajectory import Trajectory
 from tracker.pipeline import PipelineResult
 
 log = logging.getLogger(__name__)
 
+_UP_TO_SCALE_NOTE = ("the map is up to scale (no DFF reading was used): the Sim(3) scale is the size of its arbitrary "
+                     "unit in metres and only the Sim(3)-aligned ATE means anything; there is no metric error")
+
 
 def evaluate_result(result: PipelineResult, groundtruth: Trajectory | None) -> dict | None:
-    """Sim(3) and SE(3) evaluation of the run against ground truth (None without ground truth or trajectory)."""
+    """The run against ground truth (None without ground truth or with fewer than 3 tracked poses).
+
+    Always: matched_poses, sim3_scale, ate_sim3_mm. Only for a metric map (``result.is_metric``): scale_error
+    (Sim(3) scale - 1) and ate_se3_mm; for a map that is up to scale they are None and ``note`` says why. When no
+    tracked pose matches the ground truth in time, matched_poses is 0 and ``reason`` says so.
+    """
     if groundtruth is None or result.trajectory is None or len(result.trajectory) < 3:
         return None
-    sim3: EvaluationResult = evaluate(groundtruth, result.trajectory, align="sim3", max_difference_s=0.02)
-    se3: EvaluationResult = evaluate(groundtruth, result.trajectory, align="se3", max_difference_s=0.02)
+    try:
+        sim3: EvaluationResult = evaluate(groundtruth, result.trajectory, align="sim3", max_difference_s=0.02)
+        se3 = evaluate(groundtruth, result.trajectory, align="se3", max_difference_s=0.02) if result.is_metric \
+            else None
+    except InvalidInputError as exc:  # no time overlap, or degenerate (motionless) matched poses
+        return {"matched_poses": 0, "sim3_scale": None, "scale_error": None, "ate_sim3_mm": None,
+                "ate_se3_mm": None, "reason": f"no evaluation: {exc}"}
     return {
         "matched_poses": sim3.n_matched,
         "sim3_scale": sim3.sim3_scale,
-        "scale_error": sim3.scale_error,
+        "scale_error": sim3.scale_error if se3 is not None else None,
         "ate_sim3_mm": 1000.0 * sim3.ate_m.rmse,
-        "ate_se3_mm": 1000.0 * se3.ate_m.rmse,
-        "note": "scale_error = Sim(3) scale - 1: +0.05 means the estimate is about 5 % too small",
+        "ate_se3_mm": 1000.0 * se3.ate_m.rmse if se3 is not None else None,
+        "note": ("scale_error = Sim(3) scale - 1: +0.05 means the estimate is about 5 % too small"
+                 if se3 is not None else _UP_TO_SCALE_NOTE),
     }
 
 
@@ -94,6 +110,8 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             for u in result.dff
         ],
         "dff_observations_used": len(used),
+        "dff_readings": {status: sum(u.status == status for u in result.dff)
+                         for status in ("used", "rejected", "skipped")},
         "evaluation": evaluation,
         "scale_over_time": scale_history,
         "timing": {
@@ -106,7 +124,8 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
 
 
 def format_summary(summary: dict) -> str:
-    """The one-screen summary the CLI prints."""
+    """The one-screen summary the CLI prints: every DFF reading with its status, metric figures only for a metric
+    map."""
     ev = summary.get("evaluation")
     lines = [
         f"sequence            {summary['sequence']}",
@@ -115,6 +134,10 @@ def format_summary(summary: dict) -> str:
         f"map                 {summary['keyframes']} keyframes, {summary['map_points']} points, "
         f"{summary['mapping']} mapping, {'METRIC' if summary['metric'] else 'up to scale (no DFF used)'}",
     ]
+    counts = summary.get("dff_readings") or {}
+    if summary["scale_source"]:
+        lines.append(f"DFF readings        {len(summary['scale_source'])}: " +
+                     ", ".join(f"{counts.get(k, 0)} {k}" for k in ("used", "rejected", "skipped")))
     for s in summary["scale_source"]:
         if s["status"] == "used":
             how = "focus sweep peak" if s["source"] == "sweep" else "AF-lock position"
@@ -126,11 +149,18 @@ def format_summary(summary: dict) -> str:
                          f" on {s['points']} map points ({how})")
         else:
             lines.append(f"                    DFF at frame {s['frame']} {s['status']}: {s.get('reason', '')}")
-    if ev:
-        lines.append(f"metric scale error  {100 * ev['scale_error']:+.2f} %  (Sim(3) scale {ev['sim3_scale']:.4f} "
-                     f"over {ev['matched_poses']} poses)")
-        lines.append(f"ATE                 {ev['ate_se3_mm']:.1f} mm with SE(3) alignment (metric), "
-                     f"{ev['ate_sim3_mm']:.1f} mm with Sim(3)")
+    if ev and ev.get("matched_poses"):
+        if ev.get("scale_error") is not None:
+            lines.append(f"metric scale error  {100 * ev['scale_error']:+.2f} %  (Sim(3) scale {ev['sim3_scale']:.4f} "
+                         f"over {ev['matched_poses']} poses)")
+            lines.append(f"ATE                 {ev['ate_se3_mm']:.1f} mm with SE(3) alignment (metric), "
+                         f"{ev['ate_sim3_mm']:.1f} mm with Sim(3)")
+        else:
+            lines.append(f"ATE                 {ev['ate_sim3_mm']:.1f} mm after Sim(3) alignment over "
+                         f"{ev['matched_poses']} poses (up to scale: no metric error; one map unit = "
+                         f"{ev['sim3_scale']:.4f} m)")
+    elif ev:
+        lines.append(f"evaluation          {ev.get('reason', 'none')}")
     t = summary["timing"]
     lines.append(f"time                {t['total_s']:.1f} s (tracking median {t['tracking_median_ms']:.1f} ms, "
                  f"p95 {t['tracking_p95_ms']:.1f} ms per frame)")
@@ -148,18 +178,26 @@ def write_ply(path: Path, points_world: np.ndarray) -> None:
 
 
 # --- plots (each takes an ax; matplotlib only imported by write_report) ---------------------------------------------
-def plot_trajectory_xy(ax, estimate: Trajectory | None, groundtruth: Trajectory | None) -> None:
-    """Top view of the metric estimate (SE(3)-aligned to the ground truth when given) and the ground truth."""
-    if groundtruth is not None and estimate is not None and len(estimate) >= 3:
-        from slamscale.evaluation import align, matched
+def plot_trajectory_xy(ax, estimate: Trajectory | None, groundtruth: Trajectory | None, *, metric: bool = True) -> None:
+    """Top view of the estimate and the ground truth: a metric estimate SE(3)-aligned to the ground truth, one that
+    is up to scale Sim(3)-aligned (it has no metric size of its own)."""
+    from slamscale.evaluation import align, matched
 
-        gt_m, est_m = matched(groundtruth, estimate, 0.02)
-        est_plot = align(gt_m, est_m, "se3").apply(estimate)
+    pair = None
+    if groundtruth is not None and estimate is not None and len(estimate) >= 3:
+        try:
+            gt_m, est_m = matched(groundtruth, estimate, 0.02)
+            pair = gt_m, align(gt_m, est_m, "se3" if metric else "sim3").apply(estimate)
+        except InvalidInputError:  # no time overlap or too few matches: plot the estimate alone
+            pair = None
+    if pair is not None:
+        gt_m, est_plot = pair
         ax.plot(gt_m.positions_m[:, 0], gt_m.positions_m[:, 1], "k-", lw=2, label="ground truth")
         ax.plot(est_plot.positions_m[:, 0], est_plot.positions_m[:, 1], "r.-", ms=3, lw=1,
-                label="slamscale (metric, SE(3)-aligned)")
+                label="slamscale (metric, SE(3)-aligned)" if metric else "slamscale (up to scale, Sim(3)-aligned)")
     elif estimate is not None:
-        ax.plot(estimate.positions_m[:, 0], estimate.positions_m[:, 1], "r.-", ms=3, label="estimate")
+        ax.plot(estimate.positions_m[:, 0], estimate.positions_m[:, 1], "r.-", ms=3,
+                label="estimate" if metric else "estimate (map units)")
     else:
         ax.text(0.5, 0.5, "no tracked trajectory", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("x [m]")
@@ -208,45 +246,41 @@ def plot_scale_history(ax, scale_history: list[dict], dff_times_s: tuple[float, 
 
 
 def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Trajectory | None,
-                 sequence_name: str) -> dict:
-    """Write the report folder; returns the summary dict. An existing folder is replaced only on success."""
+                 sequence_name: str, *, include: Mapping[str, Path] | None = None) -> dict:
+    """Write the report folder; returns the summary dict.
+
+    ``out_dir`` must be new or a slamscale report folder (anything else raises OutputError and is left alone); the
+    old report is replaced atomically, only once the new one is complete. ``include``: extra files or folders
+    (name in the report -> path on the same file system) moved into the report, e.g. the demo's session.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
     evaluation = evaluate_result(result, groundtruth)
     history = scale_over_time(result, groundtruth)
     summary = summary_dict(result, evaluation, history, sequence_name)
     dff_times = tuple(u.observation.timestamp_s for u in result.dff
                       if u.status == "used" and u.observation.timestamp_s is not None)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    with claim_output(out_dir, OutputKind.REPORT) as slot, slot.folder() as tmp:
         if result.trajectory is not None:
             result.trajectory.write_tum(tmp / "trajectory.txt")
         if result.keyframes is not None:
             result.keyframes.write_tum(tmp / "keyframes.txt")
         write_ply(tmp / "map.ply", result.points_world)
-        for name, draw in (("trajectory.png", lambda ax: plot_trajectory_xy(ax, result.trajectory, groundtruth)),
+        for name, draw in (("trajectory.png", lambda ax: plot_trajectory_xy(ax, result.trajectory, groundtruth,
+                                                                            metric=result.is_metric)),
                            ("focus_curve.png", lambda ax: plot_focus_curve(ax, result)),
                            ("scale.png", lambda ax: plot_scale_history(ax, history, dff_times))):
             fig, ax = plt.subplots(figsize=(6, 4.5))
-            draw(ax)
-            fig.tight_layout()
-            fig.savefig(tmp / name, dpi=110)
-            plt.close(fig)
+            try:
+                draw(ax)
+                fig.tight_layout()
+                fig.savefig(tmp / name, dpi=110)
+            finally:
+                plt.close(fig)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old.", dir=out.parent))
-            old.rmdir()
-            out.rename(old)
-            tmp.rename(out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            tmp.rename(out)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+        for name, source in (include or {}).items():
+            os.replace(source, tmp / name)
     return summary

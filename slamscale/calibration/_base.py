@@ -30,7 +30,7 @@ def range_tolerance(position_range: tuple[float, float]) -> float:
 def checked_range(name: str, value: Any) -> tuple[float, float]:
     """``value`` as a (min, max) pair of finite floats with min < max, or raise naming ``name``."""
     try:
-        lo, hi = (float(v) for v in value)
+        lo, hi = (finite_float(name, v) for v in value)
     except (TypeError, ValueError):
         raise InvalidInputError(f"{name} must be a (min, max) pair of numbers, got {value!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi)) or not lo < hi:
@@ -186,6 +186,11 @@ class LensPositionModel(abc.ABC):
                 f"{cls.kind} calibration: unknown key(s) {unknown}, missing key(s) {missing}; "
                 f"expected {sorted(fields)}"
             )
+        for key, value in params.items():
+            for item in value if isinstance(value, list) else [value]:
+                if isinstance(item, bool) or not (item is None or isinstance(item, (int, float))):
+                    what = "a boolean" if isinstance(item, bool) else f"{type(item).__name__} {item!r}"
+                    raise DataFormatError(f"{cls.kind} calibration: {key} must be a number, got {what}")
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in params.items()}
         try:
             return cls(**kwargs)

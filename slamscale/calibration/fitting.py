@@ -6,10 +6,12 @@ exact closed-form linear solution, and is refined by ``scipy.optimize.least_squa
 closed-form residuals. A sample is counted as an outlier when its residual exceeds 3 * f_scale; outliers are left out
 of the parameter sigmas but stay in the reported residuals.
 
-Monotonicity (model-free, on all samples): after sorting by distance, the per-distance median positions must move
-strictly in the model's direction; a step backwards larger than 3 * sqrt(2) * position_sigma (any step back if no
+Monotonicity (model-free, on all samples, also those a two-point model does not use; one sort, O(N log N)): after
+sorting by distance, the per-distance median positions must move strictly in the model's direction; a step backwards larger than 3 * sqrt(2) * position_sigma (any step back if no
 sigma is stated) is a CalibrationError naming the distances. With repeated samples per distance (the paper took 20)
 the median absorbs a gross outlier; a lone sample that reverses the order is reported, not silently dropped.
+A fit whose model is not valid over the samples (its infinity position among them: positions that run the wrong way
+for the model) is refused with the largest position residual.
 """
 
 from __future__ import annotations
@@ -59,8 +61,9 @@ class CalibrationFit:
     n_outliers: int
     parameter_sigmas: dict[str, float] = field(default_factory=dict)
 
-    def report(self) -> str:
-        """A small text table: parameters, then per distinct distance mean position, residual and depth error."""
+    def report(self, max_rows: int = 40) -> str:
+        """A small text table: parameters, then per distinct distance mean position, residual and depth error (at
+        most ``max_rows`` distances, spread over the range)."""
         lines = [f"model {self.model.kind}: " + ", ".join(
             f"{k}={v}" for k, v in self.model.to_dict().items() if k != "model")]
         if self.parameter_sigmas:
@@ -69,11 +72,18 @@ class CalibrationFit:
                      f"max |relative depth error| {100 * self.max_abs_relative_depth_error:.3g} %, "
                      f"{self.n_outliers} outlier(s)")
         lines.append(f"{'distance_mm':>12} {'n':>3} {'position':>12} {'residual':>10} {'depth_err_%':>11}")
-        for u in np.unique(self.distances_mm):
-            sel = self.distances_mm == u
-            lines.append(f"{u:12.2f} {int(sel.sum()):3d} {np.mean(self.positions[sel]):12.4f} "
-                         f"{np.mean(self.position_residuals[sel]):10.4f} "
-                         f"{100 * np.mean(self.relative_depth_errors[sel]):11.3f}")
+        dists, group = np.unique(self.distances_mm, return_inverse=True)
+        counts = np.bincount(group)
+        means = [np.bincount(group, weights=v) / counts
+                 for v in (self.positions, self.position_residuals, self.relative_depth_errors)]
+        shown = np.arange(dists.size)
+        if dists.size > max_rows:
+            shown = np.unique(np.linspace(0, dists.size - 1, max_rows).round().astype(int))
+        for k in shown:
+            lines.append(f"{dists[k]:12.2f} {int(counts[k]):3d} {means[0][k]:12.4f} {means[1][k]:10.4f} "
+                         f"{100 * means[2][k]:11.3f}")
+        if shown.size < dists.size:
+            lines.append(f"({shown.size} of {dists.size} distinct distances shown, spread over the range)")
         return "\n".join(lines)
 
 
@@ -99,21 +109,42 @@ def _require_samples(kind: str, u: np.ndarray, n_params: int, n_needed: int | No
         )
 
 
+def _distance_medians(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct distances (increasing) and the median of ``y`` at each: one sort, O(N log N)."""
+    order = np.lexsort((y, u))
+    us, ys = u[order], y[order]
+    dists, start, counts = np.unique(us, return_index=True, return_counts=True)
+    return dists, 0.5 * (ys[start + (counts - 1) // 2] + ys[start + counts // 2])
+
+
 def _check_monotonic(kind: str, u: np.ndarray, y: np.ndarray, direction: float, sigma: float | None) -> None:
-    """``direction``: expected sign of dy/du. Raise CalibrationError on a step back beyond noise."""
+    """``direction``: expected sign of dy/du. Raise CalibrationError on a step back beyond noise, naming the two
+    distances and the size of the step (O(N log N) in the number of samples)."""
     tol = 3.0 * math.sqrt(2.0) * sigma if sigma else 0.0
-    dists = np.unique(u)
-    medians = np.array([np.median(y[u == d]) for d in dists])
+    dists, medians = _distance_medians(u, y)
     steps = np.diff(medians) * direction
     bad = np.flatnonzero(steps <= -tol) if tol > 0 else np.flatnonzero(steps <= 0.0)
     if bad.size:
         i = bad[0]
         raise CalibrationError(
             f"{kind}: lens positions are not monotonic in distance: median position {medians[i]:.6g} at "
-            f"{dists[i]:.6g} mm, then {medians[i + 1]:.6g} at {dists[i + 1]:.6g} mm (expected to "
-            f"{'grow' if direction > 0 else 'shrink'} with distance, noise tolerance {tol:.3g}); check the samples "
-            "or state position_sigma if this is noise"
+            f"{dists[i]:.6g} mm, then {medians[i + 1]:.6g} at {dists[i + 1]:.6g} mm, a step of "
+            f"{medians[i + 1] - medians[i]:+.3g} the wrong way (expected to {'grow' if direction > 0 else 'shrink'} "
+            f"with distance, noise tolerance {tol:.3g}; {bad.size} such step(s)); check the samples or state "
+            "position_sigma if this is noise"
         )
+
+
+def _refuse_misfit(kind: str, exc: CalibrationError, u: np.ndarray, resid: np.ndarray) -> CalibrationError:
+    """A fitted model that is not valid over the samples (e.g. its infinity position falls among them): the samples
+    run the wrong way for this model. The error shows the residuals that say so."""
+    k = int(np.argmax(np.abs(resid)))
+    return CalibrationError(
+        f"{kind}: the samples do not follow this model: position residual {resid[k]:+.4g} at {u[k]:.6g} mm "
+        f"(rms {float(np.sqrt(np.mean(resid ** 2))):.4g}), and the fitted model is not valid over them "
+        f"({str(exc).split('; ')[0]}); "
+        "check the distance and position columns, or choose another model"
+    )
 
 
 @dataclass(frozen=True)
@@ -249,8 +280,12 @@ def fit_calibration(kind: str, distances_mm: Any, positions: Any, *, focal_lengt
     w = 1.0 / u
     if kind == "two-point":
         _require_samples(kind, u, 2)
+        sigma = options.pop("position_sigma", None)
+        sigma = None if sigma is None else positive_float("position_sigma", sigma)
         model = _fit_two_point(u, p, f, options)
         y_pred = np.array([model._position_from_inverse_distance(wi) for wi in w])
+        direction = 1.0 if y_pred[np.argmax(u)] > y_pred[np.argmin(u)] else -1.0
+        _check_monotonic(kind, u, p, direction, sigma)  # every sample, not only the two the model goes through
         return _summarise(model, u, p, p, y_pred, np.zeros(u.size, bool), {})
 
     sigma = options.pop("position_sigma", None)
@@ -314,7 +349,10 @@ def fit_calibration(kind: str, distances_mm: Any, positions: Any, *, focal_lengt
         ends = problem.predict(x, np.array([w.max(), w.min()]))
         cover = np.concatenate([y[inl], ends])
         rng = (float(cover.min()), float(cover.max()))
-    model = problem.build(x, checked_range("position_range", rng))
+    try:
+        model = problem.build(x, checked_range("position_range", rng))
+    except CalibrationError as exc:
+        raise _refuse_misfit(kind, exc, u, resid) from None
     return _summarise(model, u, p, y, y_pred, outlier, sigmas)
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import textwrap
 from pathlib import Path
@@ -22,13 +23,65 @@ log = logging.getLogger("slamscale")
 
 __all__ = ["CliError", "main"]
 
+#: the longest session ``demo`` and ``simulate`` render (30 fps: 108 000 frames, tens of GB of PNG)
+MAX_DURATION_S = 3600.0
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``slamscale demo: error: argument --seed: ... (see slamscale demo --help)``."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _int_at_least(low: int) -> Callable[[str], int]:
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value}")
+        return value
+
+    return parse
+
+
+def _positive_float(high: float | None = None) -> Callable[[str], float]:
+    limit = "" if high is None else f" and <= {high:g}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number > 0{limit}, got {text!r}") from None
+        if not math.isfinite(value) or value <= 0.0 or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"must be a finite number > 0{limit}, got {text}")
+        return value
+
+    return parse
+
+
+def _path(text: str) -> Path:
+    if "\0" in text:
+        raise argparse.ArgumentTypeError("a path cannot contain a NUL character")
+    if not text:
+        raise argparse.ArgumentTypeError("the path is empty")
+    return Path(text)
+
+
+_SEED = _int_at_least(0)
+_DURATION = _positive_float(MAX_DURATION_S)
+_POSITIVE = _positive_float()
+
+
 def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="count", default=0, help="log progress (-vv for debug)")
 
 
 def _parser() -> argparse.ArgumentParser:
     fmt = argparse.RawDescriptionHelpFormatter
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="slamscale", formatter_class=fmt,
         description="Metric scale for monocular AR maps from the camera's autofocus (depth from focus).",
         epilog=textwrap.dedent("""\
@@ -41,6 +94,9 @@ def _parser() -> argparse.ArgumentParser:
               slamscale simulate --trajectory groundtruth.txt --out session/
               slamscale run session/ --mapping incremental --out report/
               slamscale measure session/ --frame 40 --points 300,200,420,260
+
+            Outputs never destroy anything: an existing --out / --json is replaced only when it is a slamscale
+            output of the same kind (a report folder atomically), and never when it is or holds an input.
             """),
     )
     _add_common(parser)
@@ -48,9 +104,11 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", formatter_class=fmt, help="run the built-in simulated demo and write a report",
                        epilog="example:\n  slamscale demo --out slamscale-report")
-    p.add_argument("--out", type=Path, default=Path("slamscale-report"), help="report folder (default: %(default)s)")
-    p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default: %(default)s)")
-    p.add_argument("--duration-s", type=float, default=6.0, help="length of the simulated session")
+    p.add_argument("--out", type=_path, default=Path("slamscale-report"),
+                   help="report folder: new, or a slamscale report to replace (default: %(default)s)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed of the simulated session, >= 0 (default: %(default)s)")
+    p.add_argument("--duration-s", type=_DURATION, default=6.0,
+                   help=f"length of the simulated session, in (0, {MAX_DURATION_S:g}] s (default: %(default)s)")
     p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -60,23 +118,24 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale study --out study/          # quick preset, ~30 s\n"
                               "  slamscale study --full --out study/   # 4 phones x 20 reps x 14 distances, ~6 min")
     p.add_argument("--full", action="store_true", help="the full study instead of the quick preset")
-    p.add_argument("--out", type=Path, default=None, help="also write the JSON and the figures into this folder")
+    p.add_argument("--out", type=_path, default=None,
+                   help="also write the JSON and the figures into this folder (new, or a study folder to replace)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("calibrate", formatter_class=fmt, help="fit a lens-position model to distance samples",
                        epilog="example:\n  slamscale calibrate samples.csv --model hyperbolic --out cal.json\n"
                               "SAMPLES.csv has the columns distance_mm,lens_position.")
-    p.add_argument("samples", type=Path, help="CSV with columns distance_mm,lens_position")
+    p.add_argument("samples", type=_path, help="CSV with columns distance_mm,lens_position")
     p.add_argument("--model", required=True,
                    help="two-point | hyperbolic | hyperbolic-one-step | linear-dioptre | thin-lens-actuator")
-    p.add_argument("--out", type=Path, required=True, help="calibration JSON to write")
-    p.add_argument("--focal-length-mm", type=float, default=None, help="focal length (thin-lens models)")
-    p.add_argument("--position-sigma", type=float, default=None,
+    p.add_argument("--out", type=_path, required=True, help="calibration JSON to write (new, or one to replace)")
+    p.add_argument("--focal-length-mm", type=_POSITIVE, default=None, help="focal length (thin-lens models)")
+    p.add_argument("--position-sigma", type=_POSITIVE, default=None,
                    help="expected lens-position noise (sets the robust loss scale and the monotonicity tolerance)")
-    p.add_argument("--near-mm", type=float, default=None, help="two-point: the near calibration distance to use")
-    p.add_argument("--far-mm", type=float, default=None, help="two-point: the far calibration distance to use")
-    p.add_argument("--reference-mm", type=float, default=70.0,
+    p.add_argument("--near-mm", type=_POSITIVE, default=None, help="two-point: the near calibration distance to use")
+    p.add_argument("--far-mm", type=_POSITIVE, default=None, help="two-point: the far calibration distance to use")
+    p.add_argument("--reference-mm", type=_POSITIVE, default=70.0,
                    help="hyperbolic-one-step: the user calibration distance (default %(default)s mm); SAMPLES.csv then "
                         "needs a column 'unit' naming each sample's camera, with samples of every unit at it")
     _add_common(p)
@@ -84,21 +143,25 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dff", formatter_class=fmt, help="distance to the focused plane from a focus sweep",
                        epilog="example:\n  slamscale dff sweep/ --calibration cal.json --roi 100,80,320,240\n"
                               "SWEEP_DIR holds images and sweep.csv with the columns image,lens_position.")
-    p.add_argument("sweep_dir", type=Path)
-    p.add_argument("--calibration", type=Path, required=True, help="calibration JSON (slamscale calibrate)")
+    p.add_argument("sweep_dir", type=_path)
+    p.add_argument("--calibration", type=_path, required=True, help="calibration JSON (slamscale calibrate)")
     p.add_argument("--roi", default=None, help="focus region X,Y,W,H in pixels (default: the whole frame)")
     p.add_argument("--method", default=None, help="focus measure (default: the library default)")
+    p.add_argument("--focal-length-mm", type=_POSITIVE, default=None,
+                   help="the lens focal length: a distance shorter than it is rejected (default: the calibration's, "
+                        "if its model has one)")
     _add_common(p)
 
     p = sub.add_parser("eval", formatter_class=fmt, help="compare an estimated trajectory with ground truth",
                        epilog="example:\n  slamscale eval groundtruth.txt estimate.txt --align sim3")
-    p.add_argument("groundtruth", type=Path)
-    p.add_argument("estimate", type=Path)
+    p.add_argument("groundtruth", type=_path)
+    p.add_argument("estimate", type=_path)
     p.add_argument("--align", choices=("sim3", "se3"), default="sim3")
-    p.add_argument("--max-difference-s", type=float, default=0.01, help="timestamp association tolerance")
-    p.add_argument("--json", type=Path, default=None, help="also write the result as JSON")
-    p.add_argument("--keep-duplicate-timestamps", action="store_true",
-                   help="keep the first pose of a repeated timestamp instead of failing")
+    p.add_argument("--max-difference-s", type=_POSITIVE, default=0.01, help="timestamp association tolerance")
+    p.add_argument("--json", type=_path, default=None, help="also write the result as JSON (new, or one to replace)")
+    p.add_argument("--strict-timestamps", action="store_true",
+                   help="refuse a file with a repeated timestamp (default: keep the first pose, as evo does)")
+    p.add_argument("--keep-duplicate-timestamps", action="store_true", help=argparse.SUPPRESS)  # now the default
     _add_common(p)
 
     p = sub.add_parser("simulate", formatter_class=fmt, help="render a simulated recorded AR session",
@@ -106,35 +169,39 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--trajectory", default=None,
                    help="TUM trajectory file (world_from_cam), or a generated one: orbit, rotation, planar, long")
     p.add_argument("--module", default="n900", choices=("n900", "rpi3"), help="simulated camera module")
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--duration-s", type=float, default=None)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=_path, required=True, help="the session folder to create (must not exist)")
+    p.add_argument("--duration-s", type=_DURATION, default=None,
+                   help=f"length in (0, {MAX_DURATION_S:g}] s (default: the whole file, 10 s for a generated one)")
+    p.add_argument("--seed", type=_SEED, default=0, help="random seed, >= 0")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("run", formatter_class=fmt, help="track, map and scale a recorded sequence",
                        epilog="example:\n  slamscale run session/ --mapping batch --out report/")
-    p.add_argument("sequence", type=Path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
+    p.add_argument("sequence", type=_path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
     p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
-    p.add_argument("--out", type=Path, default=Path("slamscale-report"))
+    p.add_argument("--out", type=_path, default=Path("slamscale-report"),
+                   help="report folder: new, or a slamscale report to replace (default: %(default)s)")
     p.add_argument("--dff-method", choices=("sweep", "af-lock"), default="sweep",
                    help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position")
     p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
-    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: all)")
+    p.add_argument("--max-frames", type=_int_at_least(0), default=0, help="stop after this many frames (0: all)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("measure", formatter_class=fmt, help="Metre: metric distance between two image points",
                        epilog="example:\n  slamscale measure session/ --frame 40 --points 300,200,420,260")
-    p.add_argument("sequence", type=Path)
-    p.add_argument("--frame", type=int, required=True)
+    p.add_argument("sequence", type=_path)
+    p.add_argument("--frame", type=_int_at_least(0), required=True)
     p.add_argument("--points", required=True, help="X1,Y1,X2,Y2 in pixels of that frame")
-    p.add_argument("--follow", type=int, default=30, help="frames to follow the pair with pyramidal LK")
+    p.add_argument("--follow", type=_int_at_least(0), default=30,
+                   help="frames to follow the pair with pyramidal LK after --frame (default: %(default)s)")
     p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
                    help="as for run: synthesize the focus reading from real depth")
-    p.add_argument("--json", type=Path, default=None, help="also write the measurements as JSON")
+    p.add_argument("--json", type=_path, default=None,
+                   help="also write the measurements as JSON (new, or one to replace)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
     return parser

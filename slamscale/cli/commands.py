@@ -12,28 +12,32 @@ from slamscale.errors import SlamScaleError
 
 def cmd_calibrate(args) -> int:
     from slamscale import calibration
+    from slamscale.outputs import OutputKind, claim_output
 
     if args.model not in calibration.MODEL_NAMES:
         raise CliError(f"unknown model {args.model!r}; choose one of {', '.join(calibration.MODEL_NAMES)}")
-    kwargs = {}
-    if args.model == "hyperbolic-one-step":
-        distances, positions, units = calibration.read_unit_samples_csv(args.samples)
-        kwargs["reference_distance_mm"] = args.reference_mm
-        kwargs["reference_positions"] = calibration.per_unit_reference_positions(
-            distances, positions, units, reference_distance_mm=args.reference_mm)
-    else:
-        distances, positions = calibration.read_samples_csv(args.samples)
-    if args.model == "two-point":
-        if args.near_mm is not None:
-            kwargs["near_distance_mm"] = args.near_mm
-        if args.far_mm is not None:
-            kwargs["far_distance_mm"] = args.far_mm
-    if args.focal_length_mm is not None:
-        kwargs["focal_length_mm"] = args.focal_length_mm
-    if args.position_sigma is not None:
-        kwargs["position_sigma"] = args.position_sigma
-    fit = calibration.fit_calibration(args.model, distances, positions, **kwargs)
-    calibration.save_calibration(fit.model, args.out)
+    if args.model in ("two-point", "thin-lens-actuator") and args.focal_length_mm is None:
+        raise CliError(f"--model {args.model} needs --focal-length-mm (the lens focal length in mm)")
+    with claim_output(args.out, OutputKind.CALIBRATION, inputs=[args.samples]) as out:
+        kwargs = {}
+        if args.model == "hyperbolic-one-step":
+            distances, positions, units = calibration.read_unit_samples_csv(args.samples)
+            kwargs["reference_distance_mm"] = args.reference_mm
+            kwargs["reference_positions"] = calibration.per_unit_reference_positions(
+                distances, positions, units, reference_distance_mm=args.reference_mm)
+        else:
+            distances, positions = calibration.read_samples_csv(args.samples)
+        if args.model == "two-point":
+            if args.near_mm is not None:
+                kwargs["near_distance_mm"] = args.near_mm
+            if args.far_mm is not None:
+                kwargs["far_distance_mm"] = args.far_mm
+        if args.focal_length_mm is not None:
+            kwargs["focal_length_mm"] = args.focal_length_mm
+        if args.position_sigma is not None:
+            kwargs["position_sigma"] = args.position_sigma
+        fit = calibration.fit_calibration(args.model, distances, positions, **kwargs)
+        out.write_json(fit.model.to_dict())
     print(fit.report())
     print(f"wrote {args.out}")
     return 0
@@ -72,38 +76,66 @@ def cmd_dff(args) -> int:
     observation = observation_from_sweep(
         list(recording.frames), recording.lens_positions, model, roi=roi,
         timestamps_s=recording.timestamps_s, method=args.method,
+        focal_length_mm=args.focal_length_mm or getattr(model, "focal_length_mm", None),
     )
     print(json.dumps(observation.to_dict()))
     return 0
 
 
 def cmd_eval(args) -> int:
-    from slamscale.evaluation import format_table, run_eval
-    from slamscale.io_utils import write_json_atomic
+    from contextlib import nullcontext
 
-    result = run_eval(args.groundtruth, args.estimate, max_difference_s=args.max_difference_s, align=args.align,
-                      duplicates="keep_first" if args.keep_duplicate_timestamps else "error")
-    print(format_table(result))
-    if args.json is not None:
-        write_json_atomic(args.json, result.to_dict())
+    from slamscale.evaluation import format_table, run_eval
+    from slamscale.outputs import OutputKind, claim_output
+
+    inputs = [args.groundtruth, args.estimate]
+    with claim_output(args.json, OutputKind.EVALUATION, inputs=inputs) if args.json else nullcontext() as out:
+        result = run_eval(args.groundtruth, args.estimate, max_difference_s=args.max_difference_s, align=args.align,
+                          duplicates="error" if args.strict_timestamps else "keep_first")
+        print(format_table(result))
+        if out is not None:
+            out.write_json(result.to_dict())
     return 0
 
 
 def cmd_simulate(args) -> int:
+    from slamscale.outputs import OutputKind, claim_output
     from slamscale.sim.session import simulate_session
 
-    summary = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
-                               module=args.module, progress=not args.no_progress)
-    print(f"wrote {args.out}: {summary}")
+    trajectory_file = args.trajectory if args.trajectory and Path(args.trajectory).exists() else None
+    with claim_output(args.out, OutputKind.SESSION, inputs=[trajectory_file]):
+        s = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
+                             module=args.module, progress=not args.no_progress)
+    print(f"wrote {args.out}: {s.n_frames} frames ({s.duration_s:g} s at {s.fps:g} fps) from the {s.module_name} "
+          f"camera model, {len(s.lock_frames)} AF lock(s) in {s.n_hunts} hunt(s)")
     return 0
 
 
 def cmd_study(args) -> int:
-    from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
+    from contextlib import nullcontext
+
+    from slamscale.dff_experiment import DffExperimentConfig
+    from slamscale.outputs import OutputKind, claim_output
 
     config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
+    with claim_output(args.out, OutputKind.STUDY) if args.out is not None else nullcontext() as out:
+        result = _study(config, args.no_progress)
+        print(result.table())
+        if out is not None:
+            from slamscale.plots import save_experiment_figures
+
+            with out.folder() as folder:
+                (folder / "dff_study.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+                paths = save_experiment_figures(result, folder, "dff_study")
+            print(f"wrote {Path(args.out) / 'dff_study.json'} and {len(paths)} figures")
+    return 0
+
+
+def _study(config, no_progress: bool):
+    from slamscale.dff_experiment import run_dff_experiment
+
     progress, close = None, (lambda: None)
-    if not args.no_progress:
+    if not no_progress:
         from tqdm import tqdm
 
         state: dict = {}
@@ -119,15 +151,6 @@ def cmd_study(args) -> int:
         progress = stage_bar
         close = lambda: state["bar"].close() if "bar" in state else None  # noqa: E731
     try:
-        result = run_dff_experiment(config, progress=progress)
+        return run_dff_experiment(config, progress=progress)
     finally:
         close()
-    print(result.table())
-    if args.out is not None:
-        from slamscale.io_utils import write_json_atomic
-        from slamscale.plots import save_experiment_figures
-
-        write_json_atomic(Path(args.out) / "dff_study.json", result.to_dict())
-        paths = save_experiment_figures(result, args.out, "dff_study")
-        print(f"wrote {Path(args.out) / 'dff_study.json'} and {len(paths)} figures")
-    return 0

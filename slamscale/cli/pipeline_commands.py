@@ -1,24 +1,57 @@
-"""Commands that run the tracker and the mapping: demo, run, measure."""
+"""Commands that run the tracker and the mapping: demo, run, measure.
+
+Each one claims its output (``slamscale.outputs``) and checks its inputs before any tracking: a mistake costs a
+second, not a whole run.
+"""
 
 from __future__ import annotations
 
 import sys
+from contextlib import nullcontext
 from pathlib import Path
 
+import numpy as np
+
 from slamscale.cli._common import CliError, progress_bar
+from slamscale.outputs import OutputKind, claim_output
+
+#: the association tolerance of the report's evaluation (tracker.report.evaluate_result)
+_EVAL_MAX_DIFFERENCE_S = 0.02
 
 
-def _pipeline_config(args):
+def _pipeline_config(args, max_frames: int):
     from slamscale.focus_events import LockObservationConfig
     from tracker.pipeline import PipelineConfig, SyntheticFocusConfig
 
     synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
     return PipelineConfig(mapping=getattr(args, "mapping", "incremental"),
                           dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
-                          synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
+                          synthetic_focus=synth, max_frames=max_frames)
 
 
-def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str, name: str | None = None):
+def check_sequence(sequence, where: str, n_frames: int, synthetic_focus: str | None) -> None:
+    """What can be known about ``sequence`` before tracking its first ``n_frames`` frames: synthetic focus needs
+    depth, and ground truth must overlap the frames in time (else the evaluation would fail after all the work)."""
+    if synthetic_focus is not None and not sequence.has_depth:
+        raise CliError(f"--synthetic-focus {synthetic_focus} makes the focus reading from depth maps, and {where} has "
+                       "none; run without --synthetic-focus (the map stays up to scale) or use a recording with depth")
+    gt = sequence.groundtruth
+    if gt is None or len(gt) == 0:
+        return
+    from slamscale.sequences.base import nearest_indices
+
+    frames_t = np.asarray(sequence.timestamps_s[:n_frames], dtype=np.float64)
+    k = nearest_indices(gt.timestamps_s, frames_t)
+    if not np.any(np.abs(gt.timestamps_s[k] - frames_t) <= _EVAL_MAX_DIFFERENCE_S):
+        raise CliError(
+            f"the ground truth of {where} spans [{gt.timestamps_s[0]:.3f}, {gt.timestamps_s[-1]:.3f}] s and the "
+            f"{len(frames_t)} frames [{frames_t[0]:.3f}, {frames_t[-1]:.3f}] s: no frame has a ground-truth pose "
+            f"within {_EVAL_MAX_DIFFERENCE_S * 1000:g} ms; the two clocks differ (fix the timestamps, or move the "
+            "ground-truth file away to run without evaluation)")
+
+
+def _run_and_report(out, sequence, config, show_progress: bool, desc: str, name: str | None = None,
+                    include: dict | None = None):
     from tracker.pipeline import run_pipeline
     from tracker.report import format_summary, write_report
 
@@ -27,25 +60,24 @@ def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str,
         result = run_pipeline(sequence, config, progress=progress)
     finally:
         close()
-    summary = write_report(out, result, sequence.groundtruth, name or sequence.name)
+    summary = write_report(out.path, result, sequence.groundtruth, name or sequence.name, include=include)
     print(format_summary(summary))
-    files = ", ".join(sorted(p.name for p in Path(out).iterdir()))
-    print(f"report written to {out}/ ({files})")
+    files = ", ".join(sorted(p.name for p in out.path.iterdir() if not p.name.startswith(".")))
+    print(f"report written to {out.display}/ ({files})")
     return result
 
 
 def cmd_demo(args) -> int:
-    import shutil
-    import tempfile
     import time
 
+    from slamscale.outputs import clean_legacy_demo_folders
     from slamscale.sequences import read_session
     from slamscale.sim.session import simulate_session
 
     t0 = time.perf_counter()
-    work = Path(tempfile.mkdtemp(prefix="slamscale-demo-"))
-    try:
-        session_dir = work / "session"
+    with claim_output(args.out, OutputKind.REPORT) as out:
+        clean_legacy_demo_folders()
+        session_dir = out.work_dir() / "session"  # next to the report: moved into it by --keep-session
         print(f"simulating a {args.duration_s:g} s hand-held AR session (Nokia N900 camera model, 640x480, 30 fps)...",
               file=sys.stderr)
         simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
@@ -53,83 +85,100 @@ def cmd_demo(args) -> int:
         sequence = read_session(session_dir)
         args.synthetic_focus = None
         args.dff_method = "sweep"
-        _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, "tracking + mapping",
-                        name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)")
-        if args.keep_session:
-            shutil.copytree(session_dir, Path(args.out) / "session")
-        print(f"demo finished in {time.perf_counter() - t0:.1f} s")
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
+        _run_and_report(out, sequence, _pipeline_config(args, 0), not args.no_progress, "tracking + mapping",
+                        name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)",
+                        include={"session": session_dir} if args.keep_session else None)
+    print(f"demo finished in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
 def cmd_run(args) -> int:
     from slamscale.sequences import open_sequence
 
-    sequence = open_sequence(args.sequence)
-    _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, f"run {sequence.name}")
+    with claim_output(args.out, OutputKind.REPORT, inputs=[args.sequence]) as out:
+        sequence = open_sequence(args.sequence)
+        n = len(sequence) if args.max_frames == 0 else min(len(sequence), args.max_frames)
+        check_sequence(sequence, str(args.sequence), n, args.synthetic_focus)
+        _run_and_report(out, sequence, _pipeline_config(args, args.max_frames), not args.no_progress,
+                        f"run {sequence.name}")
     return 0
 
 
-def cmd_measure(args) -> int:
-    import numpy as np
+def _parse_points(text: str) -> tuple[float, float, float, float]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 4 or not all(np.isfinite(values)):
+        raise CliError(f"--points must be X1,Y1,X2,Y2 in pixels, got {text!r}")
+    return values  # type: ignore[return-value]
 
+
+def cmd_measure(args) -> int:
     from slamscale.metre import MeasureStatus, follow_pair, measure_distance
     from slamscale.sequences import open_sequence
     from tracker.pipeline import run_pipeline
 
-    try:
-        x1, y1, x2, y2 = (float(v) for v in args.points.split(","))
-    except ValueError:
-        raise CliError(f"--points must be X1,Y1,X2,Y2 in pixels, got {args.points!r}") from None
-    sequence = open_sequence(args.sequence)
-    if not 0 <= args.frame < len(sequence):
-        raise CliError(f"--frame {args.frame} is outside the sequence's {len(sequence)} frames")
-    last = min(len(sequence), args.frame + 1 + max(0, args.follow))
-    config = _pipeline_config(args)
-    from dataclasses import replace
-
-    config = replace(config, max_frames=last)
-    progress, close = progress_bar(not args.no_progress, f"measure {sequence.name}")
-    try:
-        result = run_pipeline(sequence, config, progress=progress)
-    finally:
-        close()
-    if not result.is_metric:
-        raise CliError("the map never became metric (no usable DFF observation up to the measured frames): "
-                       "there is no scale to measure with")
-    used = [u for u in result.dff if u.status == "used"]
-    scale_rel_sigma = min(u.observation.relative_sigma for u in used)
-    traj = result.trajectory
-    poses = {float(t): np.linalg.inv(T) for t, T in zip(traj.timestamps_s, traj.world_from_cam())}
-    frames = list(range(args.frame, last))
-    images = [sequence.image(i, grey=True, undistort=True) for i in frames]
-    tracks = follow_pair(images, (x1, y1), (x2, y2))
-    rows = []
-    for k, i in enumerate(frames):
-        t = float(sequence.timestamps_s[i])
-        pose = poses.get(t)
-        if pose is None or not np.all(np.isfinite(tracks[k])):
-            if k == 0:
-                raise CliError(f"frame {i} has no tracked pose (the tracker initialised at frame "
-                               f"{result.init_frame}); pick a later --frame")
-            break
-        m = measure_distance(result.camera, pose, result.points_world, tracks[k, 0], tracks[k, 1],
-                             scale_relative_sigma=scale_rel_sigma)
-        if m.status is not MeasureStatus.OK and k == 0:
-            raise CliError(f"cannot measure at frame {i}: {m.reason}")
-        rows.append({"frame": i, "point_a_px": tracks[k, 0].tolist(), "point_b_px": tracks[k, 1].tolist(),
-                     "status": m.status.value, "distance_mm": m.distance_mm if m.status is MeasureStatus.OK else None,
-                     "sigma_mm": m.sigma_mm if m.status is MeasureStatus.OK else None})
-    first = rows[0]
-    print(f"distance at frame {first['frame']}: {first['distance_mm']:.1f} +- {first['sigma_mm']:.1f} mm "
-          f"(scale from {len(used)} DFF observation(s), relative sigma {100 * scale_rel_sigma:.1f} %)")
-    ok = [r["distance_mm"] for r in rows if r["distance_mm"] is not None]
-    if len(ok) > 1:
-        print(f"followed over {len(rows)} frames with pyramidal LK: {np.mean(ok):.1f} mm mean, "
-              f"{np.std(ok):.1f} mm std")
-    if args.json is not None:
-        from slamscale.io_utils import write_json_atomic
-
-        write_json_atomic(args.json, {"measurements": rows, "scale_relative_sigma": scale_rel_sigma})
+    x1, y1, x2, y2 = _parse_points(args.points)
+    with claim_output(args.json, OutputKind.MEASUREMENTS, inputs=[args.sequence]) if args.json else nullcontext() \
+            as out:
+        sequence = open_sequence(args.sequence)
+        if not 0 <= args.frame < len(sequence):
+            raise CliError(f"--frame {args.frame} is outside the sequence's {len(sequence)} frames")
+        w, h = sequence.camera.width_px, sequence.camera.height_px
+        if not all(0 <= x < w and 0 <= y < h for x, y in ((x1, y1), (x2, y2))):
+            raise CliError(f"--points {args.points} lie outside the {w}x{h} frames")
+        last = min(len(sequence), args.frame + 1 + args.follow)
+        check_sequence(sequence, str(args.sequence), last, args.synthetic_focus)
+        config = _pipeline_config(args, last)
+        progress, close = progress_bar(not args.no_progress, f"measure {sequence.name}")
+        try:
+            result = run_pipeline(sequence, config, progress=progress)
+        finally:
+            close()
+        if not result.is_metric:
+            raise CliError("the map never became metric (no usable DFF observation up to the measured frames): "
+                           "there is no scale to measure with")
+        used = [u for u in result.dff if u.status == "used"]
+        scale_rel_sigma = min(u.observation.relative_sigma for u in used)
+        traj = result.trajectory
+        poses = {float(t): np.linalg.inv(T) for t, T in zip(traj.timestamps_s, traj.world_from_cam())}
+        frames = list(range(args.frame, last))
+        images = [sequence.image(i, grey=True, undistort=True) for i in frames]
+        tracks = follow_pair(images, (x1, y1), (x2, y2))
+        rows, stop = [], None
+        for k, i in enumerate(frames):
+            t = float(sequence.timestamps_s[i])
+            pose = poses.get(t)
+            if pose is None or not np.all(np.isfinite(tracks[k])):
+                if k == 0:
+                    raise CliError(f"frame {i} has no tracked pose (the tracker initialised at frame "
+                                   f"{result.init_frame}); pick a later --frame")
+                stop = (f"the tracker lost the camera at frame {i}" if pose is None else
+                        f"pyramidal LK lost the pair at frame {i}")
+                break
+            m = measure_distance(result.camera, pose, result.points_world, tracks[k, 0], tracks[k, 1],
+                                 scale_relative_sigma=scale_rel_sigma)
+            if m.status is not MeasureStatus.OK and k == 0:
+                raise CliError(f"cannot measure at frame {i}: {m.reason}")
+            ok = m.status is MeasureStatus.OK
+            rows.append({"frame": i, "point_a_px": tracks[k, 0].tolist(), "point_b_px": tracks[k, 1].tolist(),
+                         "status": m.status.value, "distance_mm": m.distance_mm if ok else None,
+                         "sigma_mm": m.sigma_mm if ok else None, **({} if ok else {"reason": m.reason})})
+        if stop is None and last < args.frame + 1 + args.follow:
+            stop = f"the sequence ends at frame {len(sequence) - 1}"
+        followed = len(rows) - 1
+        first = rows[0]
+        print(f"distance at frame {first['frame']}: {first['distance_mm']:.1f} +- {first['sigma_mm']:.1f} mm "
+              f"(scale from {len(used)} DFF observation(s), relative sigma {100 * scale_rel_sigma:.1f} %)")
+        measured = [r["distance_mm"] for r in rows if r["distance_mm"] is not None]
+        line = f"followed over {followed} of {args.follow} requested frame(s) with pyramidal LK"
+        if len(measured) > 1:
+            line += f": {np.mean(measured):.1f} mm mean, {np.std(measured):.1f} mm std over {len(measured)} frames"
+        if stop is not None:
+            line += f" (stopped: {stop})"
+        print(line)
+        if out is not None:
+            out.write_json({"measurements": rows, "scale_relative_sigma": scale_rel_sigma,
+                            "follow_requested": args.follow, "followed_frames": followed, "follow_stopped": stop})
     return 0

@@ -176,6 +176,11 @@ class Sequence(abc.ABC):
         return None
 
     @property
+    def has_depth(self) -> bool:
+        """Whether the recording has depth maps at all (``depth_m`` is None for every frame when not)."""
+        return False
+
+    @property
     def lens(self) -> LensInfo | None:
         return None
 

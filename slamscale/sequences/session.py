@@ -21,8 +21,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-import shutil
-import tempfile
+import os
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +36,7 @@ from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusS
 from slamscale.errors import DataFormatError, InvalidInputError, SlamScaleError
 from slamscale.focus import Roi
 from slamscale.io_utils import write_json_atomic
+from slamscale.outputs import OutputKind, claim_output
 from slamscale.sequences._session_meta import (FOCUS_TRUTH_FILE, FocusTruth, check_focus_calibration_sigma,
                                                parse_actuator_compensation, parse_af_roi, parse_focus_calibration,
                                                parse_focus_calibration_sigma, read_focus_truth)
@@ -67,7 +67,8 @@ def _camera_mapping(camera: PinholeCamera) -> dict[str, Any]:
 
 class SessionWriter:
     """Write a session folder. Files go to a hidden temporary folder next to ``out_dir``, renamed to ``out_dir``
-    by ``close()``: an interrupted or failed write leaves no folder that reads as a valid session.
+    by ``close()``: an interrupted or failed write leaves no folder that reads as a valid session, and the next
+    writer of that path removes what an interrupted one left (``slamscale.outputs``). An existing path is refused.
 
     focus_unit: "dioptres", "motor_count", "normalized" or "none"; every reading must be in this unit (and share
     the first reading's calibration level and source). af_roi: the autofocus window in frame pixels (whose figure
@@ -85,7 +86,7 @@ class SessionWriter:
                  focus_calibration_sigma: float | None = None,
                  actuator_compensation: ActuatorCompensation | None = None) -> None:
         self.out_dir = Path(out_dir)
-        if self.out_dir.exists():
+        if os.path.lexists(self.out_dir):
             raise InvalidInputError(f"session folder {self.out_dir} already exists; choose a new path or remove it")
         if focus_unit not in _FOCUS_UNITS:
             raise InvalidInputError(f"unknown focus_unit {focus_unit!r}; expected one of {sorted(_FOCUS_UNITS)}")
@@ -109,9 +110,13 @@ class SessionWriter:
                 raise InvalidInputError("actuator_compensation needs a focus_calibration: pass the model it belongs to")
         self.actuator_compensation = actuator_compensation
         self._focus_truth: FocusTruth | None = None
-        self.out_dir.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = Path(tempfile.mkdtemp(prefix=f".{self.out_dir.name}.", suffix=".partial", dir=self.out_dir.parent))
-        (self._tmp / "images").mkdir()
+        self._slot = claim_output(self.out_dir, OutputKind.SESSION)
+        try:
+            self._tmp = self._slot.begin_folder()
+            (self._tmp / "images").mkdir()
+        except BaseException:
+            self._slot.release()
+            raise
         self._rows: list[list[str]] = []
         self._poses: list[tuple[float, np.ndarray]] = []
         self._focus_meta: tuple[CalibrationLevel, FocusSource] | None = None
@@ -129,7 +134,8 @@ class SessionWriter:
     def abort(self) -> None:
         """Delete the temporary folder without producing a session."""
         self._closed = True
-        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._slot.discard_folder()
+        self._slot.release()
 
     def add_frame(self, timestamp_s: float, image: np.ndarray, focus: FocusReading | None = None,
                   world_from_cam: np.ndarray | None = None, depth_m: np.ndarray | None = None,
@@ -234,11 +240,12 @@ class SessionWriter:
             if self.actuator_compensation is not None:
                 meta["actuator_compensation"] = self.actuator_compensation.to_dict()
             write_json_atomic(self._tmp / "session.json", meta)
-            self._tmp.rename(self.out_dir)
+            self._slot.commit_folder()
         except BaseException:
             self.abort()
             raise
         self._closed = True
+        self._slot.release()
 
 
 class SessionSequence(Sequence):
@@ -404,6 +411,11 @@ class SessionSequence(Sequence):
         if raw is None or raw.dtype != np.uint16 or raw.shape != (self.camera.height_px, self.camera.width_px):
             raise DataFormatError("depth must be a 16-bit single-channel PNG at the camera's size", path)
         return raw.astype(np.float64) / self.depth_scale
+
+    @property
+    def has_depth(self) -> bool:
+        depth = self.path / "depth"
+        return depth.is_dir() and any(depth.glob("*.png"))
 
     @property
     def lens(self) -> LensInfo | None:

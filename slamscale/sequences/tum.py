@@ -100,6 +100,10 @@ class TumRgbdSequence(Sequence):
     def groundtruth(self) -> Trajectory | None:
         return self._groundtruth
 
+    @property
+    def has_depth(self) -> bool:
+        return any(name is not None for name in self._depth)
+
     def depth_m(self, index: int) -> np.ndarray | None:
         name = self._depth[self._check_index(index)]
         if name is None:

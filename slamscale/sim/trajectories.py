@@ -32,7 +32,7 @@ from slamscale.trajectory import Trajectory
 __all__ = [
     "PlacementConfig", "PlacedTrajectory", "OrbitConfig", "look_at_world_from_cam", "resample", "place_trajectory",
     "orbit_trajectory", "rotation_trajectory", "planar_trajectory", "long_session_trajectory",
-    "GENERATED_TRAJECTORIES", "make_trajectory", "read_tum_dropping_duplicates",
+    "GENERATED_TRAJECTORIES", "make_trajectory",
 ]
 
 log = logging.getLogger(__name__)
@@ -281,20 +281,12 @@ def make_trajectory(spec: Trajectory | str | Path | None, duration_s: float | No
         return resample(spec, fps, duration_s)
     if isinstance(spec, str) and spec in GENERATED_TRAJECTORIES:
         if spec == "long":
-            return long_session_trajectory(duration_s or 300.0, fps, seed)
+            return long_session_trajectory(300.0 if duration_s is None else duration_s, fps, seed)
         make = {"orbit": orbit_trajectory, "rotation": rotation_trajectory, "planar": planar_trajectory}[spec]
-        return make(duration_s or 10.0, fps, seed)
+        return make(10.0 if duration_s is None else duration_s, fps, seed)
     path = Path(spec)
     if not path.is_file():
         raise InvalidInputError(f"trajectory {str(spec)!r} is neither a TUM file nor one of {GENERATED_TRAJECTORIES}")
-    placed = place_trajectory(read_tum_dropping_duplicates(path), placement)
+    placed = place_trajectory(Trajectory.read_tum(path), placement)  # a repeated timestamp keeps its first pose
     return resample(placed.trajectory, fps, duration_s)
 
-
-def read_tum_dropping_duplicates(path: str | Path) -> Trajectory:
-    """Read a TUM file, keeping the first pose of a repeated timestamp (logged).
-
-    Some published ground truths (TUM fr2/desk as shipped with evo, 4-decimal timestamps) contain a few
-    duplicated timestamps; the strict default rejects them, which is right for estimates but not for motion sources.
-    """
-    return Trajectory.read_tum(path, duplicates="keep_first")
