@@ -193,11 +193,12 @@ def _file_problem(real: Path, kind: OutputKind) -> str | None:
 
 def output_problem(path: str | Path, kind: OutputKind) -> str | None:
     """Why ``path`` cannot receive an output of ``kind`` without destroying something (None: it can)."""
-    real = _real(Path(path))
+    given = Path(path)
+    if given.is_symlink() and not given.exists():
+        return "is a broken symbolic link; remove it or choose another path"
+    real = _real(given)
     if not os.path.lexists(real):
         return None
-    if not real.exists():
-        return "is a broken symbolic link; remove it or choose another path"
     return _folder_problem(real, kind) if kind.is_folder else _file_problem(real, kind)
 
 
@@ -205,7 +206,7 @@ def _real(path: Path) -> Path:
     return Path(os.path.abspath(path)).resolve()
 
 
-def _inputs_problem(real: Path, inputs: Iterable[str | Path]) -> str | None:
+def _inputs_problem(real: Path, display: str, inputs: Iterable[str | Path | None]) -> str | None:
     for given in inputs:
         if given is None:
             continue
@@ -217,7 +218,7 @@ def _inputs_problem(real: Path, inputs: Iterable[str | Path]) -> str | None:
             except OSError:
                 same = False
         if same:
-            what = "the input itself" if str(given) == str(real) or Path(given) == real else f"the input {given}"
+            what = "the input itself" if str(given) == display else f"the input {given}"
             return f"is {what}: an output never replaces what it is made from; choose another path"
         if inp in real.parents:
             return f"lies inside the input {given}: write outputs outside the recordings they come from"
@@ -597,7 +598,7 @@ def claim_output(path: str | Path, kind: OutputKind, *, inputs: Iterable[str | P
     display = str(path)
     real = _real(Path(path))
     inputs = tuple(inputs)
-    problem = _inputs_problem(real, inputs)
+    problem = _inputs_problem(real, display, inputs)
     if problem:
         raise OutputError(f"{display} {problem}")
     with _HELD_GUARD:

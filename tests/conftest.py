@@ -27,3 +27,14 @@ def rng():
     import numpy as np
 
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def tiny_session(tmp_path_factory):
+    """A 1 s simulated session (31 frames, one AF lock at frame 28, ground truth), rendered once per test run.
+    Tests that modify it copy it first."""
+    from slamscale.sim.session import simulate_session
+
+    path = tmp_path_factory.mktemp("tiny") / "session"
+    simulate_session(path, trajectory="orbit", duration_s=1.0, seed=0)
+    return path
