@@ -165,7 +165,7 @@ class LensPositionModel(abc.ABC):
         if not isinstance(d, dict):
             raise DataFormatError(f"a calibration must be a JSON object, got {type(d).__name__}")
         kind = d.get("model")
-        if kind not in MODEL_CLASSES:
+        if not isinstance(kind, str) or kind not in MODEL_CLASSES:
             raise DataFormatError(f"unknown calibration model {kind!r}; known: {sorted(MODEL_CLASSES)}")
         target = MODEL_CLASSES[kind]
         if cls is not LensPositionModel and target is not cls:

@@ -92,9 +92,11 @@ def _check_samples(distances_mm: Any, positions: Any) -> tuple[np.ndarray, np.nd
     p = finite_array("positions", positions, (None,))
     if u.shape != p.shape:
         raise InvalidInputError(f"distances_mm {u.shape} and positions {p.shape} must have the same length")
-    bad = np.flatnonzero(u <= 0.0)
+    with np.errstate(divide="ignore", over="ignore"):
+        bad = np.flatnonzero((u <= 0.0) | ~np.isfinite(1.0 / u))
     if bad.size:
-        raise InvalidInputError(f"distances_mm must be > 0; sample {bad[0]} is {float(u[bad[0]])!r}")
+        raise InvalidInputError(f"distances_mm must be > 0 (and not so small that 1/distance overflows); sample "
+                                f"{bad[0]} is {float(u[bad[0]])!r}")
     return u.astype(np.float64), p.astype(np.float64)
 
 
@@ -158,7 +160,11 @@ class _Problem:
 
 
 def _linear_init(w: np.ndarray, y: np.ndarray, basis: np.ndarray) -> np.ndarray:
-    coef, *_ = np.linalg.lstsq(np.column_stack([basis, np.ones_like(w)]), y, rcond=None)
+    try:
+        coef, *_ = np.linalg.lstsq(np.column_stack([basis, np.ones_like(w)]), y, rcond=None)
+    except np.linalg.LinAlgError as exc:
+        raise CalibrationError(f"the closed-form fit failed ({exc}); the samples span too wide a range of numbers") \
+            from None
     return coef  # (slope, intercept)
 
 

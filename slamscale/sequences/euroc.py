@@ -9,6 +9,7 @@ world_from_body; the camera pose is ``world_from_cam = world_from_body @ body_fr
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -45,7 +46,7 @@ def _sensor(path: Path) -> tuple[PinholeCamera, np.ndarray]:
         t_bs = np.asarray(data["T_BS"]["data"], dtype=np.float64).reshape(4, 4)
     except KeyError as exc:
         raise DataFormatError(f"missing key {exc}", path) from None
-    except (TypeError, ValueError, InvalidInputError) as exc:
+    except (TypeError, ValueError, OverflowError, InvalidInputError) as exc:
         raise DataFormatError(f"bad sensor parameters: {exc}", path) from None
     try:
         Trajectory.from_matrices(np.zeros(1), t_bs[None])
@@ -54,9 +55,16 @@ def _sensor(path: Path) -> tuple[PinholeCamera, np.ndarray]:
     return camera, t_bs
 
 
+def _read_lines(path: Path) -> list[str]:
+    try:
+        return path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise DataFormatError(f"cannot read: {exc}", path) from None
+
+
 def _read_asl_groundtruth(path: Path) -> Trajectory:
     rows = []
-    for number, raw in enumerate(path.read_text().splitlines(), start=1):
+    for number, raw in enumerate(_read_lines(path), start=1):
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -87,17 +95,16 @@ class EurocSequence(Sequence):
         index = cam / "data.csv"
         ns: list[int] = []
         self._images: list[str] = []
-        for number, raw in enumerate(index.read_text().splitlines(), start=1):
+        for number, raw in enumerate(_read_lines(index), start=1):
             line = raw.strip()
             if not line or line.startswith("#"):
                 continue
             fields = [f.strip() for f in line.split(",")]
             if len(fields) != 2:
                 raise DataFormatError(f"expected 'timestamp_ns,filename', got {len(fields)} columns", index, number)
-            try:
-                t = int(fields[0])
-            except ValueError:
-                raise DataFormatError(f"non-integer timestamp {fields[0]!r}", index, number) from None
+            if not re.fullmatch(r"[0-9]{1,18}", fields[0]):
+                raise DataFormatError(f"timestamp {fields[0]!r} is not a whole number of nanoseconds", index, number)
+            t = int(fields[0])
             if ns and t <= ns[-1]:
                 raise DataFormatError(f"timestamp {t} does not follow {ns[-1]}", index, number)
             if not (cam / "data" / fields[1]).is_file():

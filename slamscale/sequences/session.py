@@ -304,13 +304,13 @@ class SessionSequence(Sequence):
     def _parse_focus(data: Any, path: Path) -> tuple[FocusUnit | None, CalibrationLevel, FocusSource]:
         if not isinstance(data, dict) or set(data) != {"unit", "calibration_level", "source"}:
             raise DataFormatError("focus must have exactly the keys calibration_level, source, unit", path)
-        if data["unit"] not in _FOCUS_UNITS:
+        if not isinstance(data["unit"], str) or data["unit"] not in _FOCUS_UNITS:
             raise DataFormatError(f"unknown focus unit {data['unit']!r}; expected one of {sorted(_FOCUS_UNITS)}",
                                   path)
         try:
             return (_FOCUS_UNITS[data["unit"]], CalibrationLevel[data["calibration_level"]],
                     FocusSource(data["source"]))
-        except (KeyError, ValueError):
+        except (KeyError, ValueError, TypeError):
             raise DataFormatError(f"unknown focus calibration_level or source in {data}", path) from None
 
     def _read_frames(self, frame_count: Any) -> None:

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from slamscale._validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.sequences._yaml import read_simple_yaml
@@ -60,15 +61,13 @@ def _camera_from_yaml(path: Path) -> tuple[PinholeCamera, float]:
         raise DataFormatError("camera.yaml missing: write it as documented in datasets/README.md", path)
     data = read_simple_yaml(path)
     try:
-        camera = PinholeCamera(int(data["width"]), int(data["height"]), float(data["fx"]), float(data["fy"]),
-                               float(data["cx"]), float(data["cy"]), tuple(float(d) for d in data.get("distortion", [])))
-        depth_scale = float(data.get("depth_scale", 5000.0))
+        camera = PinholeCamera(data["width"], data["height"], data["fx"], data["fy"], data["cx"], data["cy"],
+                               data.get("distortion", ()))
+        depth_scale = positive_float("depth_scale", data.get("depth_scale", 5000.0))
     except KeyError as exc:
         raise DataFormatError(f"missing key {exc}", path) from None
-    except (TypeError, ValueError, InvalidInputError) as exc:
+    except InvalidInputError as exc:
         raise DataFormatError(f"bad camera parameters: {exc}", path) from None
-    if not math.isfinite(depth_scale) or depth_scale <= 0:
-        raise DataFormatError(f"depth_scale must be > 0, got {depth_scale}", path)
     return camera, depth_scale
 
 
