@@ -442,3 +442,26 @@ def test_hyperbolic_equals_linear_dioptre_reparametrised():
     assert hyp.a == pytest.approx(1000.0 / 0.0315) and hyp.b == 227.0
     for p in _inner_positions(fcam):
         assert hyp.object_distance_mm(p) == pytest.approx(fcam.object_distance_mm(p), rel=1e-12)
+
+
+def test_monotonicity_check_is_one_sort_and_its_false_alarms_do_not_grow_with_the_sample_count(rng):
+    from slamscale.calibration.fitting import _distance_medians
+
+    u = rng.choice([70.0, 100.0, 150.0, 300.0], 200)
+    y = rng.normal(0.0, 1.0, 200)
+    dists, medians, counts = _distance_medians(u, y)
+    assert dists.tolist() == [70.0, 100.0, 150.0, 300.0]
+    np.testing.assert_array_equal(medians, [np.median(y[u == d]) for d in dists])
+    assert counts.tolist() == [int(np.sum(u == d)) for d in dists]
+    truth = _truth_models()["hyperbolic"]
+    # 100 000 distinct distances, one noisy sample each: a per-step 3-sigma test would fire hundreds of times
+    dense = rng.uniform(60.0, 2000.0, 100_000)
+    positions = truth.a / dense + truth.b + rng.normal(0.0, 0.5, dense.size)
+    fit = fit_calibration("hyperbolic", dense, positions, position_sigma=0.5)
+    assert fit.model.a == pytest.approx(truth.a, rel=0.01)
+    # 20 repeats per distance make the medians precise: a real step back of 2 sigma is then found
+    u20 = np.repeat(DISTANCES_MM, 20)
+    p20 = np.array([truth.lens_position(d) for d in u20]) + rng.normal(0.0, 0.5, u20.size)
+    p20[u20 == DISTANCES_MM[4]] += (truth.lens_position(DISTANCES_MM[3]) - truth.lens_position(DISTANCES_MM[4])) + 1.0
+    with pytest.raises(CalibrationError, match="not monotonic.*a step of"):
+        fit_calibration("hyperbolic", u20, p20, position_sigma=0.5)

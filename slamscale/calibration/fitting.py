@@ -7,8 +7,9 @@ closed-form residuals. A sample is counted as an outlier when its residual excee
 of the parameter sigmas but stay in the reported residuals.
 
 Monotonicity (model-free, on all samples, also those a two-point model does not use; one sort, O(N log N)): after
-sorting by distance, the per-distance median positions must move strictly in the model's direction; a step backwards larger than 3 * sqrt(2) * position_sigma (any step back if no
-sigma is stated) is a CalibrationError naming the distances. With repeated samples per distance (the paper took 20)
+sorting by distance, the per-distance median positions must move strictly in the model's direction; a step backwards
+beyond the noise of the two medians (see ``_check_monotonic``; any step back if no sigma is stated) is a
+CalibrationError naming the distances. With repeated samples per distance (the paper took 20)
 the median absorbs a gross outlier; a lone sample that reverses the order is reported, not silently dropped.
 A fit whose model is not valid over the samples (its infinity position among them: positions that run the wrong way
 for the model) is refused with the largest position residual.
@@ -111,28 +112,43 @@ def _require_samples(kind: str, u: np.ndarray, n_params: int, n_needed: int | No
         )
 
 
-def _distance_medians(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The distinct distances (increasing) and the median of ``y`` at each: one sort, O(N log N)."""
+def _distance_medians(u: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct distances (increasing), the median of ``y`` at each and the sample counts: one sort,
+    O(N log N)."""
     order = np.lexsort((y, u))
     us, ys = u[order], y[order]
     dists, start, counts = np.unique(us, return_index=True, return_counts=True)
-    return dists, 0.5 * (ys[start + (counts - 1) // 2] + ys[start + counts // 2])
+    return dists, 0.5 * (ys[start + (counts - 1) // 2] + ys[start + counts // 2]), counts
 
 
 def _check_monotonic(kind: str, u: np.ndarray, y: np.ndarray, direction: float, sigma: float | None) -> None:
     """``direction``: expected sign of dy/du. Raise CalibrationError on a step back beyond noise, naming the two
-    distances and the size of the step (O(N log N) in the number of samples)."""
-    tol = 3.0 * math.sqrt(2.0) * sigma if sigma else 0.0
-    dists, medians = _distance_medians(u, y)
+    distances and the size of the step (O(N log N) in the number of samples).
+
+    With a stated ``sigma`` a step back is noise up to z times its own standard deviation (the two medians', each
+    sigma / sqrt(n) times 1.25 for n >= 3 samples), with z = max(3, the normal quantile of 1 - 0.001 / K) for K
+    steps: the whole check raises a false alarm on noise-only data with probability <= 0.1 % whether there are 10
+    distances or a million. Without sigma any step back is refused.
+    """
+    dists, medians, counts = _distance_medians(u, y)
     steps = np.diff(medians) * direction
-    bad = np.flatnonzero(steps <= -tol) if tol > 0 else np.flatnonzero(steps <= 0.0)
+    if sigma:
+        from scipy.special import ndtri
+
+        spread = sigma / np.sqrt(counts) * np.where(counts >= 3, math.sqrt(math.pi / 2.0), 1.0)
+        z = max(3.0, float(-ndtri(1e-3 / max(steps.size, 1))))  # the normal quantile of 1 - 0.001 / K
+        tol = z * np.hypot(spread[:-1], spread[1:])
+        bad = np.flatnonzero(steps <= -tol)
+    else:
+        tol = np.zeros(steps.size)
+        bad = np.flatnonzero(steps <= 0.0)
     if bad.size:
         i = bad[0]
         raise CalibrationError(
             f"{kind}: lens positions are not monotonic in distance: median position {medians[i]:.6g} at "
             f"{dists[i]:.6g} mm, then {medians[i + 1]:.6g} at {dists[i + 1]:.6g} mm, a step of "
             f"{medians[i + 1] - medians[i]:+.3g} the wrong way (expected to {'grow' if direction > 0 else 'shrink'} "
-            f"with distance, noise tolerance {tol:.3g}; {bad.size} such step(s)); check the samples or state "
+            f"with distance, noise tolerance {tol[i]:.3g}; {bad.size} such step(s)); check the samples or state "
             "position_sigma if this is noise"
         )
 
