@@ -38,6 +38,15 @@ class DataFormatError(SlamScaleError, ValueError):
         self.line = line
 
 
+class CorruptFrameError(DataFormatError):
+    """One frame of a recording cannot be read or has the wrong size (``frame_index``); the other frames may be fine,
+    so a long run can skip it and say so."""
+
+    def __init__(self, message: str, frame_index: int) -> None:
+        super().__init__(message)
+        self.frame_index = frame_index
+
+
 class OutputError(SlamScaleError):
     """An output cannot be written without destroying something (an existing path that is not a slamscale output of
     the same kind, an output that is, contains or lies inside an input), or cannot be written at all."""

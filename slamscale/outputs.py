@@ -186,7 +186,7 @@ def _file_problem(real: Path, kind: OutputKind) -> str | None:
                                          ("slamscale_output" not in data and _LEGACY_JSON_KEYS[kind] <= set(data)))
     if not ok:
         return f"already exists and is not a slamscale {kind.noun}; choose another path or remove it yourself"
-    if not os.access(real, os.W_OK) and not os.access(real.parent, os.W_OK):
+    if not os.access(real, os.W_OK):
         return "is read-only; make it writable or choose another path"
     return None
 
@@ -460,7 +460,7 @@ class OutputSlot:
         if not c.kind.is_folder:
             raise OutputError(f"{c.display}: a {c.kind.noun} is a file, not a folder")
         if c.staging is None:
-            c.staging = self._fresh_sibling("new", folder=True)
+            c.staging = self._fresh_sibling("new")
         return c.staging
 
     def commit_folder(self) -> None:
@@ -512,7 +512,7 @@ class OutputSlot:
 
     def work_dir(self) -> Path:
         """A scratch folder next to the output (same file system), removed when the claim ends."""
-        path = self._fresh_sibling("work", folder=True)
+        path = self._fresh_sibling("work")
         self._claim.work.append(path)
         return path
 
@@ -537,17 +537,15 @@ class OutputSlot:
         self.write_text(json.dumps(data, indent=2) + "\n")
 
     # --- internals -----------------------------------------------------------------------------------------------
-    def _fresh_sibling(self, role: str, folder: bool) -> Path:
+    def _fresh_sibling(self, role: str) -> Path:
+        """A new hidden folder ``.NAME.slamscale-ROLE-TOKEN`` beside the output (mode 0777 minus the umask)."""
         c = self._claim
         while True:
             path = sibling_name(c.real, role)
             try:
-                if folder:
-                    os.mkdir(path, 0o777)
-                else:  # pragma: no cover - unused
-                    os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+                os.mkdir(path, 0o777)
                 return path
-            except FileExistsError:  # pragma: no cover
+            except FileExistsError:  # pragma: no cover - 32 random bits collided
                 continue
             except OSError as exc:
                 raise OutputError(f"cannot write {c.display}: {exc.strerror}") from None

@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from conftest import shared_path
@@ -205,3 +207,37 @@ def test_run_eval_errors(tmp_path):
         run_eval(good, late)
     with pytest.raises(InvalidInputError, match="sim3"):
         run_eval(good, good, align="affine")
+
+
+def _tum_associate(tg, te, max_d):
+    """TUM associate.py's rule, written plainly: every candidate pair, closest first, each pose used once."""
+    cand = sorted((abs(a - b), i, j) for i, a in enumerate(tg) for j, b in enumerate(te) if abs(a - b) < max_d)
+    used_g, used_e, pairs = set(), set(), []
+    for _, i, j in cand:
+        if i not in used_g and j not in used_e:
+            used_g.add(i)
+            used_e.add(j)
+            pairs.append((i, j))
+    return pairs
+
+
+@settings(max_examples=200, deadline=None)
+@given(tg=st.lists(st.integers(0, 200), min_size=1, max_size=25, unique=True),
+       te=st.lists(st.integers(0, 200), min_size=1, max_size=25, unique=True),
+       grid=st.sampled_from([1e-3, 2.5e-3]), max_d=st.sampled_from([2e-3, 5e-3, 1e-2, 3e-2]))
+def test_streaming_association_matches_the_tum_rule(tg, te, grid, max_d):
+    """Times on a grid make ties common: the matched poses are TUM's, paired in time order, all within max_d."""
+    tg, te = np.sort(np.array(tg) * grid), np.sort(np.array(te) * grid)
+    pairs = _tum_associate(tg, te, max_d)
+
+    def traj(t):
+        return Trajectory(t, np.zeros((len(t), 3)), np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1)))
+
+    if not pairs:
+        with pytest.raises(InvalidInputError, match="no timestamps match"):
+            associate(traj(tg), traj(te), max_d)
+        return
+    a = associate(traj(tg), traj(te), max_d)
+    assert a.gt_indices.tolist() == sorted(p[0] for p in pairs)
+    assert a.est_indices.tolist() == sorted(p[1] for p in pairs)
+    assert np.all(np.abs(tg[a.gt_indices] - te[a.est_indices]) < max_d)

@@ -66,7 +66,7 @@ def _csv(p):
     (lambda p: next((p / "mav0" / "cam0" / "data").glob("105*.png")).unlink(), "data.csv", 3, "missing"),
     (lambda p: _csv(p).write_text("1000000000,1000000000.png\n900,1000000000.png\n"), "data.csv", 2, "follow"),
     (lambda p: _csv(p).write_text("1000000000,1000000000.png\n1050000000\n"), "data.csv", 2, "columns"),
-    (lambda p: _csv(p).write_text("1.5e9,1000000000.png\n"), "data.csv", 1, "non-integer"),
+    (lambda p: _csv(p).write_text("1.5e9,1000000000.png\n"), "data.csv", 1, "not a whole number of nanoseconds"),
     (lambda p: _csv(p).write_text("#header only\n"), "data.csv", None, "no frames"),
     (lambda p: (p / "mav0" / "cam0" / "sensor.yaml").write_text("resolution: [752, 480]\n"), "sensor.yaml", None,
      "missing key"),

@@ -332,3 +332,19 @@ def test_malformed_af_files(tmp_path, rng, corrupt, match):
     corrupt(tmp_path / "s")
     with pytest.raises(DataFormatError, match=match):
         read_session(tmp_path / "s")
+
+
+def test_a_corrupt_frame_is_reported_with_its_index(tmp_path):
+    from slamscale.errors import CorruptFrameError
+
+    path = tmp_path / "s"
+    with SessionWriter(path, CAM, None, "none") as writer:
+        for k in range(3):
+            writer.add_frame(k / 30.0, np.full((48, 64), 100 + k, np.uint8))
+    data = (path / "images" / "000001.png").read_bytes()
+    (path / "images" / "000001.png").write_bytes(data[: len(data) // 2])
+    seq = read_session(path)
+    assert seq.image(0).shape == (48, 64) and seq.image(2).shape == (48, 64)
+    with pytest.raises(CorruptFrameError, match="frame 1: .*frames.csv:3: cannot read image") as info:
+        seq.image(1)
+    assert info.value.frame_index == 1 and isinstance(info.value, DataFormatError)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import logging
 import math
+import os
 import sys
 import textwrap
 from pathlib import Path
@@ -148,8 +149,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--roi", default=None, help="focus region X,Y,W,H in pixels (default: the whole frame)")
     p.add_argument("--method", default=None, help="focus measure (default: the library default)")
     p.add_argument("--focal-length-mm", type=_POSITIVE, default=None,
-                   help="the lens focal length: a distance shorter than it is rejected (default: the calibration's, "
-                        "if its model has one)")
+                   help="the lens focal length: a distance not beyond it is rejected (thin-lens calibrations "
+                        "already know theirs)")
     _add_common(p)
 
     p = sub.add_parser("eval", formatter_class=fmt, help="compare an estimated trajectory with ground truth",
@@ -161,7 +162,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=_path, default=None, help="also write the result as JSON (new, or one to replace)")
     p.add_argument("--strict-timestamps", action="store_true",
                    help="refuse a file with a repeated timestamp (default: keep the first pose, as evo does)")
-    p.add_argument("--keep-duplicate-timestamps", action="store_true", help=argparse.SUPPRESS)  # now the default
+    # accepted for old scripts: keeping the first pose of a repeated timestamp is now the default
+    p.add_argument("--keep-duplicate-timestamps", action="store_true", help=argparse.SUPPRESS)
     _add_common(p)
 
     p = sub.add_parser("simulate", formatter_class=fmt, help="render a simulated recorded AR session",
@@ -221,6 +223,8 @@ COMMANDS: dict[str, Callable] = {
 
 
 def _configure_logging(verbosity: int) -> None:
+    # OpenCV logs its own line for an undecodable image before slamscale reports it (the user's choice wins)
+    os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF" if verbosity <= 0 else "WARNING")
     level = logging.WARNING if verbosity <= 0 else logging.INFO if verbosity == 1 else logging.DEBUG
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr, force=True)
 

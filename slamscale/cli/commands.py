@@ -76,7 +76,7 @@ def cmd_dff(args) -> int:
     observation = observation_from_sweep(
         list(recording.frames), recording.lens_positions, model, roi=roi,
         timestamps_s=recording.timestamps_s, method=args.method,
-        focal_length_mm=args.focal_length_mm or getattr(model, "focal_length_mm", None),
+        focal_length_mm=args.focal_length_mm,
     )
     print(json.dumps(observation.to_dict()))
     return 0

@@ -22,7 +22,7 @@ from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import FocusReading
 from slamscale.focus import Roi
-from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.errors import CorruptFrameError, DataFormatError, InvalidInputError
 from slamscale.trajectory import Trajectory
 
 __all__ = ["FocusSetup", "LensInfo", "Sequence", "read_image_file"]
@@ -130,12 +130,21 @@ class Sequence(abc.ABC):
         return int(index)
 
     def image(self, index: int, grey: bool = True, undistort: bool = True) -> np.ndarray:
-        """Frame ``index`` as uint8 (H, W) grey or (H, W, 3) BGR; undistorted to ``camera.without_distortion()``."""
+        """Frame ``index`` as uint8 (H, W) grey or (H, W, 3) BGR; undistorted to ``camera.without_distortion()``.
+
+        A frame that cannot be read (missing, truncated or undecodable file) or has the wrong size raises
+        CorruptFrameError (a DataFormatError) carrying ``frame_index``: a pipeline can skip that frame and report it.
+        """
         index = self._check_index(index)
-        image = self._read(index, grey)
+        try:
+            image = self._read(index, grey)
+        except CorruptFrameError:
+            raise
+        except DataFormatError as exc:
+            raise CorruptFrameError(f"frame {index}: {exc}", index) from None
         if image.shape[:2] != (self.camera.height_px, self.camera.width_px):
-            raise DataFormatError(f"frame {index} is {image.shape[1]}x{image.shape[0]}, the camera is "
-                                  f"{self.camera.width_px}x{self.camera.height_px}", self.name)
+            raise CorruptFrameError(f"{self.name}: frame {index} is {image.shape[1]}x{image.shape[0]}, the camera is "
+                                    f"{self.camera.width_px}x{self.camera.height_px}", index)
         if not undistort or not self.camera.has_distortion:
             return image
         if self._undistort_maps is None:

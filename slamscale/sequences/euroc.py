@@ -102,8 +102,9 @@ class EurocSequence(Sequence):
             fields = [f.strip() for f in line.split(",")]
             if len(fields) != 2:
                 raise DataFormatError(f"expected 'timestamp_ns,filename', got {len(fields)} columns", index, number)
-            if not re.fullmatch(r"[0-9]{1,18}", fields[0]):
-                raise DataFormatError(f"timestamp {fields[0]!r} is not a whole number of nanoseconds", index, number)
+            if not re.fullmatch(r"[0-9]{1,19}", fields[0]) or int(fields[0]) >= 2**63:
+                raise DataFormatError(f"timestamp {fields[0]!r} is not a whole number of nanoseconds in "
+                                      "[0, 2^63)", index, number)
             t = int(fields[0])
             if ns and t <= ns[-1]:
                 raise DataFormatError(f"timestamp {t} does not follow {ns[-1]}", index, number)
