@@ -227,7 +227,7 @@ def small_session(tmp_path_factory):
     return path
 
 
-def _read_whole_session(path: Path):
+def _read_whole_sequence(path: Path):
     from slamscale.sequences import open_sequence
 
     seq = open_sequence(path)
@@ -239,27 +239,28 @@ def _read_whole_session(path: Path):
     return seq
 
 
-@FUZZ
-@given(data=st.data(), target=st.sampled_from(["session.json", "frames.csv", "groundtruth.txt", "focus_truth.json",
-                                               "image", "depth"]))
-def test_session_reader(tmp_path, small_session, data, target):
-    folder = tmp_path / "s"
+def _damaged_copy(source: Path, folder: Path, target: str, data) -> Path:
+    """A fresh copy of ``source`` with ``target`` damaged: a PNG truncated, a text file mutated."""
     shutil.rmtree(folder, ignore_errors=True)
-    shutil.copytree(small_session, folder)
-    if target == "session.json":
-        meta = json.loads((folder / "session.json").read_text())
-        text = _dump(data.draw(mutated_json(meta))) if data.draw(st.booleans()) else \
-            data.draw(mutated_text(json.dumps(meta, indent=1)))
-        (folder / "session.json").write_text(text, encoding="utf-8", errors="surrogateescape")
-    elif target in ("frames.csv", "groundtruth.txt", "focus_truth.json"):
-        p = folder / target
-        if p.exists():
-            p.write_text(data.draw(mutated_text(p.read_text())), encoding="utf-8", errors="surrogateescape")
-    else:
-        p = folder / ("images/000002.png" if target == "image" else "depth/000001.png")
+    shutil.copytree(source, folder)
+    p = folder / target
+    if p.suffix == ".png":
         raw = p.read_bytes()
         p.write_bytes(raw[: data.draw(st.integers(0, len(raw) - 1))])
-    _expect_clean(lambda: _read_whole_session(folder))
+    elif p.exists():
+        p.write_text(data.draw(mutated_text(p.read_text())), encoding="utf-8", errors="surrogateescape")
+    return folder
+
+
+@FUZZ
+@given(data=st.data(), target=st.sampled_from(["session.json", "frames.csv", "groundtruth.txt", "focus_truth.json",
+                                               "images/000002.png", "depth/000001.png"]))
+def test_session_reader(tmp_path, small_session, data, target):
+    folder = _damaged_copy(small_session, tmp_path / "s", target, data)
+    if target == "session.json" and data.draw(st.booleans()):  # a JSON-level change instead of a textual one
+        meta = json.loads((small_session / "session.json").read_text())
+        (folder / "session.json").write_text(_dump(data.draw(mutated_json(meta))))
+    _expect_clean(lambda: _read_whole_sequence(folder))
 
 
 # --- TUM RGB-D and EuRoC folders ----------------------------------------------------------------------------------------
@@ -288,16 +289,7 @@ def small_tum(tmp_path_factory):
 @given(data=st.data(), target=st.sampled_from(["rgb.txt", "depth.txt", "groundtruth.txt", "camera.yaml",
                                                "rgb/1.png", "depth/2.png"]))
 def test_tum_rgbd_reader(tmp_path, small_tum, data, target):
-    folder = tmp_path / "tum"
-    shutil.rmtree(folder, ignore_errors=True)
-    shutil.copytree(small_tum, folder)
-    p = folder / target
-    if p.suffix == ".png":
-        raw = p.read_bytes()
-        p.write_bytes(raw[: data.draw(st.integers(0, len(raw) - 1))])
-    else:
-        p.write_text(data.draw(mutated_text(p.read_text())), encoding="utf-8", errors="surrogateescape")
-    _expect_clean(lambda: _read_whole_session(folder))
+    _expect_clean(lambda: _read_whole_sequence(_damaged_copy(small_tum, tmp_path / "tum", target, data)))
 
 
 @pytest.fixture(scope="module")
@@ -325,11 +317,7 @@ def small_euroc(tmp_path_factory):
 
 @FUZZ
 @given(data=st.data(), target=st.sampled_from(["mav0/cam0/data.csv", "mav0/cam0/sensor.yaml",
-                                               "mav0/state_groundtruth_estimate0/data.csv"]))
+                                               "mav0/state_groundtruth_estimate0/data.csv",
+                                               "mav0/cam0/data/1050000000.png"]))
 def test_euroc_reader(tmp_path, small_euroc, data, target):
-    folder = tmp_path / "euroc"
-    shutil.rmtree(folder, ignore_errors=True)
-    shutil.copytree(small_euroc, folder)
-    p = folder / target
-    p.write_text(data.draw(mutated_text(p.read_text())), encoding="utf-8", errors="surrogateescape")
-    _expect_clean(lambda: _read_whole_session(folder))
+    _expect_clean(lambda: _read_whole_sequence(_damaged_copy(small_euroc, tmp_path / "euroc", target, data)))

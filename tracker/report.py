@@ -82,6 +82,12 @@ def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None) -> l
     return out
 
 
+def _count_statuses(result: PipelineResult) -> dict[str, int]:
+    """How many DFF readings were used, rejected and skipped."""
+    statuses = [u.status for u in result.dff]
+    return {k: statuses.count(k) for k in ("used", "rejected", "skipped")}
+
+
 def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history: list[dict], sequence_name: str) -> dict:
     times = result.frame_times_ms[np.isfinite(result.frame_times_ms)] if len(result.frame_times_ms) else np.zeros(1)
     used = [u for u in result.dff if u.status == "used"]
@@ -110,8 +116,7 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             for u in result.dff
         ],
         "dff_observations_used": len(used),
-        "dff_readings": {status: sum(u.status == status for u in result.dff)
-                         for status in ("used", "rejected", "skipped")},
+        "dff_readings": _count_statuses(result),
         "evaluation": evaluation,
         "scale_over_time": scale_history,
         "timing": {
