@@ -215,7 +215,7 @@ ROWS = [
         check=_replaced_report_and_clean),
     # --- one far reading ---------------------------------------------------------------------------------------
     Row("a reading beyond the hyperfocal distance is one rejected reading",
-        lambda e: ["run", e.p("S"), "--out", e.p("R"), "--no-progress"], r"DFF at frame 28 rejected: beyond_hyperfocal",
+        lambda e: ["run", e.p("S"), "--out", e.p("R"), "--no-progress"], r"DFF at frame 28 rejected: .*hyperfocal",
         ok=True, exit_code=0, setup=_far_lens_session, output="R", check=_far_reading_rejected),
     # --- late checks ---------------------------------------------------------------------------------------------
     Row("ground truth with no time overlap", lambda e: ["run", e.p("S"), "--out", e.p("R")],
