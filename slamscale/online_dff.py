@@ -207,11 +207,6 @@ def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.
     reading = motion_corrected(reading, cam_from_world, X, hunt_cam_from_world, camera, roi_px, min_points)
     obs = reading.observation
     near, far = depth_of_field_for(obs.distance_mm, lens, coc_mm)
-    if not math.isfinite(far):
-        hyperfocal = lens.hyperfocal_distance_mm(coc_mm) if lens is not None else math.nan
-        return DffAttachment(reading.rejected(
-            f"focused at {obs.distance_mm:.0f} mm, beyond the hyperfocal distance ({hyperfocal:.0f} mm): everything "
-            "from there to infinity is sharp, so the reading gives no depth"), None)
     sel = select_focused_points(keyframe_id=int(keyframe_id), cam_from_world=cam_from_world,
                                 points_world=dict(zip(ids.tolist(), X)), camera=camera, roi_px=roi_px,
                                 distance_mm=obs.distance_mm, sigma_mm=obs.sigma_mm, depth_of_field_mm=(near, far),

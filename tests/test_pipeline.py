@@ -13,9 +13,9 @@ from slamscale.online_dff import DffReadingStatus
 from tracker.local_mapping import BackendKind
 from tracker.mapping_worker import MappingMode
 from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from tracker.report import evaluate_result, format_summary, summary_dict, write_report
 
 DETERMINISTIC = PipelineConfig(mode=MappingMode.DETERMINISTIC)
-from tracker.report import evaluate_result, write_report
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,11 @@ def test_without_focus_the_map_stays_up_to_scale(tum):
     assert any("up to scale" in n for n in r.notes)
     ev = evaluate_result(r, tum.groundtruth)
     # the initialisation normalises the median depth to 1: the real scene is ~1.2 m away, so it is not metric
-    assert abs(ev["scale_error"]) > 0.10
+    assert abs(ev["sim3_scale"] - 1.0) > 0.10
+    # and the evaluation says so instead of reporting a "metric scale error" of an up-to-scale map
+    assert ev["scale_error"] is None and ev["ate_se3_mm"] is None and "up to scale" in ev["note"]
+    text = format_summary(summary_dict(r, ev, [], tum.name))
+    assert "metric scale error" not in text and "(metric)" not in text and "up to scale" in text
 
 
 def test_batch_and_incremental_agree_on_the_scale(tum, metric_run):
@@ -126,7 +130,7 @@ def test_static_euroc_invents_no_map_and_no_scale(tmp_path, capsys):
     from slamscale.sequences import read_euroc
 
     seq = read_euroc(shared_path("euroc_v101_static_95", "mav0"))
-    r = run_pipeline(seq, PipelineConfig())
+    r = run_pipeline(seq, DETERMINISTIC)
     assert r.init_frame is None and r.trajectory is None and len(r.points_world) == 0 and not r.is_metric
     assert any("never initialised" in n for n in r.notes)
     assert main(["run", str(shared_path("euroc_v101_static_95")), "--out", str(tmp_path / "rep"),

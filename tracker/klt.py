@@ -23,7 +23,7 @@ class KltConfig:
     # which tracks get the forward-backward check: "all", or "candidates" (tracks that are not map points yet:
     # map points are checked by PnP RANSAC and the tracker's inlier statistics, and skipping the backward pass for
     # them halves the tracking cost)
-    backward_check: str = "candidates"
+    backward_check: str = "all"
 
     def __post_init__(self) -> None:
         if int(self.window_px) < 3 or int(self.max_level) < 0:
