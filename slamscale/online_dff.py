@@ -198,7 +198,7 @@ def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.
     the ``point_ids`` / ``points_world`` (N, 3) the keyframe sees (by absolute depth once ``map_is_metric``: the map
     is in metres, its scale good to ``scale_tolerance``; :func:`slamscale.focused_plane.select_focused_points`).
     Never raises for an unusable reading: it comes back REJECTED with the reason (focus beyond the hyperfocal
-    distance, no or too few points on the plane)."""
+    distance or not beyond the focal length, no or too few points on the plane)."""
     if reading.status is not DffReadingStatus.PENDING:
         return DffAttachment(reading, None)
     ids = np.asarray(point_ids, dtype=np.int64).reshape(-1)
@@ -206,6 +206,10 @@ def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.
     reading = replace(reading, keyframe_id=int(keyframe_id))
     reading = motion_corrected(reading, cam_from_world, X, hunt_cam_from_world, camera, roi_px, min_points)
     obs = reading.observation
+    if lens is not None and not obs.distance_mm > lens.focal_length_mm:
+        return DffAttachment(reading.rejected(
+            f"{obs.distance_mm:.1f} mm is not beyond the focal length ({lens.focal_length_mm:g} mm): no lens focuses "
+            "there, the calibration does not describe this camera"), None)
     near, far = depth_of_field_for(obs.distance_mm, lens, coc_mm)
     sel = select_focused_points(keyframe_id=int(keyframe_id), cam_from_world=cam_from_world,
                                 points_world=dict(zip(ids.tolist(), X)), camera=camera, roi_px=roi_px,
