@@ -5,7 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.focused_plane import DffMetricObservation
 from slamscale.focused_plane import select_focused_points
 from slamscale.lens import ThinLens
 from slamscale.sim.geometric import initial_map_estimate, simulate_session
@@ -231,3 +233,49 @@ def test_a_keyframe_that_sees_nothing_is_not_fatal(mapper_cls, clean_session):
     mapper.solve()
     state = mapper.state()
     np.testing.assert_allclose(state.cam_from_world[8], poses0[-1], atol=1e-6)  # it stays where it was put
+
+
+# ---- a graph that stays small ------------------------------------------------------------------------------------
+def _exploring_run(mapper):
+    """A 30-keyframe exploring table-top session (noisy pixels, exact initial poses, points perturbed by 0.1 mm),
+    metric from a DFF-like reading of keyframe 0. Returns (mapper state, true cam_from_world)."""
+    from slamscale.sim.geometric import ExploringSceneConfig, simulate_exploring_session
+    from slamscale.sim.trajectories import orbit_trajectory
+
+    rng = np.random.default_rng(4)
+    cam_from_world = np.linalg.inv(orbit_trajectory(6.0, 5.0, 0).world_from_cam())
+    camera = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
+    session = simulate_exploring_session(rng, cam_from_world, camera, ExploringSceneConfig())
+    seen = set()
+    for k in range(session.n_keyframes):
+        obs = session.observations[k]
+        new = [MapPointData(i, session.landmarks_world[i] + rng.normal(0, 1e-4, 3)) for i in obs if i not in seen]
+        seen |= set(obs)
+        metric = []
+        if k == 0:
+            z = session.depths_in(0, list(obs))
+            metric = [DffMetricObservation(0, tuple(obs), 1000.0 * float(np.median(z)), 0.5)]
+        mapper.add_keyframe(KeyframeData(k, k, 0.2 * k, cam_from_world[k], obs), new, metric)
+    return mapper.state(), cam_from_world
+
+
+def _centre_errors(state, cam_from_world) -> np.ndarray:
+    centres = lambda T: -np.einsum("nji,nj->ni", T[:, :3, :3], T[:, :3, 3])  # noqa: E731
+    return np.linalg.norm(centres(state.poses) - centres(cam_from_world[state.keyframe_ids]), axis=1)
+
+
+@pytest.mark.parametrize("mapper_cls,config_cls", [(BatchMapper, BatchMapperConfig),
+                                                    (IncrementalMapper, IncrementalMapperConfig)])
+def test_old_keyframes_freeze_and_the_map_keeps_them(mapper_cls, config_cls):
+    """With a 10-keyframe window the oldest keyframes and the points only they see leave the optimisation, keep
+    their estimates in the state, and the trajectory is about as good as with every keyframe kept."""
+    windowed = mapper_cls(PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5),
+                          config_cls(mapper=MapperConfig(active_keyframes=10, freeze_every=5)))
+    state, truth = _exploring_run(windowed)
+    frozen_kfs, frozen_points = windowed.n_frozen
+    assert frozen_kfs >= 15 and frozen_points > 0 and windowed.n_keyframes <= 15
+    assert set(state.cam_from_world) == set(range(len(truth)))  # frozen keyframes are still in the map
+    full_state, _ = _exploring_run(mapper_cls(PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)))
+    windowed_err, full_err = _centre_errors(state, truth), _centre_errors(full_state, truth)
+    assert np.median(windowed_err) < 1.5 * np.median(full_err) + 1e-4
+    assert np.max(windowed_err) < 1.5 * np.max(full_err) + 1e-3

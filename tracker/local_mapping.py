@@ -41,11 +41,14 @@ from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
 from tracker.id_arrays import IdArray
 from tracker.interfaces import KeyframeData, MapPointData
 from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig,
-                             NoOptimisationMapper, MapperConfig, point_key)
+                             NoOptimisationMapper, MapperConfig)
 from tracker.messages import KeyframeMessage, MapUpdate, empty_ids
 from tracker.triangulation import TriangulationConfig, triangulate
 
 logger = logging.getLogger(__name__)
+
+
+ACTIVE_KEYFRAMES = 120  # about 30 s of a hand-held session at 4 keyframes a second
 
 
 class BackendKind(enum.Enum):
@@ -56,16 +59,24 @@ class BackendKind(enum.Enum):
 
 @dataclass(frozen=True)
 class LocalMappingConfig:
-    """max_observations_per_keyframe: map-point observations of one keyframe put into the graph (spread over an
-    image grid; the tracker keeps tracking all of them); motion_tolerance: a pose or point moved by less than this
+    """The back end and its graph: both back ends keep the newest ``ACTIVE_KEYFRAMES`` keyframes in the
+    optimisation (older ones are frozen: ``tracker.mapping``); max_observations_per_keyframe: map-point
+    observations of one keyframe put into the graph (spread over an image grid; the tracker keeps tracking all of
+    them); max_observations_per_point: keyframes whose observation of a point goes into the graph (the point's
+    clique in the Bayes tree grows with their square), except to give a keyframe at least
+    min_observations_per_keyframe; motion_tolerance: a pose or point moved by less than this
     fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
     this is not a change of unit."""
 
     backend: BackendKind = BackendKind.INCREMENTAL
-    incremental: IncrementalMapperConfig = field(default_factory=IncrementalMapperConfig)
-    batch: BatchMapperConfig = field(default_factory=BatchMapperConfig)
+    incremental: IncrementalMapperConfig = field(default_factory=lambda: IncrementalMapperConfig(
+        mapper=MapperConfig(active_keyframes=ACTIVE_KEYFRAMES)))
+    batch: BatchMapperConfig = field(default_factory=lambda: BatchMapperConfig(
+        mapper=MapperConfig(active_keyframes=ACTIVE_KEYFRAMES)))
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
-    max_observations_per_keyframe: int = 400
+    max_observations_per_keyframe: int = 250
+    max_observations_per_point: int = 5  # 0: no limit
+    min_observations_per_keyframe: int = 80
     grid_cols: int = 8
     grid_rows: int = 6
     motion_tolerance: float = 1e-4
@@ -170,7 +181,7 @@ class LocalMapping:
         updates = []
         ids, pos, bad = np.concatenate(new_ids), np.concatenate(new_pos).reshape(-1, 3), np.concatenate(rejected)
         if len(ids) or len(bad):
-            updates.append(self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad, merged=len(messages)))
+            updates.append(self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad))  # before the solve
             self._sent_points.set(ids, pos)
         start = time.perf_counter()
         self.backend.solve()
@@ -221,13 +232,9 @@ class LocalMapping:
         self._candidates = store
         for pid in new_points:
             self._points.add(pid)
-        # observations for the graph: every new point, existing points up to the cap, spread over the image
         is_new = np.array([i in new_points for i in ids.tolist()], dtype=bool)
         old = np.flatnonzero(is_point)
-        n_keep = max(0, int(self.config.max_observations_per_keyframe) - int(is_new.sum()))
-        keep_old = old[_grid_pick(px[old], n_keep, self.camera.width_px, self.camera.height_px,
-                                  self.config.grid_cols, self.config.grid_rows)]
-        use = np.concatenate([keep_old, np.flatnonzero(is_new)])
+        use = np.concatenate([self._graph_observations(ids, px, old, int(is_new.sum())), np.flatnonzero(is_new)])
         observations = {int(ids[j]): (float(px[j, 0]), float(px[j, 1])) for j in use}
         if self._redundant(msg, ids[old], new_points):
             self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
@@ -242,6 +249,25 @@ class LocalMapping:
         pids = np.fromiter(new_points, dtype=np.int64, count=len(new_points))
         positions = np.stack([p.position_world for p in new_points.values()]) if new_points else np.zeros((0, 3))
         return pids, positions, bad
+
+    def _graph_observations(self, ids: np.ndarray, px: np.ndarray, old: np.ndarray, n_new: int) -> np.ndarray:
+        """Which existing points this keyframe observes in the graph (indices into ids / px): the points seen by
+        fewer than ``max_observations_per_point`` keyframes so far, spread over the image, up to
+        ``max_observations_per_keyframe`` with the new points; points seen enough only to reach
+        ``min_observations_per_keyframe``. (A point's clique in the Bayes tree grows with the square of the number
+        of keyframes that see it: this bounds the graph's memory and update time.)"""
+        cfg = self.config
+        w, h, cols, rows = self.camera.width_px, self.camera.height_px, cfg.grid_cols, cfg.grid_rows
+        n_keep = max(0, int(cfg.max_observations_per_keyframe) - n_new)
+        if cfg.max_observations_per_point <= 0:
+            return old[_grid_pick(px[old], n_keep, w, h, cols, rows)]
+        seen = self.backend.observation_counts(ids[old])
+        fresh, full = old[seen < cfg.max_observations_per_point], old[seen >= cfg.max_observations_per_point]
+        take = fresh[_grid_pick(px[fresh], n_keep, w, h, cols, rows)]
+        missing = min(n_keep, int(cfg.min_observations_per_keyframe)) - len(take) - n_new
+        if missing > 0 and len(full):
+            take = np.concatenate([take, full[_grid_pick(px[full], missing, w, h, cols, rows)]])
+        return take
 
     def _redundant(self, msg: KeyframeMessage, point_ids: np.ndarray, new_points: dict) -> bool:
         cfg = self.config
@@ -291,14 +317,11 @@ class LocalMapping:
         """(ids, positions) of the given points with a current position (the back end's estimate or just
         triangulated)."""
         out_ids, out = [], []
-        values = self.backend._current_values()
         for pid in ids.tolist():
-            if pid in new_points:
+            X = new_points[pid].position_world if pid in new_points else self.backend.point_position(pid)
+            if X is not None:
                 out_ids.append(pid)
-                out.append(new_points[pid].position_world)
-            elif values.exists(point_key(pid)):
-                out_ids.append(pid)
-                out.append(np.asarray(values.atPoint3(point_key(pid))))
+                out.append(X)
         return np.asarray(out_ids, dtype=np.int64), np.asarray(out, dtype=np.float64).reshape(-1, 3)
 
     def _attach_dff(self, msg: KeyframeMessage, kf: int, pose: np.ndarray, seen_ids: np.ndarray,

@@ -28,6 +28,15 @@ retried without that variable (a point: removed from the graph with its factors,
 with it constrained (a pose: a weak prior at its current estimate), up to ``max_recoveries`` times per update; the
 graph is rebuilt from the factors kept on the Python side, because a failed ISAM2 update leaves ISAM2 inconsistent.
 
+A graph that stays small (``MapperConfig.active_keyframes``): once more than that many keyframes are in the
+optimisation, the oldest ``freeze_every`` of them are *frozen*, with every point that only frozen keyframes see.
+Frozen variables keep their last estimate (they stay in the map and in ``state()``) and leave the optimiser; the
+factors among frozen variables are dropped; a frozen keyframe that still sees active points stays as a *boundary*
+pose held by a tight prior, so the active map keeps the scale and frame the frozen part gave it (ORB-SLAM's local
+mapping keeps the same boundary). iSAM2 is rebuilt over the active graph after a freeze. Memory and update time are
+then bounded by the window, not by the length of the session; the price is that a later DFF reading or correction
+no longer moves the frozen part (there is no loop closure to need it).
+
 Cost. iSAM2 re-linearises only variables that moved more than ``relinearize_threshold`` and re-eliminates only the
 affected cliques. Batch LM solves a local window (the last ``local_window`` keyframes and the points they see, the
 other keyframes that see those points held by strong priors, as ORB-SLAM's local mapping does) after each update
@@ -94,16 +103,22 @@ class MapperConfig:
     dff_max_consecutive_rejections: int = 3
     max_recoveries: int = 20  # degenerate variables removed / constrained per update before giving up
     recovery_pose_sigma: float = 0.05  # weak prior (rad and map units) on a pose found unconstrained
+    active_keyframes: int = 0  # 0: every keyframe stays in the optimisation; N: the newest N (module docstring)
+    freeze_every: int = 20  # keyframes frozen at once when the active window is full
+    fixed_pose_sigma: float = 1e-6  # the prior that holds a frozen keyframe still where active points see it
 
     def __post_init__(self) -> None:
         for name in ("pixel_sigma_px", "projection_huber_k", "dff_robust_k", "first_pose_prior_sigma",
                      "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma",
-                     "recovery_pose_sigma"):
+                     "recovery_pose_sigma", "fixed_pose_sigma"):
             positive_float(name, getattr(self, name))
         if self.dff_kernel not in ("huber", "cauchy"):
             raise InvalidInputError(f"dff_kernel must be 'huber' or 'cauchy', got {self.dff_kernel!r}")
         if int(self.min_observations_per_point) < 2:
             raise InvalidInputError(f"min_observations_per_point must be >= 2, got {self.min_observations_per_point}")
+        if int(self.active_keyframes) < 0 or int(self.freeze_every) < 1:
+            raise InvalidInputError(f"active_keyframes must be >= 0 and freeze_every >= 1, got "
+                                    f"{self.active_keyframes}, {self.freeze_every}")
         if int(self.dff_max_consecutive_rejections) < 1:
             raise InvalidInputError(
                 f"dff_max_consecutive_rejections must be >= 1, got {self.dff_max_consecutive_rejections}")
@@ -132,7 +147,6 @@ class BatchMapperConfig:
     lambda_upper_bound: float = 1e12  # gtsam's default 1e5 can give up on the large move when DFF rescales the map
     local_window: int = 10
     global_every_n_keyframes: int = 100
-    fixed_pose_sigma: float = 1e-6
 
     def __post_init__(self) -> None:
         for name in ("local_window", "global_every_n_keyframes"):
@@ -254,6 +268,13 @@ class _MapperBase:
         self._removed_points: list[int] = []  # dropped by a recovery, not yet reported
         self._n_recoveries = 0
         self._recoveries_this_solve = 0
+        self._point_kfs: dict[int, list[int]] = {}  # point -> keyframes with a factor on it
+        self._frozen = gtsam.Values()  # frozen variables that left the optimiser (their last estimate)
+        self._frozen_kfs: set[int] = set()
+        self._frozen_points: set[int] = set()
+        self._boundary: set[int] = set()  # frozen keyframes still in the graph, held by a tight prior
+        self._frozen_arrays: tuple | None = None  # values_state(self._frozen), cached
+        self._needs_rebuild = False
 
     # ---- properties -------------------------------------------------------------------------------------------
     @property
@@ -277,11 +298,18 @@ class _MapperBase:
 
     @property
     def n_keyframes(self) -> int:
-        return len(self._keyframe_order)
+        """Keyframes in the optimisation (frozen ones apart)."""
+        return len(self._keyframe_order) - len(self._frozen_kfs)
 
     @property
     def n_points(self) -> int:
+        """Points in the optimisation (frozen ones apart)."""
         return len(self._points_in_graph)
+
+    @property
+    def n_frozen(self) -> tuple[int, int]:
+        """(keyframes, points) frozen so far."""
+        return len(self._frozen_kfs), len(self._frozen_points)
 
     @property
     def n_recoveries(self) -> int:
@@ -294,9 +322,11 @@ class _MapperBase:
         return out
 
     def observation_counts(self, point_ids) -> np.ndarray:
-        """(N,) how many factors of the graph each point is in (its keyframe observations; 0: not in the graph)."""
-        return np.array([len(self._point_factors.get(int(p), ())) for p in np.asarray(point_ids).reshape(-1)],
-                        dtype=np.int64)
+        """(N,) how many keyframes of the graph see each point (0: not in the graph; frozen points count as seen
+        enough)."""
+        big = np.iinfo(np.int64).max // 2
+        return np.array([big if int(p) in self._frozen_points else len(self._point_kfs.get(int(p), ()))
+                         for p in np.asarray(point_ids).reshape(-1)], dtype=np.int64)
 
     def has_keyframe(self, keyframe_id: int) -> bool:
         return int(keyframe_id) in self._keyframe_set
@@ -308,8 +338,15 @@ class _MapperBase:
     def _current_values(self) -> gtsam.Values:
         return self._estimate
 
+    def point_position(self, pid: int) -> np.ndarray | None:
+        """The current estimate of a point (active or frozen), None when it is not in the map."""
+        for vals in (self._current_values(), self._frozen):
+            if vals.exists(point_key(pid)):
+                return np.asarray(vals.atPoint3(point_key(pid)), dtype=np.float64)
+        return None
+
     def _point_value(self, pid: int, new_values: gtsam.Values) -> np.ndarray | None:
-        for vals in (new_values, self._current_values()):
+        for vals in (new_values, self._current_values(), self._frozen):
             if vals.exists(point_key(pid)):
                 return np.asarray(vals.atPoint3(point_key(pid)), dtype=np.float64)
         return self._point_init.get(pid)
@@ -317,6 +354,12 @@ class _MapperBase:
     def state(self) -> MappingState:
         """Optimised poses (cam_from_world) and the points in the graph (points still waiting are not included)."""
         kf_ids, poses, pt_ids, points = values_state(self._current_values())
+        if self._frozen.size():
+            if self._frozen_arrays is None:
+                self._frozen_arrays = values_state(self._frozen)
+            fk, fp, fi, fx = self._frozen_arrays
+            kf_ids, poses = np.concatenate([kf_ids, fk]), np.concatenate([poses, fp])
+            pt_ids, points = np.concatenate([pt_ids, fi]), np.concatenate([points, fx])
         return MappingState(kf_ids, poses, pt_ids, points, self._update_time_s, self.is_metric, self._n_dff_factors,
                             self._n_accepted_readings, len(self._gate.rejected))
 
@@ -351,6 +394,8 @@ class _MapperBase:
             self._pose_factors.setdefault(int(kf_id), []).append(index)
         for pid in pids:
             self._point_factors.setdefault(int(pid), []).append(index)
+            if kf_id is not None and index not in self._dff_specs:
+                self._point_kfs.setdefault(int(pid), []).append(int(kf_id))
 
     def ingest(self, keyframe: KeyframeData, new_points: Sequence[MapPointData] = (),
                metric_observations: Sequence[object] = ()) -> None:
@@ -378,16 +423,18 @@ class _MapperBase:
             pos = np.asarray(p.position_world, dtype=np.float64).reshape(3)
             if not np.all(np.isfinite(pos)):
                 raise InvalidInputError(f"map point {pid} position is not finite: {pos}")
-            if pid in self._points_in_graph:
+            if pid in self._points_in_graph or pid in self._frozen_points:
                 continue
             self._point_init.setdefault(pid, pos)
             for okf, px in (p.observations or {}).items():
-                if int(okf) in self._keyframe_set:
+                if int(okf) in self._keyframe_set and int(okf) not in self._frozen_kfs:
                     self._waiting_obs.setdefault(pid, {})[int(okf)] = (float(px[0]), float(px[1]))
         seen: list[int] = []
         for pid, px in keyframe.observations.items():
             pid = int(pid)
             xy = (float(px[0]), float(px[1]))
+            if pid in self._frozen_points:
+                continue  # a frozen point takes no new observation (it left the optimisation)
             if pid in self._points_in_graph:
                 self._keep(self._projection(kf, pid, xy), kf, (pid,))
                 seen.append(pid)
@@ -400,6 +447,8 @@ class _MapperBase:
                 self._points_in_graph.add(pid)
                 values.insert(point_key(pid), self._point_init.pop(pid))
                 for okf, xy in self._waiting_obs.pop(pid).items():
+                    if okf in self._frozen_kfs:
+                        continue
                     self._keep(self._projection(okf, pid, xy), okf, (pid,))
                     self._kf_points.setdefault(okf, []).append(pid)
         self._kf_points.setdefault(kf, []).extend(seen)
@@ -464,7 +513,12 @@ class _MapperBase:
             return values
         ratio = float(np.median(ratios))
         logger.info("first DFF: rescaling the initial values by %.4f before the first metric solve", ratio)
-        return rescaled_values(values, ratio, values.atPose3(pose_key(self._keyframe_order[0])).translation())
+        first = pose_key(self._keyframe_order[0])
+        anchor = (values if values.exists(first) else self._frozen).atPose3(first).translation()
+        if self._frozen.size():
+            self._frozen = rescaled_values(self._frozen, ratio, anchor)
+            self._frozen_arrays = None
+        return rescaled_values(values, ratio, anchor)
 
     def _maybe_baseline(self, values: gtsam.Values) -> gtsam.NonlinearFactor | None:
         """The baseline gauge factor, made once two poses exist and while the map is not metric."""
@@ -479,11 +533,104 @@ class _MapperBase:
                                                baseline * self._cfg.baseline_gauge_relative_sigma)
         return self._baseline
 
-    def _gauge_factors(self) -> list:
-        out = [self._prior] if self._prior is not None else []
-        if self._baseline is not None and not self.is_metric:
+    def _gauge_factors(self, values: gtsam.Values | None = None) -> list:
+        """The first-pose prior and (before the map is metric) the baseline gauge, while their keyframes are
+        active; a tight prior on every boundary keyframe where ``values`` (default: the current estimate) has it."""
+        out = []
+        if self._prior is not None and not self._frozen_kfs.intersection(self._keyframe_order[:1]):
+            out.append(self._prior)
+        if self._baseline is not None and not self.is_metric and not self._frozen_kfs.intersection(
+                self._keyframe_order[:2]):
             out.append(self._baseline)
+        if self._boundary:
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, self._cfg.fixed_pose_sigma)
+            values = self._current_values() if values is None else values
+            out.extend(gtsam.PriorFactorPose3(pose_key(k), values.atPose3(pose_key(k)), noise)
+                       for k in sorted(self._boundary))
         return out
+
+    # ---- freezing ---------------------------------------------------------------------------------------------
+    def _freeze_old(self) -> bool:
+        """Freeze the oldest keyframes beyond ``active_keyframes`` (module docstring); True when something froze
+        (the optimiser must then be rebuilt over the active graph)."""
+        cfg = self._cfg
+        if not cfg.active_keyframes:
+            return False
+        active = [k for k in self._keyframe_order if k not in self._frozen_kfs]
+        if len(active) < int(cfg.active_keyframes) + int(cfg.freeze_every):
+            return False
+        values = self._current_values()
+        newly = active[:len(active) - int(cfg.active_keyframes)]
+        if any(not values.exists(pose_key(k)) for k in newly):
+            return False  # not solved yet: freeze after the next solve
+        self._frozen_kfs.update(newly)
+        candidates = {p for k in newly for p in self._kf_points.pop(k, ())}
+        points = [p for p in sorted(candidates) if p in self._points_in_graph
+                  and all(k in self._frozen_kfs for k in self._point_kfs.get(p, ()))]
+        for p in points:
+            self._frozen.insert(point_key(p), values.atPoint3(point_key(p)))
+            self._frozen_points.add(p)
+            self._points_in_graph.discard(p)
+            self._point_kfs.pop(p, None)
+        self._compact()
+        # a frozen keyframe still seen by an active point stays, held, at the boundary; the others leave
+        used = {gtsam.Symbol(k).index() for f in self._factors for k in f.keys() if gtsam.Symbol(k).chr() == _X}
+        self._boundary = {k for k in self._frozen_kfs if k in used}
+        gone = [k for k in self._frozen_kfs if k not in self._boundary and values.exists(pose_key(k))]
+        kept = gtsam.Values()
+        for key in values.keys():
+            sym = gtsam.Symbol(key)
+            if sym.chr() == _X and sym.index() in gone:
+                self._frozen.insert(key, values.atPose3(key))
+            elif sym.chr() == _X:
+                kept.insert(key, values.atPose3(key))
+            elif sym.index() not in self._frozen_points:
+                kept.insert(key, values.atPoint3(key))
+        self._set_active_values(kept)
+        self._pending_dff = [d for d in self._pending_dff if d[1] not in self._frozen_kfs]
+        self._frozen_arrays = None
+        logger.info("froze %d keyframes and %d points (%d boundary keyframes; %d keyframes, %d points active)",
+                    len(newly), len(points), len(self._boundary), self.n_keyframes, self.n_points)
+        return True
+
+    def _compact(self) -> None:
+        """Drop the factors that touch no active point and re-index the rest."""
+        keep: list[int] = []
+        for i, f in enumerate(self._factors):
+            if f is None:
+                continue
+            keys = [gtsam.Symbol(k) for k in f.keys()]
+            pts = [k.index() for k in keys if k.chr() == _L]
+            if pts and any(p in self._frozen_points for p in pts):
+                spec = self._dff_specs.get(i)
+                if spec is not None and any(p in self._points_in_graph for p in pts):
+                    keep.append(i)  # a DFF factor with active points left: rebuilt over them below
+                    continue
+                continue  # (a reading on frozen points only still counts: its scale is in the frozen map)
+            if not pts and all(k.index() in self._frozen_kfs for k in keys if k.chr() == _X):
+                continue  # a recovery prior on a frozen keyframe
+            keep.append(i)
+        old_specs, old_factors = self._dff_specs, self._factors
+        self._factors, self._dff_specs = [], {}
+        self._point_factors, self._pose_factors = {}, {}
+        point_kfs, self._point_kfs = self._point_kfs, {}
+        for i in keep:
+            f = old_factors[i]
+            keys = [gtsam.Symbol(k) for k in f.keys()]
+            kf = next((k.index() for k in keys if k.chr() == _X), None)
+            pts = [k.index() for k in keys if k.chr() == _L]
+            spec = old_specs.get(i)
+            if spec is not None:
+                rest = tuple(p for p in spec[1] if p in self._points_in_graph)
+                if len(rest) != len(spec[1]):
+                    self._add_dff_factor(spec[0], rest, spec[2], spec[3])
+                    continue
+                self._dff_specs[len(self._factors)] = spec
+            self._keep(f, kf, pts)
+        del point_kfs
+
+    def _set_active_values(self, values: gtsam.Values) -> None:
+        self._estimate = values
 
     # ---- recovery ---------------------------------------------------------------------------------------------
     def _recover(self, exc: BaseException, values: gtsam.Values) -> gtsam.Values:
@@ -517,6 +664,7 @@ class _MapperBase:
         """Drop a point and its factors; a DFF factor over it is rebuilt over its other points."""
         self._points_in_graph.discard(pid)
         self._removed_points.append(pid)
+        self._point_kfs.pop(pid, None)
         for index in self._point_factors.pop(pid, []):
             self._factors[index] = None
             spec = self._dff_specs.pop(index, None)
@@ -554,6 +702,7 @@ class BatchMapper(_MapperBase):
     def solve(self) -> None:
         start = time.perf_counter()
         self._recoveries_this_solve = 0
+        self._freeze_old()
         if len(self._keyframe_order) >= 2:
             cfg = self._batch_cfg
             every = int(cfg.global_every_n_keyframes)
@@ -610,7 +759,7 @@ class BatchMapper(_MapperBase):
 
     def _solve_local(self) -> None:
         window = self._keyframe_order[-int(self._batch_cfg.local_window):]
-        fixed_sigma = gtsam.noiseModel.Isotropic.Sigma(6, self._batch_cfg.fixed_pose_sigma)
+        fixed_sigma = gtsam.noiseModel.Isotropic.Sigma(6, self._cfg.fixed_pose_sigma)
 
         def build():
             local_points = {p for kf in window for p in self._kf_points.get(kf, ()) if p in self._points_in_graph}
@@ -675,10 +824,11 @@ class IncrementalMapper(_MapperBase):
             self._update_time_s = time.perf_counter() - start
             return
         first_metric = self.is_metric and not self._solved_metric
+        froze = self._freeze_old()
         merged = gtsam.Values(self._estimate)
         merged.insert(self._pending_values)
         self._maybe_baseline(merged)
-        rebuild = first_metric or self._isam.size() == 0
+        rebuild = first_metric or froze or self._isam.size() == 0
         values = self._metric_start(merged) if first_metric else merged
         extra = self._inc_cfg.extra_updates_after_first_dff if first_metric else self._inc_cfg.extra_updates
         while True:
@@ -719,7 +869,7 @@ class IncrementalMapper(_MapperBase):
     def _rebuild(self, values: gtsam.Values) -> None:
         """A new ISAM2 from every live factor (the baseline gauge only while not metric) and ``values``."""
         graph = gtsam.NonlinearFactorGraph()
-        for f in self._gauge_factors() + self._live_factors():
+        for f in self._gauge_factors(values) + self._live_factors():
             graph.add(f)
         isam = gtsam.ISAM2(self._isam_params)
         isam.update(graph, values)

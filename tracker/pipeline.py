@@ -15,6 +15,7 @@ depth map at a keyframe through a simulated camera module (``synthetic_focus``):
 
 from __future__ import annotations
 
+import enum
 import logging
 import time
 from dataclasses import dataclass, field, replace
@@ -38,7 +39,16 @@ from tracker.tracker import MappingStats, Tracker, TrackerConfig, TrackerState
 
 log = logging.getLogger(__name__)
 
-__all__ = ["PipelineConfig", "PipelineResult", "ScaleSample", "SyntheticFocusConfig", "run_pipeline"]
+__all__ = ["DffReadingPolicy", "PipelineConfig", "PipelineResult", "ScaleSample", "SyntheticFocusConfig",
+           "run_pipeline"]
+
+
+class DffReadingPolicy(enum.Enum):
+    """Which DFF readings the run uses: every one (the default: a reading at every refocus), or only those until the
+    map is metric (one reading at initialisation, to measure how the scale drifts without DFF)."""
+
+    EVERY = "every"
+    UNTIL_METRIC = "until-metric"
 
 
 @dataclass(frozen=True)
@@ -47,7 +57,7 @@ class PipelineConfig:
     parallel (a worker process: real time) or deterministic (in-process, reproducible); history_interval_s: the
     map's state is sampled for the scale-over-time evaluation at most this often (and after each DFF reading);
     opencv_threads: OpenCV's thread count in the tracking loop during the run (1: the mapping worker has the other
-    core; 0: OpenCV's default)."""
+    core; 0: OpenCV's default); dff_readings: every DFF reading, or only until the map is metric."""
 
     tracker: TrackerConfig = TrackerConfig()
     mapping: LocalMappingConfig = field(default_factory=LocalMappingConfig)
@@ -58,10 +68,13 @@ class PipelineConfig:
     max_frames: int = 0  # 0 = all
     history_interval_s: float = 1.0
     opencv_threads: int = 1
+    dff_readings: DffReadingPolicy = DffReadingPolicy.EVERY
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, MappingMode):
             raise InvalidInputError(f"mode must be a MappingMode, got {self.mode!r}")
+        if not isinstance(self.dff_readings, DffReadingPolicy):
+            raise InvalidInputError(f"dff_readings must be a DffReadingPolicy, got {self.dff_readings!r}")
         if not isinstance(self.mapping, LocalMappingConfig) or not isinstance(self.mapping.backend, BackendKind):
             raise InvalidInputError(f"mapping must be a LocalMappingConfig with a BackendKind, got {self.mapping!r}")
         if isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or self.max_frames < 0:
@@ -177,7 +190,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     dff = DffContext(camera, _af_roi(setup.af_roi, camera), lens, coc_mm or 0.005, config.min_focused_points)
     tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
     readings = _Readings()
-    loop = _TrackingLoop(sequence, tracker, readings, locks, synth, camera, config.history_interval_s)
+    loop = _TrackingLoop(sequence, tracker, readings, locks, synth, camera, config.history_interval_s,
+                         config.dff_readings)
     threads = cv2.getNumThreads()
     try:
         if config.opencv_threads > 0:
@@ -223,8 +237,10 @@ class _TrackingLoop:
     """The per-frame loop of run_pipeline: frame in, focus reading to online DFF, frame to the tracker."""
 
     def __init__(self, sequence, tracker: Tracker, readings: _Readings, locks: LockReadings | None,
-                 synth: SyntheticFocusConfig, camera: PinholeCamera, history_interval_s: float) -> None:
+                 synth: SyntheticFocusConfig, camera: PinholeCamera, history_interval_s: float,
+                 policy: DffReadingPolicy = DffReadingPolicy.EVERY) -> None:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
+        self.policy = policy
         self.synth, self.camera, self.history_interval_s = synth, camera, history_interval_s
         self.times: list[float] = []
         self.cpu_times: list[float] = []
@@ -279,6 +295,9 @@ class _TrackingLoop:
             return
         if reading.status is not DffReadingStatus.PENDING:
             self.readings.add(reading)
+        elif self.policy is DffReadingPolicy.UNTIL_METRIC and self.tracker.is_metric:
+            self.readings.add(skipped(reading, "the run uses DFF readings only until the map is metric "
+                                               "(dff_readings until-metric)"))
         elif self.tracker.state in (TrackerState.TRACKING, TrackerState.INITIALISING):
             self.readings.add(reading)
             self.tracker.request_keyframe(reading)

@@ -99,6 +99,26 @@ def _count_statuses(result: PipelineResult) -> dict[str, int]:
     return {k: statuses.count(k) for k in ("used", "rejected", "skipped")}
 
 
+def _percentiles(name: str, values_ms: np.ndarray) -> dict[str, float]:
+    v = np.asarray(values_ms, dtype=np.float64)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {}
+    return {f"{name}_median_ms": float(np.median(v)), f"{name}_p95_ms": float(np.percentile(v, 95)),
+            f"{name}_max_ms": float(np.max(v))}
+
+
+def _mapper_summary(result: PipelineResult) -> dict:
+    s = result.mapping_stats
+    solves = np.asarray(s.solve_times_s, dtype=np.float64)
+    return {"status": s.status.value, "reason": s.reason, "keyframes_sent": s.keyframes_sent,
+            "updates_applied": s.updates_applied, "max_keyframes_merged": s.max_keyframes_merged,
+            "keyframes_deferred": s.keyframes_deferred, "graph_keyframes": s.graph_keyframes,
+            "graph_points": s.graph_points,
+            "solve_median_s": float(np.median(solves)) if solves.size else None,
+            "solve_max_s": float(np.max(solves)) if solves.size else None}
+
+
 def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history: list[dict], sequence_name: str) -> dict:
     times = result.frame_times_ms[np.isfinite(result.frame_times_ms)] if len(result.frame_times_ms) else np.zeros(1)
     used = [u for u in result.dff if u.status is DffReadingStatus.USED]
@@ -138,7 +158,10 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             "tracking_median_ms": float(np.median(times)),
             "tracking_p95_ms": float(np.percentile(times, 95)),
             "tracking_max_ms": float(np.max(times)),
+            **_percentiles("tracking_cpu", result.frame_cpu_ms),
+            **_percentiles("frame_read", result.io_times_ms),
         },
+        "mapper": _mapper_summary(result),
         "notes": list(result.notes),
     }
 

@@ -127,6 +127,8 @@ class MappingStats:
     status: MapperStatus
     reason: str
     solve_times_s: tuple[float, ...]
+    graph_keyframes: int = 0  # in the GTSAM graph at the last update (redundant keyframes stay out)
+    graph_points: int = 0
 
 
 def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
@@ -175,6 +177,7 @@ class Tracker:
         self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
         self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
         self._updates_this_frame = 0
+        self._graph_size = (0, 0)
         self._solve_times: list[float] = []
         self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
 
@@ -199,7 +202,7 @@ class Tracker:
     @property
     def mapping_stats(self) -> MappingStats:
         return MappingStats(self._n_sent, self._n_applied, self._max_merged, self._n_deferred, self._mapper_status,
-                            self._mapper_reason, tuple(self._solve_times))
+                            self._mapper_reason, tuple(self._solve_times), self._graph_size[0], self._graph_size[1])
 
     # ---- public -----------------------------------------------------------------------------------------------
     def process(self, image_grey: np.ndarray, timestamp_s: float) -> FrameResult:
@@ -260,6 +263,7 @@ class Tracker:
         if u.generation != self.map.generation:
             return
         self._n_applied += 1
+        self._graph_size = (u.graph_keyframes, u.graph_points)
         self._max_merged = max(self._max_merged, u.n_keyframes_merged)
         if u.n_keyframes_merged:
             self._solve_times.append(u.solve_time_s)

@@ -196,6 +196,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
     p.add_argument("--max-frames", type=_int_at_least(0), default=0, help="stop after this many frames (0: all)")
+    p.add_argument("--dff-readings", choices=("every", "until-metric"), default="every",
+                   help="use every DFF reading (default), or only those until the map is metric (to see how the "
+                        "scale drifts from one reading at initialisation)")
     p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="parallel",
                    help="parallel: mapping in a worker process beside tracking (real time); deterministic: each "
                         "keyframe mapped before tracking goes on (reproducible)")

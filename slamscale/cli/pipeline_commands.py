@@ -23,12 +23,13 @@ def _pipeline_config(args, max_frames: int):
     from slamscale.focus_events import LockObservationConfig
     from tracker.local_mapping import BackendKind
     from tracker.mapping_worker import MappingMode
-    from tracker.pipeline import PipelineConfig, SyntheticFocusConfig
+    from tracker.pipeline import DffReadingPolicy, PipelineConfig, SyntheticFocusConfig
 
     synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
     config = PipelineConfig(mode=MappingMode(getattr(args, "mapping_mode", "parallel")),
                             dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
-                            synthetic_focus=synth, max_frames=max_frames)
+                            synthetic_focus=synth, max_frames=max_frames,
+                            dff_readings=DffReadingPolicy(getattr(args, "dff_readings", "every")))
     return config.with_backend(BackendKind(getattr(args, "mapping", "incremental")))
 
 
