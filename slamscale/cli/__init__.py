@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 
 from slamscale.cli._common import CliError
 from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
+from slamscale.cli.config_commands import add_config_option, add_config_parser, cmd_config
 from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
 from slamscale.errors import SlamScaleError
 
@@ -51,7 +52,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("slamscale-report"), help="report folder (default: %(default)s)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the simulated session (default: %(default)s)")
     p.add_argument("--duration-s", type=float, default=6.0, help="length of the simulated session")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default=None, help="overrides --config")
+    add_config_option(p, "pipeline")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_common(p)
@@ -60,6 +62,7 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale study --out study/          # quick preset, ~30 s\n"
                               "  slamscale study --full --out study/   # 4 phones x 20 reps x 14 distances, ~6 min")
     p.add_argument("--full", action="store_true", help="the full study instead of the quick preset")
+    add_config_option(p, "study", default_help="the preset quick, or full with --full")
     p.add_argument("--out", type=Path, default=None, help="also write the JSON and the figures into this folder")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
@@ -109,20 +112,24 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--duration-s", type=float, default=None)
     p.add_argument("--seed", type=int, default=0)
+    add_config_option(p, "simulate")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("run", formatter_class=fmt, help="track, map and scale a recorded sequence",
                        epilog="example:\n  slamscale run session/ --mapping batch --out report/")
     p.add_argument("sequence", type=Path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default=None, help="overrides --config")
     p.add_argument("--out", type=Path, default=Path("slamscale-report"))
-    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default="sweep",
-                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position")
+    add_config_option(p, "pipeline")
+    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default=None,
+                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position "
+                        "(overrides --config)")
     p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
-    p.add_argument("--max-frames", type=int, default=0, help="stop after this many frames (0: all)")
+    p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames (0: all; overrides "
+                   "--config)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
@@ -137,6 +144,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--json", type=Path, default=None, help="also write the measurements as JSON")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
+    _add_common(add_config_parser(sub))
     return parser
 
 
@@ -150,6 +158,7 @@ COMMANDS: dict[str, Callable] = {
     "eval": cmd_eval,
     "calibrate": cmd_calibrate,
     "dff": cmd_dff,
+    "config": cmd_config,
 }
 
 

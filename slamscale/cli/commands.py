@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 from slamscale.cli._common import CliError
+from slamscale.cli.config_commands import build_config
+from slamscale.config import resolve_config
 from slamscale.errors import SlamScaleError
 
 
@@ -93,7 +95,8 @@ def cmd_simulate(args) -> int:
     from slamscale.sim.session import simulate_session
 
     summary = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
-                               module=args.module, progress=not args.no_progress)
+                               module=args.module, config=build_config(args, "simulate"),
+                               progress=not args.no_progress)
     print(f"wrote {args.out}: {summary}")
     return 0
 
@@ -101,7 +104,9 @@ def cmd_simulate(args) -> int:
 def cmd_study(args) -> int:
     from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
 
-    config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
+    if args.full and args.config is not None:
+        raise CliError("give either --full or --config, not both (--full is --config full)")
+    config = resolve_config(DffExperimentConfig, "study", args.config or ("full" if args.full else "quick"))
     progress, close = None, (lambda: None)
     if not args.no_progress:
         from tqdm import tqdm

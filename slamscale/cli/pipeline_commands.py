@@ -6,16 +6,20 @@ import sys
 from pathlib import Path
 
 from slamscale.cli._common import CliError, progress_bar
+from slamscale.cli.config_commands import build_config
 
 
 def _pipeline_config(args):
-    from slamscale.focus_events import LockObservationConfig
-    from tracker.pipeline import PipelineConfig, SyntheticFocusConfig
-
-    synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
-    return PipelineConfig(mapping=getattr(args, "mapping", "incremental"),
-                          dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
-                          synthetic_focus=synth, max_frames=max(0, int(getattr(args, "max_frames", 0) or 0)))
+    """--config (or the defaults) with the pipeline flags the command has and the user gave on top."""
+    synthetic = getattr(args, "synthetic_focus", None)
+    max_frames = getattr(args, "max_frames", None)
+    return build_config(args, "pipeline", {
+        "mapping": getattr(args, "mapping", None),
+        "dff.method": getattr(args, "dff_method", None),
+        "max_frames": None if max_frames is None else max(0, max_frames),
+        "synthetic_focus.enabled": None if synthetic is None else True,
+        "synthetic_focus.module": synthetic,
+    })
 
 
 def _run_and_report(sequence, config, out: Path, show_progress: bool, desc: str, name: str | None = None):
@@ -51,8 +55,6 @@ def cmd_demo(args) -> int:
         simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
                          progress=not args.no_progress)
         sequence = read_session(session_dir)
-        args.synthetic_focus = None
-        args.dff_method = "sweep"
         _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, "tracking + mapping",
                         name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)")
         if args.keep_session:
@@ -66,8 +68,9 @@ def cmd_demo(args) -> int:
 def cmd_run(args) -> int:
     from slamscale.sequences import open_sequence
 
+    config = _pipeline_config(args)
     sequence = open_sequence(args.sequence)
-    _run_and_report(sequence, _pipeline_config(args), args.out, not args.no_progress, f"run {sequence.name}")
+    _run_and_report(sequence, config, args.out, not args.no_progress, f"run {sequence.name}")
     return 0
 
 

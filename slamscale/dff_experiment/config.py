@@ -148,11 +148,15 @@ class DffExperimentConfig:
 
     @classmethod
     def full(cls) -> "DffExperimentConfig":
-        """The paper's protocol: 4 phones, 70-500 mm (14 distances), 20 repetitions."""
-        return cls()
+        """The paper's protocol: 4 phones, 70-500 mm (14 distances), 20 repetitions (the preset study/full)."""
+        from slamscale.config import load_preset
+
+        return load_preset(cls, "study", "full")
 
     @classmethod
     def quick(cls) -> "DffExperimentConfig":
-        """A demo/test-sized run (~10-30 s): 2 phones, 5 distances, 3 repetitions, lighter calibration."""
-        return cls(n_phones=2, distances_mm=(70.0, 150.0, 250.0, 400.0, 500.0), repetitions=3,
-                   af_calibration_repetitions=3, sweep_calibration_repetitions=2)
+        """A demo/test-sized run (~10-30 s): 2 phones, 5 distances, 3 repetitions, lighter calibration (the preset
+        study/quick)."""
+        from slamscale.config import load_preset
+
+        return load_preset(cls, "study", "quick")
