@@ -260,21 +260,32 @@ def resolve_config(cls: type[T], kind: str, spec: str | Path | None) -> T:
 
 
 def with_overrides(config: T, overrides: Mapping[str, Any], where: str = "") -> T:
-    """A copy of ``config`` with dotted-key overrides (``{"dff.method": "af-lock", "max_frames": 40}``) applied
-    through the strict loader: values are given as in a config file (enums by value), unknown keys raise."""
+    """A copy of ``config`` with overrides applied through the strict loader: keys are dotted paths
+    (``{"dff.method": "af-lock", "max_frames": 40}``), a table merges into the table it names
+    (``{"dff": {"method": "af-lock"}}`` is the same), values are written as in a config file (enums by value)."""
     data = to_mapping(config)
+    try:
+        _merge(data, overrides, "")
+        return from_mapping(type(config), data)
+    except DataFormatError as exc:
+        raise DataFormatError(f"{where}: {exc}" if where else str(exc)) from None
+
+
+def _merge(data: dict, overrides: Mapping[str, Any], prefix: str) -> None:
     for dotted, value in overrides.items():
-        *parents, leaf = dotted.split(".")
+        *parents, leaf = str(dotted).split(".")
         node = data
         for depth, key in enumerate(parents):
             if node.get(key) is None:  # a missing or null (optional) table: start from its defaults
                 node[key] = {}
             node = node[key]
             if not isinstance(node, dict):
-                raise DataFormatError(f"{where + ': ' if where else ''}{'.'.join(parents[:depth + 1])} is not a "
-                                      f"table, cannot set {dotted!r}")
-        node[leaf] = to_mapping(value)
-    try:
-        return from_mapping(type(config), data)
-    except DataFormatError as exc:
-        raise DataFormatError(f"{where}: {exc}" if where else str(exc)) from None
+                raise DataFormatError(f"{prefix}{'.'.join(parents[:depth + 1])} is not a table, cannot set "
+                                      f"{prefix}{dotted}")
+        if isinstance(value, Mapping) and isinstance(node.get(leaf), dict):
+            _merge(node[leaf], value, f"{prefix}{dotted}.")
+        elif isinstance(value, Mapping) and node.get(leaf) is None:
+            node[leaf] = {}
+            _merge(node[leaf], value, f"{prefix}{dotted}.")
+        else:
+            node[leaf] = to_mapping(value)

@@ -183,3 +183,8 @@ def test_resolve_config_file_or_preset(tmp_path):
         resolve_config(Outer, "pipeline", "nope")
     with pytest.raises(DataFormatError, match="cannot read config"):
         resolve_config(Outer, "pipeline", "missing.toml")
+
+
+def test_override_tables_merge_like_dotted_keys():
+    assert with_overrides(Rich(), {"maybe_step": {"name": "q"}}) == with_overrides(Rich(), {"maybe_step.name": "q"})
+    assert with_overrides(Outer(Inner(4)), {"inner": {"b": [9.0]}}) == Outer(Inner(4, (9.0,)))

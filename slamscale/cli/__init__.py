@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from slamscale.cli._common import CliError
+from slamscale.cli.batch_commands import add_batch_parsers, cmd_batch, cmd_batch_report
 from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
 from slamscale.cli.config_commands import add_config_option, add_config_parser, cmd_config
 from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
@@ -42,6 +43,7 @@ def _parser() -> argparse.ArgumentParser:
               slamscale simulate --trajectory groundtruth.txt --out session/
               slamscale run session/ --mapping incremental --out report/
               slamscale measure session/ --frame 40 --points 300,200,420,260
+              slamscale batch plan.toml --out results/ && slamscale batch-report results/
             """),
     )
     _add_common(parser)
@@ -145,6 +147,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
     _add_common(add_config_parser(sub))
+    add_batch_parsers(sub, _add_common)
     return parser
 
 
@@ -159,6 +162,8 @@ COMMANDS: dict[str, Callable] = {
     "calibrate": cmd_calibrate,
     "dff": cmd_dff,
     "config": cmd_config,
+    "batch": cmd_batch,
+    "batch-report": cmd_batch_report,
 }
 
 
