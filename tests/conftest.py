@@ -27,3 +27,18 @@ def rng():
     import numpy as np
 
     return np.random.default_rng(12345)
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """A local Dask cluster of 2 worker processes for the whole session (started on first use, ~2 s)."""
+    import logging
+
+    import distributed  # noqa: F401 - configures its logger on import; quietened below
+
+    from slamscale.batch import ClusterConfig
+    from slamscale.batch.engine import dask_client as open_client
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    with open_client(ClusterConfig(workers=2, memory_limit=None)) as client:
+        yield client

@@ -14,7 +14,7 @@ same seeds as a serial run: the results are identical, only their completion ord
 A local cluster (the default) is a ``distributed.LocalCluster`` of ``workers`` processes (default: the CPUs this
 process may use), one thread each, with a memory limit per worker (the nanny restarts a worker that exceeds it; its
 task becomes a failed outcome), the scheduler and dashboard on free local ports, no retry of a task whose worker
-died, one task at a time per worker, and single-threaded numeric libraries in the workers (the tasks are the
+died, and single-threaded numeric libraries in the workers (the tasks are the
 parallelism). ``ClusterConfig(scheduler=ADDRESS)`` uses a running cluster as it is configured instead.
 """
 
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import enum
 import logging
+import math
 import os
 import time
 import traceback
@@ -110,9 +111,8 @@ def dask_client(cluster: ClusterConfig = ClusterConfig()) -> Iterator[Any]:
         with client:
             yield client
         return
-    settings = {"distributed.scheduler.allowed-failures": 0,  # a task whose worker died is failed, not retried
-                "distributed.scheduler.worker-saturation": 1.0}  # a worker holds only the task it runs
-    with dask.config.set(settings):
+    # a task whose worker died is failed, not retried on the next worker (which it would likely kill too)
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
         with LocalCluster(n_workers=cluster.workers or default_workers(), threads_per_worker=1, processes=True,
                           memory_limit=cluster.memory_limit or 0, dashboard_address=":0", scheduler_port=0,
                           silence_logs=logging.ERROR, env=dict(SINGLE_THREAD_ENV)) as local, Client(local) as client:
@@ -164,7 +164,12 @@ def _lost_worker_error(exc: BaseException) -> str:
 
 def iter_outcomes(fn: Callable[[Any], Any], items: Iterable[Any], client: Any = None) -> Iterator[TaskOutcome]:
     """Run ``fn`` on every item and yield an outcome per task as it finishes: on the Dask ``client``, or one after
-    another in this process when it is None. Exceptions become failed outcomes (KeyboardInterrupt stops)."""
+    another in this process when it is None. Exceptions become failed outcomes (KeyboardInterrupt stops).
+
+    On Dask, only as many tasks as the cluster has threads are submitted at a time (the next one when one finishes),
+    so a worker holds only the task it runs: a worker that dies takes no other task down with it, and the scheduler
+    never holds thousands of waiting tasks.
+    """
     items = list(items)
     if client is None:
         for i, item in enumerate(items):
@@ -173,23 +178,45 @@ def iter_outcomes(fn: Callable[[Any], Any], items: Iterable[Any], client: Any = 
         return
     from distributed import as_completed
 
-    futures = client.map(_timed_call, [fn] * len(items), items, pure=False)
-    index = {f.key: i for i, f in enumerate(futures)}
+    waiting = iter(enumerate(items))
+    running: dict[str, tuple[int, Any]] = {}  # future key -> (item index, future)
+    capacity = {"threads": 1, "asked_s": -math.inf}
+
+    def threads() -> int:  # the cluster's threads, asked at most once a second (workers come, go and restart)
+        now = time.monotonic()
+        if now - capacity["asked_s"] >= 1.0:
+            capacity["threads"], capacity["asked_s"] = max(1, sum(client.nthreads().values())), now
+        return capacity["threads"]
+
+    def submit_up_to_capacity() -> list:
+        new = []
+        while len(running) < threads():
+            nxt = next(waiting, None)
+            if nxt is None:
+                break
+            future = client.submit(_timed_call, fn, nxt[1], pure=False)
+            running[future.key] = (nxt[0], future)
+            new.append(future)
+        return new
+
+    completed = as_completed(submit_up_to_capacity())
     try:
-        for future in as_completed(futures):
-            i = index[future.key]
+        for future in completed:
+            i, _ = running.pop(future.key)
             if future.status == "finished":
                 value, error, worker, elapsed = future.result()
-                yield TaskOutcome(i, value, error, worker, elapsed)
+                outcome = TaskOutcome(i, value, error, worker, elapsed)
             else:  # the worker died (KilledWorker) or the task was cancelled
                 try:
                     exc = future.exception()
                 except Exception as cancelled:  # noqa: BLE001 - CancelledError and friends
                     exc = cancelled
-                yield TaskOutcome(i, None, _lost_worker_error(exc))
+                outcome = TaskOutcome(i, None, _lost_worker_error(exc))
             future.release()
+            completed.update(submit_up_to_capacity())
+            yield outcome
     finally:
-        client.cancel([f for f in futures if not f.done()])
+        client.cancel([f for _, f in running.values()])
 
 
 @contextmanager

@@ -129,7 +129,7 @@ def _sequences(entries: tuple[SequenceEntry, ...], base: Path, plan_path: Path) 
     found: dict[Path, tuple[str | None, dict]] = {}
     for k, entry in enumerate(entries):
         raw = Path(entry.path).expanduser()
-        pattern = str(raw if raw.is_absolute() else base / raw)
+        pattern = str(raw if raw.is_absolute() else base / raw) + ("/" if entry.path.endswith("/") else "")
         if _is_glob(entry.path):
             if entry.name is not None:
                 raise DataFormatError(f"sequences[{k}]: a glob ({entry.path!r}) names many sequences: drop 'name'",

@@ -108,9 +108,9 @@ def cmd_batch(args) -> int:
     logging.getLogger("distributed").setLevel(logging.INFO if args.verbose >= 2 else logging.ERROR)
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
-    plan = load_plan(args.plan, config_class("pipeline"), "pipeline")
     cluster = ClusterConfig(workers=args.workers, memory_limit=_memory_limit(args.memory_limit),
                             scheduler=args.scheduler)
+    plan = load_plan(args.plan, config_class("pipeline"), "pipeline")
     print(f"plan {args.plan}: {len(plan.sequences)} sequence(s) x {len(plan.configs)} configuration(s)",
           file=sys.stderr)
     bar: dict = {}
