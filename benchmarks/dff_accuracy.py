@@ -2,7 +2,8 @@
 readings) against our focus sweep with a sub-step peak fit, on the same 4 simulated phones, 70-500 mm, 20
 repetitions per distance (``slamscale.dff_experiment``).
 
-Run from the repository root: ``python -m benchmarks.dff_accuracy [--quick]``. Writes
+Run from the repository root: ``python -m benchmarks.dff_accuracy [--quick] [--engine dask --workers 2]`` (the
+phones' sessions as tasks on Dask: identical results). Writes
 benchmarks/results/dff_accuracy.json (``--quick``: dff_accuracy_quick.json) and the plots
 dff_accuracy_fig2.png (lens position vs distance, paper Figure 2), dff_accuracy_fig3.png (relative depth error per
 phone, a panel per method, paper Figure 3) and dff_accuracy_max_error.png (max error per method vs distance).
@@ -16,6 +17,7 @@ import os
 import platform
 from pathlib import Path
 
+from slamscale.batch import task_map
 from slamscale.dff_experiment import DffExperimentConfig, run_dff_experiment
 from slamscale.io_utils import write_json_atomic
 from slamscale.plots import save_experiment_figures
@@ -28,7 +30,7 @@ def write_plots(result, stem: str) -> list[Path]:
     return save_experiment_figures(result, RESULTS, stem)
 
 
-def main(quick: bool = False) -> dict:
+def main(quick: bool = False, engine: str = "serial", workers: int | None = None) -> dict:
     config = DffExperimentConfig.quick() if quick else DffExperimentConfig.full()
     load_before = os.getloadavg()[0]
     try:
@@ -42,11 +44,12 @@ def main(quick: bool = False) -> dict:
             return
         if stage not in bars:
             bars[stage] = tqdm(total=total, desc=stage, leave=True)
-        bars[stage].update(1)
+        bars[stage].update(done - bars[stage].n)
         if done == total:
             bars[stage].close()
 
-    result = run_dff_experiment(config, progress=progress)
+    with task_map(engine, workers) as map_tasks:
+        result = run_dff_experiment(config, progress=progress, map_tasks=map_tasks)
     out = result.to_dict()
     out["machine"] = {"platform": platform.platform(), "python": platform.python_version(),
                       "cpu_count": os.cpu_count(), "load_1min_before": load_before,
@@ -65,4 +68,7 @@ if __name__ == "__main__":
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="the quick preset (2 phones, 5 distances, 3 reps)")
-    main(parser.parse_args().quick)
+    parser.add_argument("--engine", choices=("serial", "dask"), default="serial")
+    parser.add_argument("--workers", type=int, default=None, help="Dask local workers (default: the CPUs)")
+    args = parser.parse_args()
+    main(args.quick, args.engine, args.workers)

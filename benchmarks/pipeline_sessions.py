@@ -2,6 +2,8 @@
 compensation), orbit over a table top, 6 s at 30 fps; tracker + iSAM2 (and batch) + DFF at every AF lock.
 
     python -m benchmarks.pipeline_sessions [--seeds 10]     # writes benchmarks/results/pipeline_sessions.json
+    python -m benchmarks.pipeline_sessions --engine dask --workers 2   # the sessions as tasks on Dask (same results;
+                                                                       # per-session times then share the cores)
 
 Reports per session the metric scale error (Sim(3) scale - 1), the SE(3) ATE, the DFF readings used and whether the
 scale error lies within 2 reported sigmas (the smallest relative sigma of the used readings, a conservative proxy for
@@ -14,10 +16,12 @@ import argparse
 import json
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
+from slamscale.batch import run_tasks
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
 from slamscale.sim.session import simulate_session
@@ -27,34 +31,41 @@ from tracker.report import evaluate_result
 OUT = Path(__file__).resolve().parent / "results" / "pipeline_sessions.json"
 
 
-def run(seeds: int, duration_s: float = 6.0) -> dict:
+def _session_rows(seed: int, duration_s: float) -> list[dict]:
+    """Simulate session ``seed`` and run both mappings on it (one task)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        for seed in range(seeds):
-            d = Path(tmp) / f"s{seed}"
+        d = Path(tmp) / f"s{seed}"
+        t0 = time.perf_counter()
+        simulate_session(d, trajectory="orbit", duration_s=duration_s, seed=seed)
+        t_sim = time.perf_counter() - t0
+        seq = read_session(d)
+        for mapping in ("incremental", "batch"):
             t0 = time.perf_counter()
-            simulate_session(d, trajectory="orbit", duration_s=duration_s, seed=seed)
-            t_sim = time.perf_counter() - t0
-            seq = read_session(d)
-            for mapping in ("incremental", "batch"):
-                t0 = time.perf_counter()
-                r = run_pipeline(seq, PipelineConfig(mapping=mapping))
-                ev = evaluate_result(r, seq.groundtruth)
-                used = [u for u in r.dff if u.status == "used"]
-                rel_sigma = min(u.observation.relative_sigma for u in used) if used else None
-                rows.append({
-                    "seed": seed, "mapping": mapping, "metric": r.is_metric,
-                    "scale_error": None if ev is None else ev["scale_error"],
-                    "ate_se3_mm": None if ev is None else ev["ate_se3_mm"],
-                    "dff_used": len(used), "dff_total": len(r.dff),
-                    "relative_sigma": rel_sigma,
-                    "within_2_sigma": None if rel_sigma is None or ev is None
-                    else abs(ev["scale_error"]) <= 2 * rel_sigma,
-                    "simulate_s": t_sim, "pipeline_s": time.perf_counter() - t0,
-                    "tracking_median_ms": float(np.median(r.frame_times_ms)),
-                })
-                print(f"seed {seed} {mapping:11s} scale error {100 * rows[-1]['scale_error']:+.2f} %  ATE "
-                      f"{rows[-1]['ate_se3_mm']:.1f} mm  DFF used {len(used)}/{len(r.dff)}", flush=True)
+            r = run_pipeline(seq, PipelineConfig(mapping=mapping))
+            ev = evaluate_result(r, seq.groundtruth)
+            used = [u for u in r.dff if u.status == "used"]
+            rel_sigma = min(u.observation.relative_sigma for u in used) if used else None
+            rows.append({
+                "seed": seed, "mapping": mapping, "metric": r.is_metric,
+                "scale_error": None if ev is None else ev["scale_error"],
+                "ate_se3_mm": None if ev is None else ev["ate_se3_mm"],
+                "dff_used": len(used), "dff_total": len(r.dff),
+                "relative_sigma": rel_sigma,
+                "within_2_sigma": None if rel_sigma is None or ev is None
+                else abs(ev["scale_error"]) <= 2 * rel_sigma,
+                "simulate_s": t_sim, "pipeline_s": time.perf_counter() - t0,
+                "tracking_median_ms": float(np.median(r.frame_times_ms)),
+            })
+    return rows
+
+
+def run(seeds: int, duration_s: float = 6.0, engine: str = "serial", workers: int | None = None) -> dict:
+    rows = [row for rows in run_tasks(partial(_session_rows, duration_s=duration_s), range(seeds), engine, workers)
+            for row in rows]
+    for row in rows:
+        print(f"seed {row['seed']} {row['mapping']:11s} scale error {100 * row['scale_error']:+.2f} %  ATE "
+              f"{row['ate_se3_mm']:.1f} mm  DFF used {row['dff_used']}/{row['dff_total']}", flush=True)
     summary = {}
     for mapping in ("incremental", "batch"):
         sel = [r for r in rows if r["mapping"] == mapping and r["metric"]]
@@ -75,8 +86,10 @@ def run(seeds: int, duration_s: float = 6.0) -> dict:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=10)
+    ap.add_argument("--engine", choices=("serial", "dask"), default="serial")
+    ap.add_argument("--workers", type=int, default=None, help="Dask local workers (default: the CPUs)")
     args = ap.parse_args(argv)
-    out = run(args.seeds)
+    out = run(args.seeds, engine=args.engine, workers=args.workers)
     write_json_atomic(OUT, out)
     for mapping, s in out["summary"].items():
         print(f"{mapping:11s} median |scale err| {100 * s['median_abs_scale_error']:.2f} %  max "

@@ -1,7 +1,8 @@
 """Scale drift of a monocular map with DFF: iSAM2 vs batch LM, one DFF reading at initialisation vs a new one at
 every autofocus refocus, on simulated table-top sessions along real (TUM) and generated hand-held trajectories.
 
-Run from the repository root: ``python -m benchmarks.scale_drift [--quick]``. Writes
+Run from the repository root: ``python -m benchmarks.scale_drift [--quick] [--engine dask --workers 2]`` (the
+sessions as tasks on Dask: identical results). Writes
 benchmarks/results/scale_drift.json and benchmarks/results/scale_drift_{time,distance,timing}.png.
 
 Simulation (``run_session``): keyframe poses every ``keyframe_interval_s`` along a trajectory placed over a table
@@ -35,6 +36,7 @@ import numpy as np
 from slamscale.camera import PinholeCamera
 from slamscale.evaluation import scale_drift
 from slamscale.focused_plane import select_focused_points
+from slamscale.batch import run_tasks
 from slamscale.io_utils import write_json_atomic
 from slamscale.sim.cameras import nokia_n900
 from slamscale.sim.geometric import ExploringSceneConfig, ExploringSession, rotation_from_axis_angle, \
@@ -422,6 +424,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="2 short sessions (smoke run)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results"))
+    parser.add_argument("--engine", choices=("serial", "dask"), default="serial")
+    parser.add_argument("--workers", type=int, default=None, help="Dask local workers (default: the CPUs)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     logging.getLogger("tracker.mapping").setLevel(logging.ERROR)
@@ -429,7 +433,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    results = [run_session(c) for c in default_sessions(args.quick)]
+    results = run_tasks(run_session, default_sessions(args.quick), args.engine, args.workers)
     summary = summarise(results)
     doc = dict(benchmark="scale_drift", wall_time_s=time.perf_counter() - start, summary=summary,
                method=dict(batch=f"LM (relative tolerance {SessionConfig.batch_relative_error_tol:g}) on the same "

@@ -113,7 +113,7 @@ def _union(args: tuple, value: Any, where: str) -> Any:
             return _convert(option, value, where)
         except DataFormatError as exc:
             errors.append(str(exc).removeprefix(f"{where}: "))
-    raise DataFormatError(f"{where}: {_describe(value)} fits none of {hint_name(args)} ({'; '.join(errors)})")
+    raise DataFormatError(f"{where}: {_describe(value)} fits none of {_hint_name(args)} ({'; '.join(errors)})")
 
 
 def _sequence(origin: type, args: tuple, value: Any, where: str) -> Any:
@@ -154,11 +154,11 @@ def _scalar(cls: type, value: Any, where: str) -> Any:
     else:
         raise TypeError(f"{where}: unsupported type hint {cls.__name__} in a config dataclass")
     if not ok:
-        raise DataFormatError(f"{where}: expected {hint_name((cls,))}, got {_describe(value)}")
+        raise DataFormatError(f"{where}: expected {_hint_name((cls,))}, got {_describe(value)}")
     return value
 
 
-def hint_name(args: tuple) -> str:
+def _hint_name(args: tuple) -> str:
     names = {bool: "a boolean", int: "an integer", float: "a number", str: "a string"}
     return " or ".join(names.get(a, getattr(a, "__name__", repr(a))) for a in args)
 

@@ -38,5 +38,5 @@ def test_outcomes_carry_failures_and_workers(dask_client):
 def test_cluster_config_is_checked():
     with pytest.raises(InvalidInputError, match="workers"):
         ClusterConfig(workers=0)
-    with pytest.raises(ValueError):
+    with pytest.raises(InvalidInputError, match=r"unknown engine 'threads'; choose one of \['serial', 'dask'\]"):
         run_tasks(square, [1], engine="threads")

@@ -92,3 +92,19 @@ def test_the_same_path_twice_runs_once_but_not_with_different_overrides(tree):
 def test_plan_paths_are_relative_to_the_plan_file(tree):
     plan = parse_plan({"sequences": [{"path": "one"}]}, tree / "sub" / ".." / "plan.toml", ToyConfig, "toy")
     assert plan.sequences[0].path == (tree / "one").resolve()
+
+
+def test_the_documented_example_plan_is_valid():
+    from pathlib import Path
+
+    from conftest import shared_path
+    from slamscale.cli.config_commands import config_class
+
+    shared_path("tum_fr1_xyz_37")
+    shared_path("euroc_v101_static_95")
+    example = Path(__file__).resolve().parent.parent / "docs" / "examples" / "batch_plan.toml"
+    plan = load_plan(example, config_class("pipeline"), "pipeline")
+    assert [s.label for s in plan.sequences] == ["tum_fr1_xyz", "euroc_static"]
+    assert [c.name for c in plan.configs] == ["default[mapping=incremental]", "default[mapping=batch]",
+                                              "af-lock[mapping=incremental]", "af-lock[mapping=batch]"]
+    assert len(plan.tasks()) == 8 and plan.tasks()[0][2].synthetic_focus.enabled

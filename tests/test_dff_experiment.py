@@ -123,3 +123,16 @@ def test_bad_sweep_design_and_config_type():
     with pytest.raises(InvalidInputError, match="DffExperimentConfig"):
         run_dff_experiment({"n_phones": 4})
     assert math.isclose(SweepDesign().n_samples, 17)
+
+
+def test_phones_on_dask_workers_give_the_serial_result(dask_client):
+    from slamscale.batch import task_map
+
+    config = _tiny_config(n_phones=2)
+    serial = run_dff_experiment(config)
+    stages = []
+    with task_map("dask", scheduler=dask_client.scheduler.address) as map_tasks:
+        parallel = run_dff_experiment(config, map_tasks=map_tasks, progress=lambda *a: stages.append(a))
+    strip = lambda d: {k: v for k, v in d.items() if k != "timing_s"}  # noqa: E731
+    assert json.dumps(strip(parallel.to_dict()), sort_keys=True) == json.dumps(strip(serial.to_dict()), sort_keys=True)
+    assert [s[0] for s in stages] == ["calibration", "calibration", "test", "test"] and stages[-1][1] == stages[-1][2]

@@ -141,11 +141,11 @@ def _timed_call(fn: Callable[[Any], Any], item: Any) -> tuple[Any, str | None, s
     try:
         value, error = fn(item), None
     except Exception as exc:  # noqa: BLE001 - a task's failure is its outcome
-        value, error = None, describe_exception(exc)
+        value, error = None, _describe_exception(exc)
     return value, error, worker, time.perf_counter() - start
 
 
-def describe_exception(exc: BaseException) -> str:
+def _describe_exception(exc: BaseException) -> str:
     """``Type: message (file:line in function)`` of the innermost frame."""
     frames = traceback.extract_tb(exc.__traceback__)
     where = f" ({os.path.basename(frames[-1].filename)}:{frames[-1].lineno} in {frames[-1].name})" if frames else ""
@@ -158,8 +158,8 @@ def _lost_worker_error(exc: BaseException) -> str:
 
     if isinstance(exc, KilledWorker):
         return ("the worker running this task died (killed, over its memory limit, or crashed); "
-                f"{describe_exception(exc)}")
-    return describe_exception(exc)
+                f"{_describe_exception(exc)}")
+    return _describe_exception(exc)
 
 
 def iter_outcomes(fn: Callable[[Any], Any], items: Iterable[Any], client: Any = None) -> Iterator[TaskOutcome]:
@@ -224,10 +224,13 @@ def task_map(engine: Engine | str = Engine.SERIAL, workers: int | None = None, *
              scheduler: str | None = None) -> Iterator[TaskMap]:
     """Yield ``map_tasks(fn, items, progress=None) -> list`` running on ``engine`` (one cluster for every call inside
     the block). A failed task raises: its own exception when serial, TaskFailedError with its error on Dask."""
-    engine = Engine(engine)
+    try:
+        engine = Engine(engine)
+    except ValueError:
+        raise InvalidInputError(f"unknown engine {engine!r}; choose one of {[e.value for e in Engine]}") from None
     if engine is Engine.SERIAL:
         def serial(fn, items, progress=None):
-            out = []
+            items, out = list(items), []
             for item in items:
                 out.append(fn(item))
                 if progress is not None:

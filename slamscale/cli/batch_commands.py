@@ -98,16 +98,14 @@ def _memory_limit(text: str) -> str | None:
 
 
 def cmd_batch(args) -> int:
+    import distributed  # noqa: F401 - sets up its logger on import, which the next line then quietens
+
     from slamscale.batch import ClusterConfig, dask_client, load_plan, run_batch
     from slamscale.batch.engine import dashboard_address
     from slamscale.cli.config_commands import config_class
 
-    import distributed  # noqa: F401 - sets up its logger on import, which the next line then quietens
-
     # Dask logs every cluster event at INFO (and a harmless traceback when the client closes): only errors, unless -vv
     logging.getLogger("distributed").setLevel(logging.INFO if args.verbose >= 2 else logging.ERROR)
-    if args.workers is not None and args.workers < 1:
-        raise CliError(f"--workers must be >= 1, got {args.workers}")
     cluster = ClusterConfig(workers=args.workers, memory_limit=_memory_limit(args.memory_limit),
                             scheduler=args.scheduler)
     plan = load_plan(args.plan, config_class("pipeline"), "pipeline")

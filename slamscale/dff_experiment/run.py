@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import Counter
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -15,7 +16,7 @@ from slamscale.dff_experiment.measure import Measurement, PhoneRig, make_af_conf
 from slamscale.dff_experiment.methods import read_all_methods, select_focus_measure, with_measure
 from slamscale.dff_experiment.result import DffExperimentResult, breathing_table, summarise_method
 from slamscale.errors import InvalidInputError, OutOfRangeError
-from slamscale.sim.actuator import Actuator, make_units
+from slamscale.sim.actuator import Actuator, ActuatorUnit, make_units
 from slamscale.sim.cameras import nokia_n900
 from slamscale.sim.textures import poster_texture
 
@@ -24,18 +25,71 @@ logger = logging.getLogger(__name__)
 __all__ = ["run_dff_experiment"]
 
 Progress = Callable[[str, int, int], None]
+# runs a function over items, results in input order (e.g. a slamscale.batch.task_map on Dask)
+TaskMap = Callable[..., list]
 
 
-def _session(rigs: list[PhoneRig], plan: list[tuple[float, int, int]], config: DffExperimentConfig,
-             rng: np.random.Generator, name: str, progress: Progress | None, *, sweep: bool,
-             measures: tuple[str, ...] = ()) -> list[Measurement]:
-    """``plan``: (distance_mm, phone, repetition) in the order they are taken."""
+@dataclass(frozen=True)
+class _PhoneSession:
+    """One phone's share of a session: its actuator unit, its own random stream, the poster, and per stage the
+    measurements it takes in order, as (index in the stage's plan, distance_mm, repetition), with the stage's
+    sweep flag and focus measures. A phone's measurements depend on each other (its lens moves on from where the
+    last one left it), the phones' do not: a session is one task per phone."""
+
+    config: DffExperimentConfig
+    phone: int
+    unit: ActuatorUnit
+    seed: np.random.SeedSequence
+    poster_seed: int
+    stages: tuple[tuple[tuple[tuple[int, float, int], ...], bool, tuple[str, ...]], ...]
+
+    @property
+    def n_measurements(self) -> int:
+        return sum(len(plan) for plan, _, _ in self.stages)
+
+
+def _run_phone(job: _PhoneSession, tick: Callable[[], None] | None = None) -> list[list[tuple[int, Measurement]]]:
+    """Per stage, [(plan index, measurement)] of ``job``'s phone; ``tick()`` after each measurement."""
+    config, module = job.config, nokia_n900()
+    rng = np.random.default_rng(job.seed)
+    rig = PhoneRig(job.phone, module, Actuator.for_module(module, job.unit, rng), poster_texture(job.poster_seed),
+                   make_roi(module, config), make_af_config(module, config))
     out = []
-    for i, (u, ph, rep) in enumerate(plan):
-        out.append(measure_once(rigs[ph], u, rep, config, rng, sweep=sweep, measures=measures))
-        if progress is not None:
-            progress(name, i + 1, len(plan))
+    for plan, sweep, measures in job.stages:
+        stage = []
+        for i, u, rep in plan:
+            stage.append((i, measure_once(rig, u, rep, config, rng, sweep=sweep, measures=measures)))
+            if tick is not None:
+                tick()
+        out.append(stage)
     return out
+
+
+def _session(name: str, config: DffExperimentConfig, units, seed: np.random.SeedSequence, poster_seed: int,
+             stages: list[tuple[list[tuple[float, int, int]], bool, tuple[str, ...]]], progress: Progress | None,
+             map_tasks: TaskMap | None) -> list[list[Measurement]]:
+    """Every stage's measurements in its plan's order. ``stages``: (plan of (distance_mm, phone, repetition),
+    sweep, measures); one task per phone (its random stream spawned from ``seed``), in this process when
+    ``map_tasks`` is None (progress after each measurement) or through ``map_tasks`` (progress after each phone)."""
+    jobs = [_PhoneSession(config, ph, unit, phone_seed, poster_seed,
+                          tuple((tuple((i, u, r) for i, (u, p, r) in enumerate(plan) if p == ph), sweep, measures)
+                                for plan, sweep, measures in stages))
+            for ph, (unit, phone_seed) in enumerate(zip(units, seed.spawn(len(units))))]
+    total = sum(job.n_measurements for job in jobs)
+    if map_tasks is None:
+        done = [0]
+
+        def tick() -> None:
+            done[0] += 1
+            if progress is not None:
+                progress(name, done[0], total)
+
+        per_phone = [_run_phone(job, tick) for job in jobs]
+    else:
+        per_phone = map_tasks(_run_phone, jobs, progress=None if progress is None else
+                              lambda d, t: progress(name, total * d // t, total))
+    return [[m for _, m in sorted((pair for phone in per_phone for pair in phone[k]), key=lambda p: p[0])]
+            for k in range(len(stages))]
 
 
 def _curve(model_dict: dict, grid: np.ndarray) -> list[float | None]:
@@ -61,11 +115,14 @@ def _phone_means(ms: list[Measurement], field: str, n: int, distances) -> list[l
     return rows
 
 
-def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None = None) -> DffExperimentResult:
+def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None = None,
+                       map_tasks: TaskMap | None = None) -> DffExperimentResult:
     """Simulate the paper's N900 study (calibration session, then test session) and compare every method.
 
-    ``progress(stage, done, total)`` is called after each measurement (stages "calibration AF", "calibration
-    reference", "calibration sweeps", "test").
+    Each session runs one task per phone (a phone's measurements follow each other, the phones' are independent,
+    each with its own random stream): in this process, or through ``map_tasks(fn, items, progress=None) -> list``
+    (e.g. ``slamscale.batch.task_map("dask", workers=2)``) with identical results. ``progress(stage, done, total)``
+    counts measurements in the stages "calibration" and "test" (after each phone when run through ``map_tasks``).
     """
     if not isinstance(config, DffExperimentConfig):
         raise InvalidInputError(f"config must be a DffExperimentConfig, got {type(config).__name__}")
@@ -73,26 +130,18 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
     module = nokia_n900()
     f_mm = module.focal_length_mm
     units = make_units(module.actuator, config.n_phones, np.random.default_rng(config.unit_seed), config.imperfections)
-    cal_rng, test_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(config.seed).spawn(2))
-    roi, af_cfg = make_roi(module, config), make_af_config(module, config)
+    cal_seed, test_seed = np.random.SeedSequence(config.seed).spawn(2)
 
-    def rigs(rng, seed):
-        tex = poster_texture(seed)
-        return [PhoneRig(i, module, Actuator.for_module(module, unit, rng), tex, roi, af_cfg)
-                for i, unit in enumerate(units)]
-
-    n, reps = config.n_phones, config.repetitions
-    cal_rigs = rigs(cal_rng, config.calibration_poster_seed)
+    n = config.n_phones
     plan_af = [(u, ph, r) for u in config.af_calibration_distances_mm for ph in range(n)
                for r in range(config.af_calibration_repetitions)]
-    cal_af = _session(cal_rigs, plan_af, config, cal_rng, "calibration AF", progress, sweep=False)
-    cal_ref = _session(cal_rigs, [(config.one_step_reference_mm, ph, 0) for ph in range(n)], config, cal_rng,
-                       "calibration reference", progress, sweep=False)
+    plan_ref = [(config.one_step_reference_mm, ph, 0) for ph in range(n)]
     plan_sw = [(u, ph, r) for u in config.sweep_calibration_distances_mm for ph in range(n)
                for r in range(config.sweep_calibration_repetitions)]
-    cal_measures = config.sweep.calibration_measures
-    cal_sweep = _session(cal_rigs, plan_sw, config, cal_rng, "calibration sweeps", progress, sweep=True,
-                         measures=cal_measures)
+    cal_af, cal_ref, cal_sweep = _session(
+        "calibration", config, units, cal_seed, config.calibration_poster_seed,
+        [(plan_af, False, ()), (plan_ref, False, ()), (plan_sw, True, config.sweep.calibration_measures)],
+        progress, map_tasks)
     if config.sweep.focus_measure == "auto":
         chosen, measure_stats = select_focus_measure(cal_sweep)
         cal_sweep = with_measure(cal_sweep, chosen)
@@ -101,9 +150,9 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
         chosen, measure_stats = config.sweep.focus_measure, {}
     t_cal = time.perf_counter() - t0
 
-    test_rigs = rigs(test_rng, config.poster_seed)
-    plan_test = [(u, ph, r) for u in config.distances_mm for ph in range(n) for r in range(reps)]
-    test = _session(test_rigs, plan_test, config, test_rng, "test", progress, sweep=True, measures=(chosen,))
+    plan_test = [(u, ph, r) for u in config.distances_mm for ph in range(n) for r in range(config.repetitions)]
+    (test,) = _session("test", config, units, test_seed, config.poster_seed, [(plan_test, True, (chosen,))],
+                       progress, map_tasks)
     t_test = time.perf_counter() - t0 - t_cal
 
     readouts = read_all_methods(config, f_mm, cal_af, cal_ref, cal_sweep, test)
