@@ -1,15 +1,20 @@
 """The batch engine (slamscale.batch on Dask distributed): speed-up on benchmarks.scale_drift and per-task overhead.
 
-    python -m benchmarks.batch_engine [--full] [--workers 2]   # writes benchmarks/results/batch_engine.json
+    python -m benchmarks.batch_engine [--full | --sessions N] [--repeat R] [--workers 2]
+                                      # writes benchmarks/results/batch_engine.json
 
 1. The sessions of ``benchmarks.scale_drift`` (default: its quick mode, 2 sessions of 20 s; ``--full``: its 20
-   sessions), first one after another in this process, then as tasks on a local Dask cluster of ``--workers``
-   processes: wall times, speed-up, and whether the results are identical (timing fields removed).
+   sessions; ``--sessions N``: the first N of them), one after another in this process, then as tasks on a local
+   Dask cluster of ``--workers`` processes, ``--repeat`` times alternately (so that a change of the machine's load
+   hits both): wall times, speed-ups, and whether the results are identical (timing fields removed).
 2. The engine's overhead: the local cluster's start-up, and the wall time per no-op task (after a warm-up) on the
    cluster and serially.
 
-The machine is shared: other processes may run at the same time, so the 1-minute load average before and after
-each timed part is recorded with it.
+The machine is shared: other processes, some not visible from here, may run at the same time. So the 1-minute
+load average is recorded with each timed part, and before each serial / dask pair a probe measures how many cores
+this process actually gets: a fixed CPU-bound loop run alone, then once per worker in parallel processes
+(``cores_available`` = workers x alone / parallel wall time; 2.0 on an idle 2-core machine). A speed-up cannot
+exceed the cores available.
 """
 
 from __future__ import annotations
@@ -21,6 +26,8 @@ import os
 import platform
 import time
 from pathlib import Path
+
+import numpy as np
 
 from slamscale.batch import run_tasks, task_map
 from slamscale.batch.engine import default_workers
@@ -34,6 +41,27 @@ TIMING_KEYS = {"wall_time_s", "update_time_s_at_timing_keyframe", "seconds"}
 
 def noop(x):
     return x
+
+
+def spin(n: int = 20_000_000) -> float:
+    """A fixed amount of pure-Python work; returns its wall time."""
+    start = time.perf_counter()
+    total = 0
+    for i in range(n):
+        total += i & 7
+    return time.perf_counter() - start
+
+
+def cores_available(workers: int) -> dict:
+    import multiprocessing
+
+    alone = spin()
+    with multiprocessing.get_context("spawn").Pool(workers) as pool:
+        pool.map(spin, [1] * workers)  # start the processes first
+        start = time.perf_counter()
+        pool.map(spin, [20_000_000] * workers)
+        parallel = time.perf_counter() - start
+    return {"alone_s": alone, "parallel_wall_s": parallel, "cores_available": workers * alone / parallel}
 
 
 def without_timings(value):
@@ -53,21 +81,31 @@ def _timed(fn):
                    "load_1min_after": os.getloadavg()[0]}
 
 
-def speedup(full: bool, workers: int) -> dict:
-    sessions = scale_drift.default_sessions(quick=not full)
-    serial, serial_t = _timed(lambda: [scale_drift.run_session(c) for c in sessions])
-    print(f"serial: {len(sessions)} sessions in {serial_t['wall_s']:.1f} s", flush=True)
-    parallel, dask_t = _timed(lambda: run_tasks(scale_drift.run_session, sessions, "dask", workers))
-    print(f"dask, {workers} workers: {dask_t['wall_s']:.1f} s (cluster start-up included)", flush=True)
-    identical = json.dumps(without_timings(serial)) == json.dumps(without_timings(parallel))
+def speedup(mode: str, workers: int, repeat: int) -> dict:
+    if mode == "quick":
+        sessions, label = scale_drift.default_sessions(quick=True), "quick (scale_drift --quick: 2 sessions of 20 s)"
+    else:
+        sessions = scale_drift.default_sessions()
+        label = "full (the 20 sessions)" if mode == "full" else f"the first {mode} of the 20 full sessions"
+        sessions = sessions if mode == "full" else sessions[:int(mode)]
+    runs, identical = [], True
+    for k in range(repeat):
+        probe = cores_available(workers)
+        print(f"cores available: {probe['cores_available']:.2f}", flush=True)
+        serial, serial_t = _timed(lambda: [scale_drift.run_session(c) for c in sessions])
+        print(f"serial: {len(sessions)} sessions in {serial_t['wall_s']:.1f} s", flush=True)
+        parallel, dask_t = _timed(lambda: run_tasks(scale_drift.run_session, sessions, "dask", workers))
+        print(f"dask, {workers} workers: {dask_t['wall_s']:.1f} s (cluster start-up included)", flush=True)
+        identical &= json.dumps(without_timings(serial)) == json.dumps(without_timings(parallel))
+        runs.append({"cores_available_before": probe, "serial": serial_t, "dask": dask_t,
+                     "speedup": serial_t["wall_s"] / dask_t["wall_s"]})
     per_session = [round(sum(v["wall_time_s"] for v in s["variants"].values()), 2) for s in serial]
-    return {"mode": "full (20 sessions)" if full else "quick (benchmarks.scale_drift --quick: 2 sessions of 20 s)",
-            "sessions": len(sessions), "workers": workers, "serial": serial_t, "dask": dask_t,
-            "speedup": serial_t["wall_s"] / dask_t["wall_s"], "identical_results": identical,
+    return {"mode": label, "sessions": len(sessions), "workers": workers, "runs": runs,
+            "speedup": float(np.median([r["speedup"] for r in runs])), "identical_results": identical,
             "serial_session_wall_s": per_session,
             "ideal_speedup": sum(per_session) / max(max(per_session), sum(per_session) / workers),
-            "note": "ideal_speedup: the best a scheduler could do with these session lengths on this many workers; "
-                    "the dask time includes starting the cluster"}
+            "note": "speedup: the median over the alternating runs; ideal_speedup: the best a scheduler could do with "
+                    "these session lengths on this many workers; the dask time includes starting the cluster"}
 
 
 def overhead(workers: int, n_tasks: int) -> dict:
@@ -86,7 +124,10 @@ def overhead(workers: int, n_tasks: int) -> dict:
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--full", action="store_true", help="the 20 scale_drift sessions instead of its quick mode")
+    which = ap.add_mutually_exclusive_group()
+    which.add_argument("--full", action="store_true", help="the 20 scale_drift sessions instead of its quick mode")
+    which.add_argument("--sessions", type=int, default=None, help="the first N of the 20 full sessions")
+    ap.add_argument("--repeat", type=int, default=1, help="alternating serial / dask runs")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--no-op-tasks", type=int, default=300)
     args = ap.parse_args(argv)
@@ -99,12 +140,17 @@ def main(argv=None) -> dict:
                        "cpus_usable": default_workers(),
                        "note": "a shared machine: other sessions may have used the cores during the timings "
                                "(see the load averages)"},
-           "scale_drift": speedup(args.full, args.workers), "overhead": overhead(args.workers, args.no_op_tasks)}
+           "scale_drift": speedup("full" if args.full else str(args.sessions) if args.sessions else "quick",
+                                  args.workers, args.repeat),
+           "overhead": overhead(args.workers, args.no_op_tasks)}
     write_json_atomic(OUT, doc)
     s, o = doc["scale_drift"], doc["overhead"]
-    print(f"scale_drift ({s['mode']}): serial {s['serial']['wall_s']:.1f} s, dask {s['workers']} workers "
-          f"{s['dask']['wall_s']:.1f} s: speed-up {s['speedup']:.2f} (ideal {s['ideal_speedup']:.2f}), identical "
-          f"results: {s['identical_results']}")
+    for r in s["runs"]:
+        print(f"scale_drift ({s['mode']}): serial {r['serial']['wall_s']:.1f} s, dask {s['workers']} workers "
+              f"{r['dask']['wall_s']:.1f} s: speed-up {r['speedup']:.2f} "
+              f"(cores available before: {r['cores_available_before']['cores_available']:.2f})")
+    print(f"median speed-up {s['speedup']:.2f} (ideal {s['ideal_speedup']:.2f}), identical results: "
+          f"{s['identical_results']}")
     print(f"overhead: cluster start-up {o['cluster_startup_s']:.1f} s, {o['dask_ms_per_task']:.1f} ms per no-op task "
           f"on Dask ({o['serial_ms_per_task']:.4f} ms serially); wrote {OUT}")
     return doc

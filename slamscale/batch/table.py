@@ -10,7 +10,7 @@ A row is keyed by (sequence_hash, config_hash). Columns, in order:
 - metrics (null when not measured): metric (the map became metric), frames, tracked_frames,
   initialised_at_frame, keyframes, map_points, dff_used, scale_error (Sim(3) scale - 1, metric maps only),
   ate_se3_mm (metric maps only), ate_sim3_mm, drift_percent_per_m (scale drift over windows of a quarter of the
-  path), distance_m (ground-truth path length)
+  path), distance_m (ground-truth path length over the tracked frames)
 - run: run_time_s (the task's run time), worker, report (the report folder, relative to the results folder),
   finished_utc (ISO 8601)
 """
