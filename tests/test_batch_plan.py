@@ -106,5 +106,5 @@ def test_the_documented_example_plan_is_valid():
     plan = load_plan(example, config_class("pipeline"), "pipeline")
     assert [s.label for s in plan.sequences] == ["tum_fr1_xyz", "euroc_static"]
     assert [c.name for c in plan.configs] == ["default[mapping=incremental]", "default[mapping=batch]",
-                                              "af-lock[mapping=incremental]", "af-lock[mapping=batch]"]
+                                              "sweep-precision[mapping=incremental]", "sweep-precision[mapping=batch]"]
     assert len(plan.tasks()) == 8 and plan.tasks()[0][2].synthetic_focus.enabled

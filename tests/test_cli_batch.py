@@ -1,5 +1,6 @@
-"""``slamscale batch`` end to end on a local 2-worker Dask cluster: real TUM frames, the static EuRoC excerpt (never
-initialised, not a failure), two short simulated sessions; a re-run does no work; batch-report summarises."""
+"""``slamscale batch`` end to end on a local 2-worker Dask cluster (the session's, through --scheduler): real TUM
+frames, the static EuRoC excerpt (never initialised, not a failure), two short simulated sessions; a re-run on a
+LocalCluster of its own does no work; batch-report summarises."""
 
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ def _toml_entry(label: str, path, overrides: dict) -> str:
     return f'[[sequences]]\npath = "{path}"\nname = "{label}"\n' + (f"set = {{ {sets} }}\n" if sets else "")
 
 
-def test_batch_on_real_and_simulated_sequences(tmp_path, sim_sessions, capsys):
+def test_batch_on_real_and_simulated_sequences(tmp_path, sim_sessions, dask_client, capsys):
     entries = [("tum_fr1_xyz", shared_path("tum_fr1_xyz_37"), {"synthetic_focus.enabled": True}),
                ("euroc_static", shared_path("euroc_v101_static_95"), {"max_frames": 30}),
                ("sim1", sim_sessions[0], {}), ("sim2", sim_sessions[1], {}), *KITTI_EXCERPTS]
@@ -39,10 +40,11 @@ def test_batch_on_real_and_simulated_sequences(tmp_path, sim_sessions, capsys):
     plan.write_text("".join(_toml_entry(*e) for e in entries) + '[[configs]]\npreset = "default"\n')
     out = tmp_path / "results"
 
-    assert main(["batch", str(plan), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    address = dask_client.scheduler.address
+    assert main(["batch", str(plan), "--out", str(out), "--scheduler", address, "--no-progress"]) == 0
     printed = capsys.readouterr()
     assert f"{len(entries)} task(s): {len(entries)} ran" in printed.out and "0 failed" in printed.out
-    assert "Dask local cluster: 2 worker(s); dashboard: " in printed.err
+    assert f"Dask scheduler {address}: 2 worker(s); dashboard: " in printed.err
     rows = {r["sequence"]: r for r in read_rows(out)}
     assert sorted(rows) == sorted(e[0] for e in entries)
     euroc = rows["euroc_static"]
@@ -60,7 +62,9 @@ def test_batch_on_real_and_simulated_sequences(tmp_path, sim_sessions, capsys):
 
     stamp = (out / PARQUET_NAME).stat().st_mtime_ns
     assert main(["batch", str(plan), "--out", str(out), "--workers", "2"]) == 0  # a re-run does no work
-    assert f"0 ran (0 ok, 0 never initialised, 0 failed), {len(entries)} done earlier" in capsys.readouterr().out
+    printed = capsys.readouterr()
+    assert f"0 ran (0 ok, 0 never initialised, 0 failed), {len(entries)} done earlier" in printed.out
+    assert "Dask local cluster: 2 worker(s)" in printed.err
     assert (out / PARQUET_NAME).stat().st_mtime_ns == stamp
 
     assert main(["batch-report", str(out)]) == 0

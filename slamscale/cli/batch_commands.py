@@ -23,7 +23,7 @@ def add_batch_parsers(sub, add_common) -> None:
     fmt = argparse.RawDescriptionHelpFormatter
     p = sub.add_parser("batch", formatter_class=fmt, help="run many sequences under many configurations on Dask",
                        epilog="example:\n  slamscale batch docs/examples/batch_plan.toml --out batch-results/\n"
-                              "  slamscale batch plan.toml --out results/ --scheduler tcp://10.0.0.5:8786\n"
+                              "  slamscale batch plan.toml --out results/ --scheduler tcp://scheduler-host:8786\n"
                               "The plan file format is in the README (section 'Batch evaluation'). Exit code 3: the "
                               "batch ran but some tasks failed (see the results table).")
     p.add_argument("plan", type=Path, help="plan file (TOML): sequences and configurations")
