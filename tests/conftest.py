@@ -38,3 +38,18 @@ def tiny_session(tmp_path_factory):
     path = tmp_path_factory.mktemp("tiny") / "session"
     simulate_session(path, trajectory="orbit", duration_s=1.0, seed=0)
     return path
+
+
+@pytest.fixture(scope="session")
+def dask_client():
+    """A local Dask cluster of 2 worker processes for the whole session (started on first use, ~2 s)."""
+    import logging
+
+    import distributed  # noqa: F401 - configures its logger on import; quietened below
+
+    from slamscale.batch import ClusterConfig
+    from slamscale.batch.engine import dask_client as open_client
+
+    logging.getLogger("distributed").setLevel(logging.ERROR)
+    with open_client(ClusterConfig(workers=2, memory_limit=None)) as client:
+        yield client

@@ -16,7 +16,9 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from slamscale.cli._common import CliError
+from slamscale.cli.batch_commands import add_batch_parsers, cmd_batch, cmd_batch_report
 from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
+from slamscale.cli.config_commands import add_config_option, add_config_parser, cmd_config
 from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
 from slamscale.cli.record_commands import add_record_parsers, cmd_export, cmd_preset, cmd_sweep
 from slamscale.errors import SlamScaleError
@@ -99,6 +101,7 @@ def _parser() -> argparse.ArgumentParser:
               slamscale export session/ --format mars --out session-mars/
               slamscale sweep --device 0 --out sweep/
               slamscale preset fcam-n900 --out n900.json
+              slamscale batch plan.toml --out results/ && slamscale batch-report results/
 
             Outputs never destroy anything: an existing --out / --json is replaced only when it is a slamscale
             output of the same kind (a report folder atomically), and never when it is or holds an input.
@@ -114,10 +117,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_SEED, default=0, help="random seed of the simulated session, >= 0 (default: %(default)s)")
     p.add_argument("--duration-s", type=_DURATION, default=6.0,
                    help=f"length of the simulated session, in (0, {MAX_DURATION_S:g}] s (default: %(default)s)")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default=None,
+                   help="incremental (iSAM2, the default) or batch (Levenberg-Marquardt); overrides --config")
+    add_config_option(p, "pipeline")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
-    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="parallel",
-                   help="parallel (default) or deterministic mapping (see slamscale run --help)")
+    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default=None,
+                   help="parallel (the default) or deterministic mapping (see slamscale run --help)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_common(p)
 
@@ -125,6 +130,7 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale study --out study/          # quick preset, ~30 s\n"
                               "  slamscale study --full --out study/   # 4 phones x 20 reps x 14 distances, ~6 min")
     p.add_argument("--full", action="store_true", help="the full study instead of the quick preset")
+    add_config_option(p, "study", default_help="the preset quick, or full with --full")
     p.add_argument("--out", type=_path, default=None,
                    help="also write the JSON and the figures into this folder (new, or a study folder to replace)")
     p.add_argument("--no-progress", action="store_true")
@@ -181,27 +187,33 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=_DURATION, default=None,
                    help=f"length in (0, {MAX_DURATION_S:g}] s (default: the whole file, 10 s for a generated one)")
     p.add_argument("--seed", type=_SEED, default=0, help="random seed, >= 0")
+    add_config_option(p, "simulate")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
     p = sub.add_parser("run", formatter_class=fmt, help="track, map and scale a recorded sequence",
                        epilog="example:\n  slamscale run session/ --mapping batch --out report/")
-    p.add_argument("sequence", type=_path, help="recorded-session folder, TUM RGB-D folder or EuRoC mav0 folder")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default="incremental")
+    p.add_argument("sequence", type=_path, help="a recorded session, TUM RGB-D, EuRoC mav0, KITTI odometry, MARS "
+                   "logger or VideoIMUCapture folder")
+    p.add_argument("--mapping", choices=("incremental", "batch"), default=None,
+                   help="incremental (iSAM2, the default) or batch (Levenberg-Marquardt); overrides --config")
     p.add_argument("--out", type=_path, default=Path("slamscale-report"),
                    help="report folder: new, or a slamscale report to replace (default: %(default)s)")
-    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default="sweep",
-                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position")
+    add_config_option(p, "pipeline")
+    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default=None,
+                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position "
+                        "(overrides --config)")
     p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
-    p.add_argument("--max-frames", type=_int_at_least(0), default=0, help="stop after this many frames (0: all)")
-    p.add_argument("--dff-readings", choices=("every", "until-metric"), default="every",
-                   help="use every DFF reading (default), or only those until the map is metric (to see how the "
-                        "scale drifts from one reading at initialisation)")
-    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="parallel",
-                   help="parallel: mapping in a worker process beside tracking (real time); deterministic: each "
-                        "keyframe mapped before tracking goes on (reproducible)")
+    p.add_argument("--max-frames", type=_int_at_least(0), default=None,
+                   help="stop after this many frames (0: all; overrides --config)")
+    p.add_argument("--dff-readings", choices=("every", "until-metric"), default=None,
+                   help="use every DFF reading (the default), or only those until the map is metric (to see how the "
+                        "scale drifts from one reading at initialisation); overrides --config")
+    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default=None,
+                   help="parallel (the default): mapping in a worker process beside tracking (real time); "
+                        "deterministic: each keyframe mapped before tracking goes on (reproducible); overrides --config")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 
@@ -221,6 +233,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
     add_record_parsers(sub, _add_common)
+    _add_common(add_config_parser(sub))
+    add_batch_parsers(sub, _add_common)
     return parser
 
 
@@ -237,6 +251,9 @@ COMMANDS: dict[str, Callable] = {
     "export": cmd_export,
     "sweep": cmd_sweep,
     "preset": cmd_preset,
+    "config": cmd_config,
+    "batch": cmd_batch,
+    "batch-report": cmd_batch_report,
 }
 
 

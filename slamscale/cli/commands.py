@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 
 from slamscale.cli._common import CliError
+from slamscale.cli.config_commands import build_config
+from slamscale.config import resolve_config
 from slamscale.errors import SlamScaleError
 
 
@@ -109,7 +111,8 @@ def cmd_simulate(args) -> int:
     trajectory_file = args.trajectory if args.trajectory and Path(args.trajectory).exists() else None
     with claim_output(args.out, OutputKind.SESSION, inputs=[trajectory_file]):
         s = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
-                             module=args.module, progress=not args.no_progress)
+                             module=args.module, config=build_config(args, "simulate"),
+                             progress=not args.no_progress)
     print(f"wrote {args.out}: {s.n_frames} frames ({s.duration_s:g} s at {s.fps:g} fps) from the {s.module_name} "
           f"camera model, {len(s.lock_frames)} AF lock(s) in {s.n_hunts} hunt(s)")
     return 0
@@ -121,7 +124,9 @@ def cmd_study(args) -> int:
     from slamscale.dff_experiment import DffExperimentConfig
     from slamscale.outputs import OutputKind, claim_output
 
-    config = DffExperimentConfig.full() if args.full else DffExperimentConfig.quick()
+    if args.full and args.config is not None:
+        raise CliError("give either --full or --config, not both (--full is --config full)")
+    config = resolve_config(DffExperimentConfig, "study", args.config or ("full" if args.full else "quick"))
     with claim_output(args.out, OutputKind.STUDY) if args.out is not None else nullcontext() as out:
         result = _study(config, args.no_progress)
         print(result.table())

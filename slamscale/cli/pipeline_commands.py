@@ -13,24 +13,25 @@ from pathlib import Path
 import numpy as np
 
 from slamscale.cli._common import CliError, progress_bar
+from slamscale.cli.config_commands import build_config
 from slamscale.outputs import OutputKind, claim_output
 
 #: the association tolerance of the report's evaluation (tracker.report.evaluate_result)
 _EVAL_MAX_DIFFERENCE_S = 0.02
 
 
-def _pipeline_config(args, max_frames: int):
-    from slamscale.focus_events import LockObservationConfig
-    from tracker.local_mapping import BackendKind
-    from tracker.mapping_worker import MappingMode
-    from tracker.pipeline import DffReadingPolicy, PipelineConfig, SyntheticFocusConfig
-
-    synth = SyntheticFocusConfig(enabled=args.synthetic_focus is not None, module=args.synthetic_focus or "n900")
-    config = PipelineConfig(mode=MappingMode(getattr(args, "mapping_mode", "parallel")),
-                            dff=LockObservationConfig(method=getattr(args, "dff_method", "sweep")),
-                            synthetic_focus=synth, max_frames=max_frames,
-                            dff_readings=DffReadingPolicy(getattr(args, "dff_readings", "every")))
-    return config.with_backend(BackendKind(getattr(args, "mapping", "incremental")))
+def _pipeline_config(args):
+    """--config (or the defaults) with the pipeline flags the command has and the user gave on top."""
+    synthetic = getattr(args, "synthetic_focus", None)
+    return build_config(args, "pipeline", {
+        "mapping.backend": getattr(args, "mapping", None),
+        "mode": getattr(args, "mapping_mode", None),
+        "dff_readings": getattr(args, "dff_readings", None),
+        "dff.method": getattr(args, "dff_method", None),
+        "max_frames": getattr(args, "max_frames", None),
+        "synthetic_focus.enabled": None if synthetic is None else True,
+        "synthetic_focus.module": synthetic,
+    })
 
 
 def check_sequence(sequence, where: str, n_frames: int, synthetic_focus: str | None) -> None:
@@ -87,9 +88,7 @@ def cmd_demo(args) -> int:
         simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
                          progress=not args.no_progress)
         sequence = read_session(session_dir)
-        args.synthetic_focus = None
-        args.dff_method = "sweep"
-        _run_and_report(out, sequence, _pipeline_config(args, 0), not args.no_progress, "tracking + mapping",
+        _run_and_report(out, sequence, _pipeline_config(args), not args.no_progress, "tracking + mapping",
                         name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)",
                         include={"session": session_dir} if args.keep_session else None)
     print(f"demo finished in {time.perf_counter() - t0:.1f} s")
@@ -100,11 +99,11 @@ def cmd_run(args) -> int:
     from slamscale.sequences import open_sequence
 
     with claim_output(args.out, OutputKind.REPORT, inputs=[args.sequence]) as out:
+        config = _pipeline_config(args)
         sequence = open_sequence(args.sequence)
-        n = len(sequence) if args.max_frames == 0 else min(len(sequence), args.max_frames)
+        n = len(sequence) if config.max_frames == 0 else min(len(sequence), config.max_frames)
         check_sequence(sequence, str(args.sequence), n, args.synthetic_focus)
-        _run_and_report(out, sequence, _pipeline_config(args, args.max_frames), not args.no_progress,
-                        f"run {sequence.name}")
+        _run_and_report(out, sequence, config, not args.no_progress, f"run {sequence.name}")
     return 0
 
 
@@ -134,7 +133,9 @@ def cmd_measure(args) -> int:
             raise CliError(f"--points {args.points} lie outside the {w}x{h} frames")
         last = min(len(sequence), args.frame + 1 + args.follow)
         check_sequence(sequence, str(args.sequence), last, args.synthetic_focus)
-        config = _pipeline_config(args, last)
+        from dataclasses import replace
+
+        config = replace(_pipeline_config(args), max_frames=last)
         progress, close = progress_bar(not args.no_progress, f"measure {sequence.name}")
         try:
             result = run_pipeline(sequence, config, progress=progress)
