@@ -34,8 +34,11 @@ from tracker.report import evaluate_result
 OUT = Path(__file__).resolve().parent / "results" / "pipeline_sessions.json"
 
 
-def _session_rows(seed: int, duration_s: float) -> list[dict]:
-    """Simulate session ``seed`` and run both mappings on it (one task)."""
+CASES = [(m, mode) for m in ("incremental", "batch") for mode in ("deterministic", "parallel")]
+
+
+def _session_rows(seed: int, duration_s: float, modes: tuple[str, ...]) -> list[dict]:
+    """Simulate session ``seed`` and run both mappings in each mapping mode on it (one task)."""
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp) / f"s{seed}"
@@ -43,14 +46,14 @@ def _session_rows(seed: int, duration_s: float) -> list[dict]:
         simulate_session(d, trajectory="orbit", duration_s=duration_s, seed=seed)
         t_sim = time.perf_counter() - t0
         seq = read_session(d)
-        for mapping in ("incremental", "batch"):
+        for mapping, mode in [c for c in CASES if c[1] in modes]:
             t0 = time.perf_counter()
-            r = run_pipeline(seq, PipelineConfig(mode=MappingMode.DETERMINISTIC).with_backend(BackendKind(mapping)))
+            r = run_pipeline(seq, PipelineConfig(mode=MappingMode(mode)).with_backend(BackendKind(mapping)))
             ev = evaluate_result(r, seq.groundtruth)
             used = [u for u in r.dff if u.status is DffReadingStatus.USED]
             rel_sigma = min(u.observation.relative_sigma for u in used) if used else None
             rows.append({
-                "seed": seed, "mapping": mapping, "metric": r.is_metric,
+                "seed": seed, "mapping": mapping, "mode": mode, "metric": r.is_metric,
                 "scale_error": None if ev is None else ev["scale_error"],
                 "ate_se3_mm": None if ev is None else ev["ate_se3_mm"],
                 "dff_used": len(used), "dff_total": len(r.dff),
@@ -59,28 +62,31 @@ def _session_rows(seed: int, duration_s: float) -> list[dict]:
                 else abs(ev["scale_error"]) <= 2 * rel_sigma,
                 "simulate_s": t_sim, "pipeline_s": time.perf_counter() - t0,
                 "tracking_median_ms": float(np.median(r.frame_times_ms)),
+                "tracking_p95_ms": float(np.percentile(r.frame_times_ms, 95)),
             })
     return rows
 
 
-def run(seeds: int, duration_s: float = 6.0, engine: str = "serial", workers: int | None = None) -> dict:
-    rows = [row for rows in run_tasks(partial(_session_rows, duration_s=duration_s), range(seeds), engine, workers)
-            for row in rows]
+def run(seeds: int, duration_s: float = 6.0, engine: str = "serial", workers: int | None = None,
+        modes: tuple[str, ...] = ("deterministic", "parallel")) -> dict:
+    rows = [row for rows in run_tasks(partial(_session_rows, duration_s=duration_s, modes=modes), range(seeds), engine,
+                                      workers) for row in rows]
     for row in rows:
-        print(f"seed {row['seed']} {row['mapping']:11s} scale error {100 * row['scale_error']:+.2f} %  ATE "
+        print(f"seed {row['seed']} {row['mapping']:11s} {row['mode']:13s} scale error {100 * row['scale_error']:+.2f} %  ATE "
               f"{row['ate_se3_mm']:.1f} mm  DFF used {row['dff_used']}/{row['dff_total']}", flush=True)
     summary = {}
-    for mapping in ("incremental", "batch"):
-        sel = [r for r in rows if r["mapping"] == mapping and r["metric"]]
+    for mapping, mode in [c for c in CASES if c[1] in modes]:
+        sel = [r for r in rows if r["mapping"] == mapping and r["mode"] == mode and r["metric"]]
         e = np.array([abs(r["scale_error"]) for r in sel])
-        summary[mapping] = {
-            "sessions": sum(r["mapping"] == mapping for r in rows), "metric": len(sel),
+        summary[f"{mapping}/{mode}"] = {
+            "sessions": sum(r["mapping"] == mapping and r["mode"] == mode for r in rows), "metric": len(sel),
             "median_abs_scale_error": float(np.median(e)), "max_abs_scale_error": float(np.max(e)),
             "mean_abs_scale_error": float(np.mean(e)),
             "fraction_within_2_percent": float(np.mean(e <= 0.02)),
             "fraction_within_2_sigma": float(np.mean([r["within_2_sigma"] for r in sel])),
             "median_ate_se3_mm": float(np.median([r["ate_se3_mm"] for r in sel])),
             "median_pipeline_s": float(np.median([r["pipeline_s"] for r in sel])),
+            "median_tracking_p95_ms": float(np.median([r["tracking_p95_ms"] for r in sel])),
         }
     return {"benchmark": "pipeline_sessions", "duration_s": duration_s, "trajectory": "orbit", "module": "n900",
             "summary": summary, "runs": rows}
@@ -91,11 +97,13 @@ def main(argv=None) -> dict:
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--engine", choices=("serial", "dask"), default="serial")
     ap.add_argument("--workers", type=int, default=None, help="Dask local workers (default: the CPUs)")
+    ap.add_argument("--modes", nargs="+", default=["deterministic", "parallel"], choices=("deterministic", "parallel"),
+                    help="mapping modes (parallel runs are timing-dependent: run them on a quiet machine, serially)")
     args = ap.parse_args(argv)
-    out = run(args.seeds, engine=args.engine, workers=args.workers)
+    out = run(args.seeds, engine=args.engine, workers=args.workers, modes=tuple(args.modes))
     write_json_atomic(OUT, out)
     for mapping, s in out["summary"].items():
-        print(f"{mapping:11s} median |scale err| {100 * s['median_abs_scale_error']:.2f} %  max "
+        print(f"{mapping:25s} median |scale err| {100 * s['median_abs_scale_error']:.2f} %  max "
               f"{100 * s['max_abs_scale_error']:.2f} %  within 2 %: {100 * s['fraction_within_2_percent']:.0f} %  "
               f"within 2 sigma: {100 * s['fraction_within_2_sigma']:.0f} %  ATE {s['median_ate_se3_mm']:.1f} mm")
     return out

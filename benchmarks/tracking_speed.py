@@ -1,4 +1,5 @@
-"""Tracker speed and accuracy on the 37 real TUM fr1/xyz frames, next to pycolmap's incremental SfM as a batch peer.
+"""Tracker speed and accuracy on the 37 real TUM fr1/xyz frames, with its mapping (iSAM2) in a worker process and
+in the deterministic mode, next to pycolmap's incremental SfM as a batch peer.
 
 Run from the repository root: ``python -m benchmarks.tracking_speed [--repeats 3] [--no-colmap]``.
 Writes benchmarks/results/tracking_speed.json. Single-threaded OpenCV (cv2.setNumThreads(1)); pycolmap is run with
@@ -20,6 +21,8 @@ from slamscale.io_utils import write_json_atomic
 from slamscale.evaluation import align, matched
 from slamscale.sequences import read_tum_rgbd
 from slamscale.trajectory import Trajectory
+from tracker.local_mapping import DffContext, LocalMappingConfig
+from tracker.mapping_worker import MappingMode, MappingSpec, open_mapping
 from tracker.tracker import Tracker, TrackerState
 from tracker.two_view import InitStatus
 
@@ -44,37 +47,44 @@ def ate_sim3(gt: Trajectory, timestamps_s, cam_from_world) -> tuple[float, float
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), float(a.scale), len(gt_m)
 
 
-def run_tracker(folder: Path, repeats: int) -> dict:
+def run_tracker(folder: Path, repeats: int, mode: MappingMode) -> dict:
+    """The tracker with its mapping (iSAM2 on the LocalMapping defaults) in ``mode``: per-frame latency of
+    ``Tracker.process`` (deterministic: each keyframe mapped inside it; parallel: mapping in the worker process)."""
     cam, frames, gt = load_frames(folder)
-    times, out = [], {}
+    times, cpu, out = [], [], {}
     for rep in range(repeats):
         cv2.setRNGSeed(0)
-        tracker = Tracker(cam)
+        spec = MappingSpec(cam, LocalMappingConfig(), DffContext(cam, (240.0, 180.0, 160.0, 120.0)))
+        tracker = Tracker(cam, mapping=open_mapping(mode, spec))
         results = []
-        for t, img in frames:
-            t0 = time.perf_counter()
-            r = tracker.process(img, t)
-            times.append((time.perf_counter() - t0) * 1e3)
-            results.append(r)
+        try:
+            for t, img in frames:
+                r = tracker.process(img, t)
+                times.append(r.timing_ms)
+                cpu.append(r.cpu_ms)
+                results.append(r)
+            tracker.finish()
+        finally:
+            tracker.close()
         if rep == 0:
             ts, poses = tracker.trajectory()
             rmse, scale, n_eval = ate_sim3(gt, ts, poses)
             init = [r.frame_index for r in results if r.init_status is InitStatus.OK]
-            per_frame = [round(r.timing_ms, 2) for r in results]
             out = dict(
                 init_frame=init[0] if init else None,
                 frames_tracking_after_init=sum(r.state is TrackerState.TRACKING for r in results[init[0]:])
                 if init else 0,
                 frames_after_init=len(results) - init[0] if init else 0,
                 n_poses_evaluated=n_eval, ate_rmse_m=rmse, sim3_scale_m_per_unit=scale,
-                n_keyframes=len(tracker.map.keyframes), n_points=len(tracker.map.points),
-                per_frame_ms_run0=per_frame,
+                n_keyframes=len(tracker.map.keyframe_ids), n_points=tracker.map.n_points,
+                per_frame_ms_run0=[round(r.timing_ms, 2) for r in results],
                 per_frame_state_run0=[r.state.value for r in results],
                 keyframe_frames_run0=[r.frame_index for r in results if r.keyframe_created],
             )
-    a = np.array(times)
-    out.update(repeats=repeats, median_ms=float(np.median(a)), p95_ms=float(np.percentile(a, 95)),
-               max_ms=float(a.max()), mean_ms=float(a.mean()), target_median_ms=15.0)
+    a, c = np.array(times), np.array(cpu)
+    out.update(mapping_mode=mode.value, repeats=repeats, median_ms=float(np.median(a)),
+               p95_ms=float(np.percentile(a, 95)), max_ms=float(a.max()), mean_ms=float(a.mean()),
+               cpu_median_ms=float(np.median(c)), cpu_p95_ms=float(np.percentile(c, 95)), target_median_ms=15.0)
     return out
 
 
@@ -146,14 +156,17 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING)
     cv2.setNumThreads(1)
     result = dict(dataset=str(DATA.relative_to(REPO.parent)), image_size="640x480", opencv=cv2.__version__,
-                  cv2_threads=1, tracker=run_tracker(DATA, args.repeats))
+                  cv2_threads=1, tracker=run_tracker(DATA, args.repeats, MappingMode.PARALLEL),
+                  tracker_deterministic=run_tracker(DATA, args.repeats, MappingMode.DETERMINISTIC))
     if not args.no_colmap:
         result["pycolmap"] = run_pycolmap(DATA)
     out = REPO / "benchmarks" / "results" / "tracking_speed.json"
     write_json_atomic(out, result)
     t = result["tracker"]
-    summary = (f"tracker: median {t['median_ms']:.1f} ms, p95 {t['p95_ms']:.1f} ms, ATE {t['ate_rmse_m'] * 1e3:.1f} "
-               f"mm, init at frame {t['init_frame']}")
+    d = result["tracker_deterministic"]
+    summary = (f"tracker with parallel mapping: median {t['median_ms']:.1f} ms, p95 {t['p95_ms']:.1f} ms, ATE "
+               f"{t['ate_rmse_m'] * 1e3:.1f} mm, init at frame {t['init_frame']}; with deterministic mapping: median "
+               f"{d['median_ms']:.1f} ms, p95 {d['p95_ms']:.1f} ms, ATE {d['ate_rmse_m'] * 1e3:.1f} mm")
     if "pycolmap" in result:
         c = result["pycolmap"]
         summary += f"; pycolmap: {c.get('total_s', 0):.1f} s total, ATE {c.get('ate_rmse_m', float('nan')) * 1e3:.1f} mm"

@@ -14,7 +14,7 @@ from slamscale.errors import InvalidInputError
 class KltConfig:
     """Lucas-Kanade parameters."""
 
-    window_px: int = 21
+    window_px: int = 15
     max_level: int = 3
     max_iterations: int = 30
     epsilon: float = 0.01
@@ -23,7 +23,7 @@ class KltConfig:
     # which tracks get the forward-backward check: "all", or "candidates" (tracks that are not map points yet:
     # map points are checked by PnP RANSAC and the tracker's inlier statistics, and skipping the backward pass for
     # them halves the tracking cost)
-    backward_check: str = "all"
+    backward_check: str = "candidates"
 
     def __post_init__(self) -> None:
         if int(self.window_px) < 3 or int(self.max_level) < 0:
