@@ -140,7 +140,8 @@ class BatchMapperConfig:
     global_every_n_keyframes: a whole-graph solve after this many new keyframes (0: only on finish / first DFF)."""
 
     mapper: MapperConfig = field(default_factory=MapperConfig)
-    max_iterations: int = 100
+    max_iterations: int = 100  # the whole-graph solves on finish and when the map first turns metric
+    periodic_max_iterations: int = 20  # the periodic whole-graph solves (warm-started: a few iterations suffice)
     local_max_iterations: int = 15
     relative_error_tol: float = 1e-9
     absolute_error_tol: float = 1e-12
@@ -706,9 +707,10 @@ class BatchMapper(_MapperBase):
         if len(self._keyframe_order) >= 2:
             cfg = self._batch_cfg
             every = int(cfg.global_every_n_keyframes)
-            if (self._need_global or int(cfg.local_window) == 0 or (every and self._since_global >= every)
-                    or len(self._keyframe_order) <= int(cfg.local_window) + 2):
+            if self._need_global or int(cfg.local_window) == 0 or len(self._keyframe_order) <= int(cfg.local_window) + 2:
                 self._solve_global()
+            elif every and self._since_global >= every:
+                self._solve_global(cfg.periodic_max_iterations)
             else:
                 self._solve_local()
         self._update_time_s = time.perf_counter() - start
@@ -746,13 +748,13 @@ class BatchMapper(_MapperBase):
             self._estimate.update(result)
             return
 
-    def _solve_global(self) -> None:
+    def _solve_global(self, max_iterations: int | None = None) -> None:
         def build():
             graph = gtsam.NonlinearFactorGraph()
             for f in self._gauge_factors() + self._live_factors():
                 graph.add(f)
             return graph, self._estimate
-        self._optimise(build, self._batch_cfg.max_iterations)
+        self._optimise(build, self._batch_cfg.max_iterations if max_iterations is None else max_iterations)
         self._solved_metric = self.is_metric
         self._need_global = False
         self._since_global = 0

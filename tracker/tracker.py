@@ -34,7 +34,7 @@ from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
-from tracker.keyframes import KeyframeConfig, decide_keyframe
+from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -67,9 +67,10 @@ class FrameStatus(Enum):
 class TrackingConfig:
     """State-machine thresholds.
 
-    max_keyframes_in_flight: keyframes sent to the mapper and not yet taken in, above which the keyframe policy
-    waits (PTAM: no new keyframe while the map maker's queue is full); a requested keyframe (a DFF reading) and a
-    tracking emergency (fewer than ``min_map_points`` x 2 points tracked) do not wait."""
+    max_keyframes_in_flight: keyframes sent to the mapper and not yet taken in, above which a keyframe the policy
+    only wants for baseline (parallax, interval) waits (PTAM: no new keyframe while the map maker's queue is full);
+    a keyframe for too few tracked points, a requested one (a DFF reading) and a tracking emergency do not wait:
+    the tracker's new points come from the mapper, and a slow mapper takes queued keyframes in one batch."""
 
     min_map_points: int = 30  # tracked map-point inliers below which the frame is LOST
     max_init_frames: int = 30  # the initialisation reference is replaced after this many frames
@@ -475,7 +476,8 @@ class Tracker:
         decision = decide_keyframe(est.n_inliers, self._n_at_kf, float(np.median(par)), ts - self._kf_ts,
                                    self._frame_index - self._kf_frame, self.config.keyframes)
         create = decision.create
-        if create and len(self._sent_keyframes) >= tcfg.max_keyframes_in_flight \
+        if create and decision.reason in (KeyframeReason.PARALLAX, KeyframeReason.INTERVAL) \
+                and len(self._sent_keyframes) >= tcfg.max_keyframes_in_flight \
                 and est.n_inliers >= 2 * tcfg.min_map_points:
             create = False  # the mapper is busy: wait for it (PTAM), unless tracking is about to fail
             self._n_deferred += 1
