@@ -120,6 +120,7 @@ class FocusedPlaneSelection:
     depths_map: tuple[float, ...] = ()  # depths of observation.point_ids, same order
     median_depth_map: float = math.nan
     excluded: Mapping[int, ExclusionReason] = field(default_factory=dict)
+    excluded_depths_map: tuple[float, ...] = ()  # depths of the points in the ROI but off the focused plane
 
     @property
     def ok(self) -> bool:
@@ -228,4 +229,5 @@ def select_focused_points(
     return FocusedPlaneSelection(
         FocusedPlaneStatus.OK, f"{keep.size} point(s) on the focused plane", observation=obs,
         depths_map=tuple(float(z) for z in pc[keep, 2]), median_depth_map=keep_median, excluded=excluded,
+        excluded_depths_map=tuple(float(z) for z in pc[cand[~consistent], 2]),
     )

@@ -34,7 +34,7 @@ from slamscale.camera_api import FocusReading
 from slamscale.dff import DffObservation, DffSource, DffStatus
 from slamscale.focus_events import (AfLockDetector, FocusLockEvent, LockObservationConfig, fine_run_indices,
                                     observation_from_lock_event)
-from slamscale.focused_plane import DffMetricObservation, select_focused_points
+from slamscale.focused_plane import DffMetricObservation, ExclusionReason, select_focused_points
 from slamscale.geometry import transform_points
 from slamscale.lens import ThinLens
 
@@ -218,5 +218,30 @@ def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.
                                 scale_tolerance=scale_tolerance)
     if sel.observation is None:
         return DffAttachment(reading.rejected(f"{sel.status.value}: {sel.reason}"), None)
-    used = replace(reading, status=DffReadingStatus.USED, n_points=len(sel.observation.point_ids))
-    return DffAttachment(used, sel.observation)
+    metric_obs = sel.observation
+    blend_sigma = mixed_depth_sigma_mm(sel, obs.distance_mm)
+    if blend_sigma > 0:
+        sigma = math.hypot(obs.sigma_mm, blend_sigma)
+        metric_obs = replace(metric_obs, sigma_mm=sigma)
+        reading = replace(reading, observation=replace(obs, sigma_mm=sigma),
+                          how=f"{reading.how}; sigma widened to {sigma:.1f} mm: content at other depths in the AF "
+                              f"window ({100 * blend_sigma / obs.distance_mm:.1f} %)")
+    used = replace(reading, status=DffReadingStatus.USED, n_points=len(metric_obs.point_ids))
+    return DffAttachment(used, metric_obs)
+
+
+def mixed_depth_sigma_mm(selection, distance_mm: float) -> float:
+    """The sigma (mm) a reading gets from the AF window's content at other depths than its focused plane.
+
+    The figure of merit of a window holding a fraction f of content at another depth is a blend of two focus curves,
+    whose peak lies between the two planes, shifted from the focused plane by up to f x their separation: with the
+    separation d (the other content's median depth, in the focused plane's unit, against u) the shift is taken as
+    uniform on +-f d, i.e. sigma = f d / sqrt(3). 0 when every map point in the window is on the plane."""
+    excluded = [pid for pid, why in selection.excluded.items() if why is ExclusionReason.DEPTH_INCONSISTENT]
+    kept = len(selection.depths_map)
+    if not excluded or not kept:
+        return 0.0
+    depths = selection.excluded_depths_map
+    f = len(depths) / (len(depths) + kept)
+    other_mm = float(np.median(depths)) / float(np.median(selection.depths_map)) * distance_mm
+    return f * abs(other_mm - distance_mm) / math.sqrt(3.0)

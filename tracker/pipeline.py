@@ -156,7 +156,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
 
     calibration: the lens-position model for the sequence's focus readings (default: the one the sequence's
     ``focus_setup`` records); lens: the thin lens (default: the sequence's LensInfo); coc_mm: circle of confusion
-    for the depth of field (default: two pixels of the recorded image's pitch). A frame that cannot be read is
+    for the depth of field (default: the focus setup's, else two pixels of the recorded image's pitch). A frame that cannot be read is
     skipped (listed in ``skipped_frames``); the run always finishes.
     """
     t_start = time.perf_counter()
@@ -167,9 +167,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     info = sequence.lens
     if lens is None and info is not None:
         lens = ThinLens(info.focal_length_mm, info.f_number)
+    setup = sequence.focus_setup
+    if coc_mm is None:
+        coc_mm = setup.coc_mm
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
-    setup = sequence.focus_setup
     synth = config.synthetic_focus
     notes: list[str] = []
     locks = None

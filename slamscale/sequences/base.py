@@ -73,6 +73,9 @@ class FocusSetup:
     calibration level (CALIBRATED or APPROXIMATE); :meth:`position_sigma_for` then gives the reading's sigma by the
     one policy of :func:`slamscale.camera_api.dioptre_sigma_for_level`, which depends on the reading (a fraction of
     it, with a floor), so it cannot be a single ``calibration_sigma``. None for every other recording.
+    coc_mm: the circle of confusion of the focus measurement in mm (two pixels of the sensor at the resolution the
+    autofocus measures at: its native pitch, not the recorded video's), which decides the depth of field of a
+    reading; None: two pixels of the recorded frames (a wider, more permissive depth of field).
     """
 
     calibration: LensPositionModel | None = None
@@ -81,6 +84,7 @@ class FocusSetup:
     af_roi: Roi | None = None
     no_calibration_reason: str = "the recording has no focus readings"
     calibration_level: CalibrationLevel | None = None
+    coc_mm: float | None = None
 
     def __post_init__(self) -> None:
         if self.calibration is not None and not isinstance(self.calibration, LensPositionModel):
@@ -93,6 +97,9 @@ class FocusSetup:
         if self.compensation is not None and not isinstance(self.compensation, ActuatorCompensation):
             raise InvalidInputError("FocusSetup.compensation must be an ActuatorCompensation, got "
                                     f"{type(self.compensation).__name__}")
+        if self.coc_mm is not None and (isinstance(self.coc_mm, bool) or not isinstance(self.coc_mm, (int, float))
+                                        or not 0 < self.coc_mm < float("inf")):
+            raise InvalidInputError(f"FocusSetup.coc_mm must be a finite number > 0, got {self.coc_mm!r}")
         if self.af_roi is not None and not isinstance(self.af_roi, Roi):
             raise InvalidInputError(f"FocusSetup.af_roi must be a slamscale.focus.Roi, got {type(self.af_roi).__name__}")
         if self.calibration_level is not None:

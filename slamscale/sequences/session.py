@@ -55,7 +55,8 @@ PITCH_COLUMN = "pitch_deg"  # optional last column: optical-axis elevation from 
 _OPTIONAL_COLUMNS = (FOM_COLUMN, PITCH_COLUMN)  # in this order, each present or not
 _CAMERA_KEYS = {"width_px", "height_px", "fx_px", "fy_px", "cx_px", "cy_px", "distortion"}
 _SESSION_KEYS = {"format", "version", "name", "frame_count", "camera", "lens", "focus", "depth_scale", "video"}
-_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration", "focus_calibration_sigma", "actuator_compensation"}
+_OPTIONAL_SESSION_KEYS = {"af_roi", "focus_calibration", "focus_calibration_sigma", "actuator_compensation",
+                          "focus_coc_mm"}
 _FOCUS_UNITS = {"none": None, **{u.value: u for u in FocusUnit}}
 
 
@@ -84,8 +85,10 @@ class SessionWriter:
                  depth_scale: float = 5000.0, *, name: str | None = None, af_roi: Roi | None = None,
                  focus_calibration: LensPositionModel | None = None,
                  focus_calibration_sigma: float | None = None,
-                 actuator_compensation: ActuatorCompensation | None = None) -> None:
+                 actuator_compensation: ActuatorCompensation | None = None,
+                 focus_coc_mm: float | None = None) -> None:
         self.out_dir = Path(out_dir)
+        self.focus_coc_mm = None if focus_coc_mm is None else positive_float("focus_coc_mm", focus_coc_mm)
         if os.path.lexists(self.out_dir):
             raise InvalidInputError(f"session folder {self.out_dir} already exists; choose a new path or remove it")
         if focus_unit not in _FOCUS_UNITS:
@@ -239,6 +242,8 @@ class SessionWriter:
                 meta["focus_calibration_sigma"] = self.focus_calibration_sigma
             if self.actuator_compensation is not None:
                 meta["actuator_compensation"] = self.actuator_compensation.to_dict()
+            if self.focus_coc_mm is not None:
+                meta["focus_coc_mm"] = self.focus_coc_mm
             write_json_atomic(self._tmp / "session.json", meta)
             self._slot.commit_folder()
         except BaseException:
@@ -246,6 +251,15 @@ class SessionWriter:
             raise
         self._closed = True
         self._slot.release()
+
+
+def _optional_positive(value: Any, name: str, path: Path) -> float | None:
+    if value is None:
+        return None
+    try:
+        return positive_float(name, value)
+    except InvalidInputError as exc:
+        raise DataFormatError(str(exc), path) from None
 
 
 class SessionSequence(Sequence):
@@ -282,6 +296,7 @@ class SessionSequence(Sequence):
                                                             meta_path),
             compensation=parse_actuator_compensation(meta.get("actuator_compensation"), calibration, meta_path),
             af_roi=parse_af_roi(meta.get("af_roi"), self.camera, meta_path),
+            coc_mm=_optional_positive(meta.get("focus_coc_mm"), "focus_coc_mm", meta_path),
             no_calibration_reason="session.json records no focus_calibration")
         self._video = None
         if meta["video"] is not None:

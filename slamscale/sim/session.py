@@ -307,7 +307,7 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     try:
         with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi,
                            focus_calibration=calibration, focus_calibration_sigma=calibration_sigma,
-                           actuator_compensation=compensation) as writer:
+                           actuator_compensation=compensation, focus_coc_mm=cam_module.coc_mm) as writer:
             rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
                             af_pitch_mm, bar, np.random.default_rng([int(seed), 0x1A0]))
             need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
