@@ -49,8 +49,7 @@ def test_initialises_early_and_tracks_every_later_frame(run):
     assert all(r.n_inliers >= 30 for r in later)
     assert sum(r.keyframe_created for r in results) >= 3
     ts, poses = tracker.trajectory()
-    # plus the reference frame and the frames between it and the initialisation, placed by PnP afterwards
-    assert len(later) + 1 < len(ts) <= len(results)
+    assert len(ts) == len(later) + 1  # plus the reference frame
     assert np.all(np.diff(ts) > 0)
     np.testing.assert_allclose(poses[:, 3], np.tile([0, 0, 0, 1.0], (len(ts), 1)))
 

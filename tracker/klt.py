@@ -24,6 +24,9 @@ class KltConfig:
     # map points are checked by PnP RANSAC and the tracker's inlier statistics, and skipping the backward pass for
     # them halves the tracking cost)
     backward_check: str = "candidates"
+    # the initialisation follows its tracks over tens of frames from the reference frame: a larger window there
+    # keeps them alive through compression artefacts and blur (15 px lost the init of an MPEG-4 export for 50 frames)
+    init_window_px: int = 21
 
     def __post_init__(self) -> None:
         if int(self.window_px) < 3 or int(self.max_level) < 0:
