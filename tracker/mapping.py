@@ -269,6 +269,8 @@ class _MapperBase:
         self._removed_points: list[int] = []  # dropped by a recovery, not yet reported
         self._n_recoveries = 0
         self._recoveries_this_solve = 0
+        self._scanned_this_solve = False
+        self._constrained_this_solve: set[int] = set()
         self._point_kfs: dict[int, list[int]] = {}  # point -> keyframes with a factor on it
         self._frozen = gtsam.Values()  # frozen variables that left the optimiser (their last estimate)
         self._frozen_kfs: set[int] = set()
@@ -635,8 +637,11 @@ class _MapperBase:
 
     # ---- recovery ---------------------------------------------------------------------------------------------
     def _recover(self, exc: BaseException, values: gtsam.Values) -> gtsam.Values:
-        """Remove (point) or constrain (pose) the variable ``exc`` names; returns ``values`` without a removed point.
-        Raises MappingError when the error is not a degenerate system or recoveries are exhausted."""
+        """Remove (point) or constrain (pose) the variable ``exc`` names; returns ``values`` without the removed
+        points. The first point removed in an update also removes every other point the graph cannot determine
+        (``_weak_points``), so that one rebuild mends what would otherwise take one failed update each. A pose named
+        again after its weak prior is held by a tight one. Raises MappingError when the error is not a degenerate
+        system or recoveries are exhausted."""
         bad = degenerate_variable(exc)
         if bad is None:
             raise exc
@@ -647,19 +652,57 @@ class _MapperBase:
                                f"update: {str(exc).splitlines()[0]} {bad[0]}{bad[1]}") from None
         kind, ident = bad
         if kind == "l" and ident in self._points_in_graph:
-            logger.warning("indeterminate system near point %d: removing it from the graph", ident)
-            self._remove_point(ident)
+            doomed = {ident}
+            if not self._scanned_this_solve:
+                self._scanned_this_solve = True
+                doomed.update(self._weak_points(values))
+            logger.warning("indeterminate system near point %d: removing it%s from the graph", ident,
+                           f" and {len(doomed) - 1} other undetermined points" if len(doomed) > 1 else "")
+            for pid in doomed:
+                self._remove_point(pid)
+            keys = {point_key(p) for p in doomed}
             out = gtsam.Values()
             for key in values.keys():
-                if key != point_key(ident):
+                if key not in keys:
                     out.insert(key, values.atPose3(key) if gtsam.Symbol(key).chr() == _X else values.atPoint3(key))
             return out
         if kind == "x" and values.exists(pose_key(ident)):
-            logger.warning("indeterminate system near keyframe %d: constraining its pose with a weak prior", ident)
-            noise = gtsam.noiseModel.Isotropic.Sigma(6, self._cfg.recovery_pose_sigma)
+            again = ident in self._constrained_this_solve
+            self._constrained_this_solve.add(ident)
+            sigma = self._cfg.fixed_pose_sigma if again else self._cfg.recovery_pose_sigma
+            logger.warning("indeterminate system near keyframe %d: holding its pose with a %s prior", ident,
+                           "tight" if again else "weak")
+            noise = gtsam.noiseModel.Isotropic.Sigma(6, sigma)
             self._keep(gtsam.PriorFactorPose3(pose_key(ident), values.atPose3(pose_key(ident)), noise), ident, ())
             return values
         raise MappingError(f"indeterminate system near a variable that is not in the graph: {exc}") from None
+
+    def _new_solve(self) -> None:
+        self._recoveries_this_solve = 0
+        self._scanned_this_solve = False
+        self._constrained_this_solve = set()
+
+    def _weak_points(self, values: gtsam.Values, min_parallax_deg: float = 0.1) -> list[int]:
+        """Points of the graph it cannot determine: seen by fewer than two keyframes, or whose viewing rays meet at
+        less than ``min_parallax_deg`` (a point at the depth the rays leave free)."""
+        out = []
+        cos_limit = math.cos(math.radians(min_parallax_deg))
+        for pid in self._points_in_graph:
+            kfs = sorted(set(self._point_kfs.get(pid, ())))
+            if len(kfs) < 2:
+                out.append(pid)
+                continue
+            if not values.exists(point_key(pid)):
+                continue
+            X = np.asarray(values.atPoint3(point_key(pid)))
+            rays = np.array([X - values.atPose3(pose_key(k)).translation() for k in kfs if values.exists(pose_key(k))])
+            if len(rays) < 2:
+                out.append(pid)
+                continue
+            rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-300)
+            if float(np.min(rays @ rays.T)) > cos_limit:
+                out.append(pid)
+        return out
 
     def _remove_point(self, pid: int) -> None:
         """Drop a point and its factors; a DFF factor over it is rebuilt over its other points."""
@@ -702,7 +745,7 @@ class BatchMapper(_MapperBase):
 
     def solve(self) -> None:
         start = time.perf_counter()
-        self._recoveries_this_solve = 0
+        self._new_solve()
         self._freeze_old()
         if len(self._keyframe_order) >= 2:
             cfg = self._batch_cfg
@@ -718,7 +761,7 @@ class BatchMapper(_MapperBase):
     def optimize(self) -> MappingState:
         """A whole-graph solve now (warm-started); ``update_time_s`` is its duration."""
         start = time.perf_counter()
-        self._recoveries_this_solve = 0
+        self._new_solve()
         if len(self._keyframe_order) >= 2:
             self._solve_global()
         self._update_time_s = time.perf_counter() - start
@@ -821,7 +864,7 @@ class IncrementalMapper(_MapperBase):
 
     def solve(self) -> None:
         start = time.perf_counter()
-        self._recoveries_this_solve = 0
+        self._new_solve()
         if len(self._keyframe_order) < 2 or (self._pending_values.size() == 0 and self._in_isam == len(self._factors)):
             self._update_time_s = time.perf_counter() - start
             return
