@@ -4,9 +4,12 @@ A point is on the focused plane when its projection falls inside the autofocus R
 depth lies in the depth of field. On a map whose scale is still unknown the test is relative: with u the DFF distance
 and (near, far) the depth of field, a point of depth z (map units) is kept when near/u <= z / median(z) <= far/u, so
 the ROI's median point is taken to be on the focused plane. Once the map is metric (``metres_per_map_unit`` given)
-the test is absolute: z * metres_per_map_unit within (near, far), widened by ``scale_tolerance`` for the map's own
-scale error, so a lens that focused on the background behind a nearer object in the ROI is tied to the background
-points, not to the ROI's median (which would give those nearer points the background's distance).
+the map's scale says which depth cluster of the ROI the lens focused on: the points whose metric depth is within
+``scale_tolerance`` (relative, default 25 %: what the map's scale may still be off by) of u; the relative test is
+then made about their median. So a lens that focused on the background behind a nearer object in the ROI is tied
+to the background points, not to the ROI's median (which would give those nearer points the background's
+distance), and the reading can still correct the map's scale by up to that tolerance instead of only confirming
+it (a test of absolute depths against the depth of field would keep only points that agree with the current map).
 
 The result carries a ``DffMetricObservation`` (the input of ``slamscale.factors`` and of the mappers) and, for
 each excluded point, why it was excluded.
@@ -156,14 +159,14 @@ def select_focused_points(
     depth_of_field_mm: tuple[float, float],
     min_points: int = 2,
     metres_per_map_unit: float | None = None,
-    scale_tolerance: float = 0.05,
+    scale_tolerance: float = 0.25,
 ) -> FocusedPlaneSelection:
     """Select the map points on the focused plane of one keyframe.
 
     cam_from_world: (4, 4) float64; points_world: point_id -> (3,) in map units; roi_px: (x, y, w, h) in undistorted
     pixels of ``camera``; depth_of_field_mm: (near, far) from ``slamscale.lens.ThinLens.depth_of_field_mm``;
-    metres_per_map_unit: the map's scale when it is known (a metric map: 1.0), for the absolute depth test (module
-    docstring); scale_tolerance: the relative scale error of such a map allowed for by widening the depth of field.
+    metres_per_map_unit: the map's scale when it is known (a metric map: 1.0), to choose the ROI's depth cluster
+    (module docstring); scale_tolerance: the relative scale error of such a map allowed for in that choice.
     A reading at or beyond the hyperfocal distance (far = inf) comes back with status BEYOND_HYPERFOCAL.
     """
     t = finite_array("cam_from_world", cam_from_world, (4, 4))
@@ -203,14 +206,17 @@ def select_focused_points(
         return FocusedPlaneSelection(
             FocusedPlaneStatus.NO_POINTS_IN_ROI, f"no map point projects into the ROI {(x0, y0, w, h)}", excluded=excluded
         )
-    if metres_per_map_unit is None:
-        median = float(np.median(pc[cand, 2]))
-        ratio = pc[cand, 2] / median
-        consistent = (ratio >= near / u) & (ratio <= far / u)
-    else:
+    z = pc[cand, 2]
+    reference = z
+    if metres_per_map_unit is not None:
         tol = positive_float("scale_tolerance", scale_tolerance)
-        z_mm = pc[cand, 2] * positive_float("metres_per_map_unit", metres_per_map_unit) * 1000.0
-        consistent = (z_mm >= near * (1.0 - tol)) & (z_mm <= far * (1.0 + tol))
+        z_mm = z * positive_float("metres_per_map_unit", metres_per_map_unit) * 1000.0
+        reference = z[(z_mm >= u / (1.0 + tol)) & (z_mm <= u * (1.0 + tol))]
+    if reference.size == 0:
+        consistent = np.zeros(len(z), dtype=bool)
+    else:
+        ratio = z / float(np.median(reference))
+        consistent = (ratio >= near / u) & (ratio <= far / u)
     for i in cand[~consistent]:
         excluded[ids[i]] = ExclusionReason.DEPTH_INCONSISTENT
     keep = cand[consistent]

@@ -193,7 +193,7 @@ def depth_of_field_for(distance_mm: float, lens: ThinLens | None, coc_mm: float)
 def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.ndarray, point_ids: Sequence[int],
                    points_world: np.ndarray, camera: PinholeCamera, roi_px, lens: ThinLens | None, coc_mm: float,
                    min_points: int = 3, hunt_cam_from_world: Sequence[np.ndarray] | None = None,
-                   map_is_metric: bool = False, scale_tolerance: float = 0.05) -> DffAttachment:
+                   map_is_metric: bool = False, scale_tolerance: float = 0.25) -> DffAttachment:
     """Tie a PENDING reading to keyframe ``keyframe_id``: motion correction, then the focused-plane selection among
     the ``point_ids`` / ``points_world`` (N, 3) the keyframe sees (by absolute depth once ``map_is_metric``: the map
     is in metres, its scale good to ``scale_tolerance``; :func:`slamscale.focused_plane.select_focused_points`).

@@ -145,6 +145,10 @@ def test_on_a_metric_map_the_plane_is_found_by_absolute_depth():
     assert relative.ok and set(relative.observation.point_ids) == set(range(40))  # the median's plane
     absolute = select_focused_points(**kw, metres_per_map_unit=1.0)
     assert absolute.ok and set(absolute.observation.point_ids) == set(range(40, 60))
-    # a map whose scale is 20 % off has no points in the widened depth of field: nothing to tie the reading to
-    off = select_focused_points(**kw, metres_per_map_unit=0.8)
-    assert not off.ok and off.status is FocusedPlaneStatus.TOO_FEW_POINTS
+    # a map whose scale is 15 % off still ties the reading to the background, by its own depths: the reading can
+    # then correct the map's scale (it is not limited to confirming it)
+    off = select_focused_points(**kw, metres_per_map_unit=0.85)
+    assert off.ok and set(off.observation.point_ids) == set(range(40, 60))
+    # a map off by a factor 2 has nothing near the reading: nothing to tie it to
+    far_off = select_focused_points(**kw, metres_per_map_unit=0.5)
+    assert not far_off.ok and far_off.status is FocusedPlaneStatus.TOO_FEW_POINTS

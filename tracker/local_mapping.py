@@ -98,7 +98,7 @@ class DffContext:
     lens: ThinLens | None = None
     coc_mm: float = 0.005
     min_points: int = 3
-    scale_tolerance: float = 0.05  # a metric map's scale error allowed for when its points are tied to a reading
+    scale_tolerance: float = 0.25  # a metric map's scale error allowed for when its points are tied to a reading
 
 
 def _grid_pick(px: np.ndarray, n_keep: int, width: int, height: int, cols: int, rows: int) -> np.ndarray:
