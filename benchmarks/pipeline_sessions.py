@@ -24,7 +24,7 @@ import numpy as np
 from slamscale.batch import run_tasks
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
-from slamscale.sim.session import simulate_session
+from slamscale.session_sim import simulate_session
 from tracker.pipeline import PipelineConfig, run_pipeline
 from slamscale.online_dff import DffReadingStatus
 from tracker.local_mapping import BackendKind

@@ -35,7 +35,9 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.evaluation import scale_drift
+from slamscale.focus import Roi
 from slamscale.focused_plane import select_focused_points
+from slamscale.geometry import invert_rigid, transform_points
 from slamscale.batch import run_tasks
 from slamscale.io_utils import write_json_atomic
 from slamscale.sim.cameras import nokia_n900
@@ -107,10 +109,6 @@ def session_trajectory(cfg: SessionConfig, fps: float = 30.0) -> Trajectory:
     return resample(both, fps, cfg.duration_s, cfg.start_s)
 
 
-def _centre(cam_from_world: np.ndarray) -> np.ndarray:
-    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
-
-
 class _TrackingLost(Exception):
     """The simulated tracker has too few map points in view (a real tracker would relocalise)."""
 
@@ -176,7 +174,7 @@ class _FrontEnd:
             xyz = (hom[:3] / hom[3]).T
             worst = np.zeros(len(ids))
             for pose, x in ((poses[j], x1), (pose_k, x2)):
-                pc = xyz @ pose[:3, :3].T + pose[:3, 3]
+                pc = transform_points(pose, xyz)
                 with np.errstate(divide="ignore", invalid="ignore"):
                     px = (pc @ self.k_mat.T)[:, :2] / pc[:, 2:3]
                     err = np.where(pc[:, 2] > 0, np.linalg.norm(px - x.T, axis=1), np.inf)
@@ -219,17 +217,17 @@ def _local_scale_error(session: ExploringSession, k: int, cam_from_world: np.nda
     ids = [i for i in session.observations[k] if i in points]
     if len(ids) < 6:
         return math.nan
-    z = (np.array([points[i] for i in ids]) @ cam_from_world[:3, :3].T + cam_from_world[:3, 3])[:, 2]
+    z = transform_points(cam_from_world, np.array([points[i] for i in ids]))[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = session.depths_in(k, ids) / z
     return float(np.median(ratio[z > 0])) - 1.0 if np.any(z > 0) else math.nan
 
 
-def _af_target_mm(session: ExploringSession, k: int, roi: tuple[float, float, float, float]) -> float:
+def _af_target_mm(session: ExploringSession, k: int, roi: Roi) -> float:
     """What a contrast autofocus locks on (mm): the median true depth of the texture (landmarks) in the ROI,
     table and clutter alike (NaN with fewer than 3 in the ROI)."""
     obs = session.observations[k]
-    ids = [i for i, (x, y) in obs.items() if roi[0] <= x <= roi[0] + roi[2] and roi[1] <= y <= roi[1] + roi[3]]
+    ids = [i for i, inside in zip(obs, roi.contains(np.array(list(obs.values())).reshape(-1, 2))) if inside]
     return 1000.0 * float(np.median(session.depths_in(k, ids))) if len(ids) >= 3 else math.nan
 
 
@@ -241,9 +239,10 @@ def _dff_reading_mm(u_true_mm: float, sigma_ticks: float, rng: np.random.Generat
     return u_mm, u_mm * u_mm / 1000.0 * act.gain_dioptres_per_unit * sigma_ticks
 
 
-def _roi(cfg: SessionConfig, cam: PinholeCamera) -> tuple[float, float, float, float]:
-    w = cfg.roi_fraction * cam.width_px
-    return ((cam.width_px - w) / 2, (cam.height_px - w) / 2, w, w)
+def _roi(cfg: SessionConfig, cam: PinholeCamera) -> Roi:
+    """The square AF window, ``roi_fraction`` of the image width, centred."""
+    w = int(round(cfg.roi_fraction * cam.width_px))
+    return Roi((cam.width_px - w) // 2, (cam.height_px - w) // 2, w, w)
 
 
 def _run_online(cfg: SessionConfig, session: ExploringSession, dff_mode: str, times_s: np.ndarray
@@ -355,8 +354,8 @@ def _finish(cfg: SessionConfig, session: ExploringSession, mapper_name: str, dff
     slope = float(np.polyfit(distance_m[ks[good]], 100 * err[good], 1)[0]) if good.sum() >= 3 else math.nan
     init_k = int(ks[0]) if ks.size else None
     k2 = [e for k, e in curve if times_s[k] - times_s[init_k] >= 2.0 - 1e-9] if init_k is not None else []
-    gt = Trajectory.from_matrices(times_s[used], np.linalg.inv(session.cam_from_world[used]))
-    est = Trajectory.from_matrices(times_s[used], np.linalg.inv(np.array([poses[k] for k in used])))
+    gt = Trajectory.from_matrices(times_s[used], invert_rigid(session.cam_from_world[used]))
+    est = Trajectory.from_matrices(times_s[used], invert_rigid(np.array([poses[k] for k in used])))
     drift = scale_drift(gt, est, window=0.3)
     update_times = partial.pop("update_times")
     return dict(

@@ -25,7 +25,7 @@ from slamscale.sim.scene import build_scene
 from slamscale.sim.scene_render import (
     RenderConfig, add_sensor_noise, apply_layered_defocus, blur_diameter_px, render_view,
 )
-from slamscale.sim.session import module_camera
+from slamscale.session_sim import module_camera
 from slamscale.sim.trajectories import orbit_trajectory
 
 RESULTS = Path(__file__).resolve().parent / "results" / "sim_render_speed.json"
@@ -42,7 +42,7 @@ def _whole_session(frames: int) -> dict:
     (before the first frame) and PNG writing, for ``frames`` frames of an orbit."""
     import tempfile
 
-    from slamscale.sim.session import simulate_session
+    from slamscale.session_sim import simulate_session
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()

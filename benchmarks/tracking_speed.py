@@ -19,6 +19,8 @@ import numpy as np
 
 from slamscale.io_utils import write_json_atomic
 from slamscale.evaluation import align, matched
+from slamscale.focus import Roi
+from slamscale.geometry import invert_rigid
 from slamscale.sequences import read_tum_rgbd
 from slamscale.trajectory import Trajectory
 from tracker.local_mapping import DffContext, LocalMappingConfig
@@ -40,7 +42,7 @@ def load_frames(folder: Path):
 
 def ate_sim3(gt: Trajectory, timestamps_s, cam_from_world) -> tuple[float, float, int]:
     """(ATE RMSE in metres after Sim(3) alignment, the scale, matched poses) within 10 ms."""
-    est = Trajectory.from_matrices(np.asarray(timestamps_s), np.linalg.inv(np.asarray(cam_from_world)))
+    est = Trajectory.from_matrices(np.asarray(timestamps_s), invert_rigid(np.asarray(cam_from_world)))
     gt_m, est_m = matched(gt, est, 0.01)
     a = align(gt_m, est_m, "sim3")
     err = a.apply(est_m).positions_m - gt_m.positions_m
@@ -54,7 +56,7 @@ def run_tracker(folder: Path, repeats: int, mode: MappingMode) -> dict:
     times, cpu, out = [], [], {}
     for rep in range(repeats):
         cv2.setRNGSeed(0)
-        spec = MappingSpec(cam, LocalMappingConfig(), DffContext(cam, (240.0, 180.0, 160.0, 120.0)))
+        spec = MappingSpec(cam, LocalMappingConfig(), DffContext(cam, Roi(240, 180, 160, 120)))
         tracker = Tracker(cam, mapping=open_mapping(mode, spec))
         results = []
         try:

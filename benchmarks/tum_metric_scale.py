@@ -1,8 +1,10 @@
 """Metric scale on the REAL TUM fr1/xyz frames with a DFF observation SYNTHESIZED from the real depth map.
 
-The frames, the tracker, the mapping and the ground truth are real; the focus reading is simulated: an AF lock of a
-calibrated N900 module (ideal actuator, published FCam dioptre map, Gaussian lock noise quantised to whole ticks) on
-the centre AF window's contrast-weighted real depth (what a contrast-detect AF focuses on). Repeated over seeds (lock noise draws), for both mappings.
+The frames, the tracker, the mapping and the ground truth are real; the focus reading is simulated
+(slamscale.sim.synthetic_focus): an AF hunt and lock of a calibrated N900 module (ideal actuator, published FCam
+dioptre map, Gaussian lock noise) on the centre AF window's contrast-weighted real depth (what a contrast-detect AF
+focuses on), DFF from the AF-lock position with the noise as its sigma. Repeated over seeds (lock noise draws), for
+both mappings.
 
     python -m benchmarks.tum_metric_scale          # writes benchmarks/results/tum_metric_scale.json
 """
@@ -16,8 +18,10 @@ from pathlib import Path
 import numpy as np
 
 from slamscale.sequences import read_tum_rgbd
-from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from slamscale.focus_events import DffMethod, LockObservationConfig
 from slamscale.online_dff import DffReadingStatus
+from slamscale.sim.synthetic_focus import SyntheticFocusConfig, with_synthetic_focus
+from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.local_mapping import BackendKind
 from tracker.mapping_worker import MappingMode
 from tracker.report import evaluate_result
@@ -39,13 +43,13 @@ def main(seeds: int = 20) -> dict:
         for seed in range(seeds):
             t0 = time.perf_counter()
             synth = SyntheticFocusConfig(enabled=True, seed=seed, lock_noise_units=noise)
-            config = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=synth)
-            result = run_pipeline(seq, config.with_backend(BackendKind(mapping)))
+            dff = LockObservationConfig(method=DffMethod.AF_LOCK, lock_position_sigma=noise)
+            config = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=synth, dff=dff)
+            focused = with_synthetic_focus(seq, synth)
+            result = run_pipeline(focused, config.with_backend(BackendKind(mapping)))
             ev = evaluate_result(result, seq.groundtruth)
             used = [u for u in result.dff if u.status is DffReadingStatus.USED]
-            true_mm = None
-            if used and "ROI depth " in used[0].how:
-                true_mm = float(used[0].how.split("ROI depth ")[1].split(" mm")[0])
+            true_mm = focused.lock.true_distance_mm
             dff_mm = used[0].observation.distance_mm if used else None
             rows.append({
                 "reading": reading, "mapping": mapping, "seed": seed, "metric": result.is_metric,

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from slamscale._validate import finite_array, finite_float, positive_float, positive_int
+from slamscale.validate import finite_array, finite_float, positive_float, positive_int
 from slamscale.errors import InvalidInputError
 
 

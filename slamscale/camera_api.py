@@ -1,4 +1,4 @@
-"""Focus readings from real camera APIs as one type, and their conversion to a distance with an honest sigma.
+"""Focus readings from real camera APIs as one type, and the one policy for their sigma.
 
 Sources and what their numbers mean:
 
@@ -12,25 +12,27 @@ Sources and what their numbers mean:
 - libcamera: the ``LensPosition`` control is in dioptres, mapped to driver codes by the sensor's tuning file
   (``rpi.af`` map); we treat it as APPROXIMATE because the tuning maps are nominal, not per-unit calibrations.
 
-Android documents no numeric accuracy for either level. The default dioptre sigmas below are assumptions, stated
-as keyword arguments of :func:`reading_to_distance` so a caller with better knowledge can override them:
-CALIBRATED 3 % of the reading (at least 0.02 D), APPROXIMATE 10 % (at least 0.1 D).
+The sigma of a reading is decided in ONE place, :class:`SigmaPolicy` (documented there with its reasons); every
+default sigma of the library comes from it: :func:`slamscale.dff.observation_from_reading` (the one path from a
+reading to a distance, used by :mod:`slamscale.api`), :class:`slamscale.focus_events.LockObservationConfig` (the
+online DFF) and :meth:`slamscale.sequences.FocusSetup.position_sigma_for` (per-reading Camera2 sigmas). Android
+documents no numeric accuracy for either calibration level: the dioptre sigmas are assumptions, stated as fields a
+caller with better knowledge overrides.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from slamscale._validate import finite_float
-from slamscale.errors import CalibrationError, InvalidInputError
+from slamscale.validate import finite_float
+from slamscale.errors import InvalidInputError
 
-__all__ = [
-    "AfState", "CalibrationLevel", "FocusModel", "FocusReading", "FocusSource", "FocusUnit", "dioptre_sigma_for_level",
-    "reading_to_distance",
-]
+__all__ = ["AfState", "CalibrationLevel", "DEFAULT_SIGMA_POLICY", "FocusModel", "FocusReading", "FocusSource",
+           "FocusUnit", "SigmaPolicy"]
 
 
 class FocusUnit(enum.Enum):
@@ -63,7 +65,7 @@ class AfState(enum.Enum):
 
 
 class FocusModel(Protocol):
-    """What reading_to_distance needs of a calibration model (slamscale.calibration provides them)."""
+    """What a reading needs of a calibration model to become a distance (slamscale.calibration provides them)."""
 
     def object_distance_mm(self, position: float) -> float: ...
 
@@ -150,54 +152,71 @@ class FocusReading:
                 "source": self.source.value, "timestamp_s": self.timestamp_s, "af_state": self.af_state.value}
 
 
-def dioptre_sigma_for_level(level: CalibrationLevel, dioptres: float, *, calibrated_sigma_fraction: float = 0.03,
-                            calibrated_sigma_floor_d: float = 0.02, approximate_sigma_fraction: float = 0.10,
-                            approximate_sigma_floor_d: float = 0.1) -> float | None:
-    """The 1-sigma (dioptres) of a dioptre reading of ``dioptres`` at a Camera2 calibration ``level``: the one
-    policy of this module (see the module docstring), max(fraction * D, floor) per level; None for UNCALIBRATED
-    (no physical unit, so no dioptre sigma)."""
-    level = _enum(CalibrationLevel, level, "calibration level")
-    d = finite_float("dioptres", dioptres)
-    if level is CalibrationLevel.CALIBRATED:
-        return max(calibrated_sigma_fraction * d, calibrated_sigma_floor_d)
-    if level is CalibrationLevel.APPROXIMATE:
-        return max(approximate_sigma_fraction * d, approximate_sigma_floor_d)
-    return None
+@dataclass(frozen=True)
+class SigmaPolicy:
+    """The one sigma policy of a focus reading: its 1-sigma in the reading's own unit, before a calibration model
+    turns it into a distance (the model propagates it: ``distance_sigma_mm(position, position_sigma)``).
 
+    af_lock_position: an AF lock's lens position in lens-driver units (MOTOR_COUNT): how far a contrast hill climb
+        locks from the true focus. An assumption of 3 ticks, of the order of the quantisation of a best-sampled fine
+        step (the N900's fine step of 0.25 D is 8 ticks: 8 / sqrt(12) = 2.3 ticks) with some uncompensated
+        hysteresis; :func:`slamscale.dff.af_lock_position_sigma` computes it from a known fine step, hysteresis and
+        calibration residual instead.
+    calibration_position: the calibration model's own lens-position error in lens-driver units (its residual RMS,
+        the hysteresis and gravity sag it does not model), added in quadrature to every driver-unit reading: 2
+        ticks. A recording that knows its calibration's sigma (``FocusSetup.calibration_sigma``) replaces it.
+    normalized_position: AVFoundation's lensPosition (NORMALIZED, 0..1): 1 % of the travel, read through a model.
+    calibrated_fraction, calibrated_floor_d: Camera2 CALIBRATED dioptres: max(3 % of the reading, 0.02 D).
+    approximate_fraction, approximate_floor_d: APPROXIMATE dioptres (and libcamera's nominal tuning maps):
+        max(10 % of the reading, 0.1 D). UNCALIBRATED dioptres read through a model get the same relative rule.
 
-def reading_to_distance(reading: FocusReading, model: FocusModel | None = None, *,
-                        position_sigma: float | None = None,
-                        calibrated_sigma_fraction: float = 0.03, calibrated_sigma_floor_d: float = 0.02,
-                        approximate_sigma_fraction: float = 0.10, approximate_sigma_floor_d: float = 0.1,
-                        ) -> tuple[float, float]:
-    """Focus distance (mm, from the lens) and its 1-sigma (mm) for a reading.
-
-    With a ``model`` (anything with ``object_distance_mm(position)`` and ``distance_sigma_mm(position,
-    position_sigma)``), the model converts ``reading.value``; ``position_sigma`` defaults to 1 count for
-    MOTOR_COUNT, 0.01 for NORMALIZED and the level's dioptre sigma for DIOPTRES. Without a model, only CALIBRATED
-    or APPROXIMATE dioptres have a physical meaning: distance = 1000 / D and sigma_mm = 1000 * sigma_D / D^2, with
-    sigma_D = max(fraction * D, floor) per level. A reading at 0 D (infinity) gives (inf, inf). A unit-less reading
-    without a model raises CalibrationError.
+    A physical-dioptre reading (CALIBRATED / APPROXIMATE) is a distance as reported, not an AF lock in driver units:
+    neither ``af_lock_position`` nor ``calibration_position`` applies to it.
     """
-    d = reading.value
-    dioptre_sigma = None
-    if reading.unit is FocusUnit.DIOPTRES:
-        dioptre_sigma = dioptre_sigma_for_level(
-            reading.calibration_level, d, calibrated_sigma_fraction=calibrated_sigma_fraction,
-            calibrated_sigma_floor_d=calibrated_sigma_floor_d, approximate_sigma_fraction=approximate_sigma_fraction,
-            approximate_sigma_floor_d=approximate_sigma_floor_d)
-    if model is not None:
-        if position_sigma is None:
-            defaults = {FocusUnit.MOTOR_COUNT: 1.0, FocusUnit.NORMALIZED: 0.01}
-            position_sigma = defaults.get(reading.unit, dioptre_sigma)
-            if position_sigma is None:  # uncalibrated dioptres: a relative guess like APPROXIMATE
-                position_sigma = max(approximate_sigma_fraction * d, approximate_sigma_floor_d)
-        return float(model.object_distance_mm(d)), float(model.distance_sigma_mm(d, position_sigma))
-    if dioptre_sigma is None:
-        raise CalibrationError(
-            f"a {reading.unit.name} reading ({reading.calibration_level.name}, from {reading.source.name}) has no "
-            "physical unit: pass a calibration model (slamscale.calibration) fitted for this camera"
-        )
-    if d == 0.0:
-        return math.inf, math.inf
-    return 1000.0 / d, 1000.0 * dioptre_sigma / (d * d)
+
+    af_lock_position: float = 3.0
+    calibration_position: float = 2.0
+    normalized_position: float = 0.01
+    calibrated_fraction: float = 0.03
+    calibrated_floor_d: float = 0.02
+    approximate_fraction: float = 0.10
+    approximate_floor_d: float = 0.1
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value < 0:
+                raise InvalidInputError(f"SigmaPolicy.{f.name} must be a finite number >= 0, got {value!r}")
+
+    def dioptre_sigma(self, level: CalibrationLevel, dioptres: float) -> float | None:
+        """The 1-sigma (dioptres) of a dioptre reading of ``dioptres`` at a Camera2 calibration ``level``:
+        max(fraction * D, floor) per level; None for UNCALIBRATED (no physical unit, so no dioptre sigma)."""
+        level = _enum(CalibrationLevel, level, "calibration level")
+        d = finite_float("dioptres", dioptres)
+        if level is CalibrationLevel.CALIBRATED:
+            return max(self.calibrated_fraction * d, self.calibrated_floor_d)
+        if level is CalibrationLevel.APPROXIMATE:
+            return max(self.approximate_fraction * d, self.approximate_floor_d)
+        return None
+
+    @property
+    def driver_position(self) -> float:
+        """The sigma of an AF lock in driver units read through a calibration: hypot(af_lock, calibration)."""
+        return math.hypot(self.af_lock_position, self.calibration_position)
+
+    def position_sigma(self, reading: FocusReading) -> float:
+        """The 1-sigma of ``reading`` in its own unit: MOTOR_COUNT ``driver_position``; NORMALIZED
+        ``normalized_position``; DIOPTRES the level's dioptre sigma (UNCALIBRATED: the APPROXIMATE rule)."""
+        if reading.unit is FocusUnit.MOTOR_COUNT:
+            return self.driver_position
+        if reading.unit is FocusUnit.NORMALIZED:
+            return self.normalized_position
+        sigma = self.dioptre_sigma(reading.calibration_level, reading.value)
+        if sigma is None:  # uncalibrated dioptres, read through a model: a relative guess like APPROXIMATE
+            sigma = max(self.approximate_fraction * reading.value, self.approximate_floor_d)
+        return sigma
+
+
+#: the library's defaults (see :class:`SigmaPolicy`)
+DEFAULT_SIGMA_POLICY = SigmaPolicy()

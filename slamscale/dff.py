@@ -14,13 +14,15 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
-from slamscale._validate import finite_float, positive_float
-from slamscale.errors import OutOfRangeError
+from slamscale.calibration import LinearDioptreModel
+from slamscale.camera_api import DEFAULT_SIGMA_POLICY, FocusModel, FocusReading, SigmaPolicy
+from slamscale.errors import CalibrationError, InvalidInputError, OutOfRangeError
+from slamscale.focus import Roi, check_roi
 from slamscale.lens import Sensor, ThinLens
+from slamscale.validate import finite_float, positive_float
 
 if TYPE_CHECKING:  # pragma: no cover
     from slamscale.calibration import LensPositionModel
-    from slamscale.focus import Roi
     from slamscale.sweep import PeakFitConfig, SweepPeak
 
 
@@ -39,7 +41,7 @@ class DffObservation:
     """A depth-from-focus observation of the focused plane.
 
     ``distance_mm`` / ``sigma_mm`` are NaN when ``status`` is REJECTED; ``reason`` then says why.
-    ``roi`` is the autofocus region (x, y, width, height) in the image the focus was measured on, if known.
+    ``roi`` is the autofocus window (a :class:`slamscale.focus.Roi`) in the image the focus was measured on, if known.
     """
 
     status: DffStatus
@@ -49,7 +51,7 @@ class DffObservation:
     lens_position: float
     lens_position_sigma: float
     source: DffSource
-    roi: tuple[int, int, int, int] | None = None
+    roi: Roi | None = None
     timestamp_s: float | None = None
 
     @property
@@ -72,7 +74,7 @@ class DffObservation:
         if self.status is DffStatus.REJECTED:
             out["reason"] = self.reason
         if self.roi is not None:
-            out["roi"] = list(self.roi)
+            out["roi"] = list(self.roi.as_tuple())
         if self.timestamp_s is not None:
             out["timestamp_s"] = self.timestamp_s
         return out
@@ -82,22 +84,13 @@ def _rejected(reason: str, source: DffSource, position: float = math.nan, roi=No
     return DffObservation(DffStatus.REJECTED, reason, math.nan, math.nan, position, math.nan, source, roi, timestamp_s)
 
 
-def _roi_tuple(roi) -> tuple[int, int, int, int] | None:
-    if roi is None:
-        return None
-    if hasattr(roi, "x"):
-        return (int(roi.x), int(roi.y), int(roi.width), int(roi.height))
-    x, y, w, h = roi
-    return (int(x), int(y), int(w), int(h))
-
-
 def observation_from_position(
     lens_position: float,
     lens_position_sigma: float,
     model: "LensPositionModel",
     *,
     source: DffSource = DffSource.AF_LOCK,
-    roi=None,
+    roi: Roi | None = None,
     timestamp_s: float | None = None,
     focal_length_mm: float | None = None,
 ) -> DffObservation:
@@ -111,8 +104,8 @@ def observation_from_position(
     position = finite_float("lens_position", lens_position)
     position_sigma = finite_float("lens_position_sigma", lens_position_sigma)
     if position_sigma < 0:
-        position_sigma = abs(position_sigma)
-    roi_t = _roi_tuple(roi)
+        raise InvalidInputError(f"lens_position_sigma must be >= 0 (a standard deviation), got {position_sigma!r}")
+    roi_t = None if roi is None else check_roi("roi", roi)
     try:
         distance_mm = model.object_distance_mm(position)
         sigma_mm = model.distance_sigma_mm(position, position_sigma)
@@ -129,12 +122,46 @@ def observation_from_position(
                           roi_t, timestamp_s)
 
 
+def observation_from_reading(
+    reading: FocusReading,
+    model: FocusModel | None = None,
+    *,
+    position_sigma: float | None = None,
+    sigma_policy: SigmaPolicy = DEFAULT_SIGMA_POLICY,
+    roi: Roi | None = None,
+    focal_length_mm: float | None = None,
+) -> DffObservation:
+    """The one path from a camera API's focus reading to a distance with its sigma.
+
+    model: the calibration of this camera unit (anything with ``object_distance_mm`` and ``distance_sigma_mm``,
+    e.g. a slamscale.calibration model); None for physical dioptres (Camera2 CALIBRATED / APPROXIMATE, libcamera),
+    which are read as they are (:meth:`~slamscale.calibration.LinearDioptreModel.physical_dioptres`).
+    position_sigma: the reading's 1-sigma in its own unit; None: the library's one policy,
+    ``sigma_policy.position_sigma(reading)`` (:class:`slamscale.camera_api.SigmaPolicy`).
+
+    Expected failures come back as a REJECTED observation with the reason, never as an exception: focus at infinity
+    (0 D), a position outside the calibrated range, a distance not beyond ``focal_length_mm`` (when given). A reading
+    with no physical unit and no ``model`` is a caller error (CalibrationError: pass the camera's calibration).
+    """
+    if model is None:
+        if not reading.has_physical_unit:
+            raise CalibrationError(
+                f"a {reading.unit.name} reading ({reading.calibration_level.name}, from {reading.source.name}) has no "
+                "physical unit: pass a calibration model (slamscale.calibration) fitted for this camera")
+        model = LinearDioptreModel.physical_dioptres()
+    sigma = sigma_policy.position_sigma(reading) if position_sigma is None else position_sigma
+    if isinstance(sigma, bool) or not isinstance(sigma, (int, float)) or not math.isfinite(sigma) or sigma < 0:
+        raise InvalidInputError(f"position_sigma must be a finite number >= 0 (the reading's unit), got {sigma!r}")
+    return observation_from_position(reading.value, sigma, model, source=DffSource.AF_LOCK, roi=roi,
+                                     timestamp_s=reading.timestamp_s, focal_length_mm=focal_length_mm)
+
+
 def observation_from_af_lock(
     lens_position: float,
     model: "LensPositionModel",
     *,
     lens_position_sigma: float,
-    roi=None,
+    roi: Roi | None = None,
     timestamp_s: float | None = None,
     focal_length_mm: float | None = None,
 ) -> DffObservation:
@@ -161,7 +188,7 @@ def observation_from_peak(
     model: "LensPositionModel",
     *,
     extra_position_sigma: float = 0.0,
-    roi=None,
+    roi: Roi | None = None,
     timestamp_s: float | None = None,
     focal_length_mm: float | None = None,
 ) -> DffObservation:
@@ -170,9 +197,9 @@ def observation_from_peak(
     ``extra_position_sigma`` adds (in quadrature) position uncertainty the sweep cannot see, e.g. the calibration's
     residual RMS or actuator hysteresis between calibration and use.
     """
-    if peak.status.name != "OK":
-        return _rejected(f"{peak.status.name.lower()}: {peak.reason}", DffSource.SWEEP, roi=_roi_tuple(roi),
-                         timestamp_s=timestamp_s)
+    if not peak.ok:
+        return _rejected(f"{peak.status.value}: {peak.reason}", DffSource.SWEEP,
+                         roi=None if roi is None else check_roi("roi", roi), timestamp_s=timestamp_s)
     sigma = math.hypot(float(peak.peak_sigma), float(extra_position_sigma))
     return observation_from_position(peak.peak_position, sigma, model, source=DffSource.SWEEP, roi=roi,
                                      timestamp_s=timestamp_s, focal_length_mm=focal_length_mm)

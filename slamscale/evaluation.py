@@ -21,8 +21,9 @@ from typing import Any, Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
+from slamscale.geometry import invert_rigid
 from slamscale.trajectory import Trajectory
 
 __all__ = [
@@ -287,9 +288,9 @@ def rpe(gt: Trajectory, est_aligned: Trajectory, delta: float = 1, delta_unit: s
     trans, angle = np.empty(i.size), np.empty(i.size)
     for start in range(0, i.size, _CHUNK):  # in chunks: memory stays bounded for a million poses
         sl = slice(start, start + _CHUNK)
-        g_rel = np.linalg.inv(_world_from_cam(gt, i[sl])) @ _world_from_cam(gt, j[sl])
-        p_rel = np.linalg.inv(_world_from_cam(est_aligned, i[sl])) @ _world_from_cam(est_aligned, j[sl])
-        e = np.linalg.inv(g_rel) @ p_rel
+        g_rel = invert_rigid(_world_from_cam(gt, i[sl])) @ _world_from_cam(gt, j[sl])
+        p_rel = invert_rigid(_world_from_cam(est_aligned, i[sl])) @ _world_from_cam(est_aligned, j[sl])
+        e = invert_rigid(g_rel) @ p_rel
         trans[sl] = np.linalg.norm(e[:, :3, 3], axis=1)
         cos = np.clip((np.trace(e[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
         angle[sl] = np.degrees(np.arccos(cos))

@@ -22,7 +22,7 @@ from typing import Callable, Sequence
 import gtsam
 import numpy as np
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
 from slamscale.focused_plane import DffMetricObservation
 from slamscale.scale import metres_from_mm

@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,6 +32,7 @@ __all__ = [
     "FOCUS_MEASURES",
     "Roi",
     "brenner",
+    "check_roi",
     "dct_band_ratio",
     "focus_measure",
     "laplacian_variance",
@@ -48,7 +50,14 @@ _DCT_BLOCK_PX = 8
 
 @dataclass(frozen=True)
 class Roi:
-    """A rectangular region of interest in pixels: columns ``x .. x+width-1``, rows ``y .. y+height-1``."""
+    """A rectangular region of interest in pixels: columns ``x .. x+width-1``, rows ``y .. y+height-1``.
+
+    The one ROI type of slamscale: the autofocus window of a reading, of the focused-plane selection and of the
+    online DFF, and the window a focus measure crops. One edge convention: a ROI is a set of whole pixels, and a
+    continuous image point (u, v) (x right, y down, pixel centres at integer coordinates, as OpenCV projects) lies
+    in it when it falls on one of those pixels, ``x - 0.5 <= u < x + width - 0.5`` and likewise for v
+    (:meth:`contains`).
+    """
 
     x: int
     y: int
@@ -115,6 +124,22 @@ class Roi:
 
     def as_tuple(self) -> tuple[int, int, int, int]:
         return (self.x, self.y, self.width, self.height)
+
+    def contains(self, points_px: np.ndarray) -> np.ndarray:
+        """(N,) bool: which of the continuous image points ``points_px`` (N, 2) fall on the ROI's pixels (the edge
+        convention in the class docstring); NaN points are outside."""
+        uv = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
+        with np.errstate(invalid="ignore"):
+            return ((uv[:, 0] >= self.x - 0.5) & (uv[:, 0] < self.x + self.width - 0.5)
+                    & (uv[:, 1] >= self.y - 0.5) & (uv[:, 1] < self.y + self.height - 0.5))
+
+
+def check_roi(name: str, roi: Any) -> "Roi":
+    """``roi`` if it is a :class:`Roi`, else InvalidInputError naming ``name`` (the one ROI type: no tuples)."""
+    if not isinstance(roi, Roi):
+        raise InvalidInputError(f"{name} must be a slamscale.focus.Roi (Roi(x, y, width, height) in whole pixels), "
+                                f"got {roi!r}")
+    return roi
 
 
 def _grey(image: np.ndarray, roi: Roi | None, min_side_px: int = _MIN_SIDE_PX) -> tuple[np.ndarray, float]:

@@ -4,15 +4,16 @@ A recorded session (or a live camera) reports, per frame, the lens position, the
 optionally the AF figure of merit (libcamera's ``FocusFoM``: the contrast statistic the ISP computes on the AF window
 at full sensor resolution). Each hunt (a run of SCANNING frames) that ends in LOCKED is one lock event. Its DFF
 observation comes either from the lock position, as the paper reads ``V4L2_CID_FOCUS_ABSOLUTE`` after a lock
-(method "af-lock"), or from a sub-step peak fit of the figure of merit over the hunt's lens positions (method
-"sweep"), which does not inherit the hill climb's step quantisation.
+(:attr:`DffMethod.AF_LOCK`), or from a sub-step peak fit of the figure of merit over the hunt's lens positions
+(:attr:`DffMethod.SWEEP`), which does not inherit the hill climb's step quantisation.
 
 Which hunt samples the sweep fit uses (``LockObservationConfig.hunt_samples``): a contrast AF hunts with coarse steps
 (1 D) and then fine steps (0.25 D) back across the coarse peak while the camera keeps moving. The coarse samples are
 frames taken up to a second earlier (other scene content in the AF window, so other FoM levels) and approached from
 the other direction (the actuator hysteresis shifts them by twice its value), so one curve over the whole hunt often
-shows two maxima. ``"fine-run"`` fits only the hunt's last run of fine steps, up to its first reversal: one
-approach direction, consecutive frames, around the lock (:func:`fine_run_indices`). ``"all"`` fits every sample.
+shows two maxima. ``HuntSamples.FINE_RUN`` fits only the hunt's last run of fine steps, up to its first reversal: one
+approach direction, consecutive frames, around the lock (:func:`fine_run_indices`). ``HuntSamples.ALL`` fits every
+sample.
 The default tries the fine run, then all samples, then falls back to the AF-lock position; every rejection is kept
 with its status and reason in the note.
 
@@ -27,6 +28,7 @@ observation's position sigma then carries the compensation's own uncertainty ins
 
 from __future__ import annotations
 
+import enum
 import logging
 import math
 from dataclasses import dataclass, field, replace
@@ -34,15 +36,28 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slamscale.actuator_compensation import ActuatorCompensation
-from slamscale.camera_api import AfState, FocusReading
+from slamscale.camera_api import DEFAULT_SIGMA_POLICY, AfState, FocusReading
 from slamscale.dff import DffObservation, DffSource, DffStatus, observation_from_af_lock, observation_from_peak
 from slamscale.errors import InvalidInputError
 from slamscale.sweep import FocusCurve, PeakFitConfig, find_peak
 
 log = logging.getLogger(__name__)
 
-DFF_METHODS = ("sweep", "af-lock")
-HUNT_SAMPLES = ("fine-run", "all")
+
+
+class DffMethod(enum.Enum):
+    """How a lock event becomes a distance: a sub-step peak of the AF figure of merit over the hunt, or the lock's
+    lens position (the paper's reading)."""
+
+    SWEEP = "sweep"
+    AF_LOCK = "af-lock"
+
+
+class HuntSamples(enum.Enum):
+    """Which hunt samples a sweep fit uses: the hunt's last run of fine steps in one direction, or every sample."""
+
+    FINE_RUN = "fine-run"
+    ALL = "all"
 
 
 @dataclass(frozen=True)
@@ -135,45 +150,47 @@ class AfLockDetector:
 class LockObservationConfig:
     """How a lock event becomes a DffObservation.
 
-    method: "sweep" (sub-step peak of the figure of merit over the hunt) or "af-lock" (the lock position).
-    lock_position_sigma: std of an AF-lock position in lens-position units (see dff.af_lock_position_sigma).
+    method: SWEEP (sub-step peak of the figure of merit over the hunt) or AF_LOCK (the lock position).
+    lock_position_sigma: std of an AF-lock position in lens-position units; default: the library's one sigma policy
+        (:attr:`slamscale.camera_api.SigmaPolicy.af_lock_position`; see dff.af_lock_position_sigma).
     calibration_position_sigma: std of the lens-position calibration (residual RMS, hysteresis, gravity), added in
-        quadrature to either method's position sigma.
+        quadrature to either method's position sigma; default: the policy's
+        :attr:`~slamscale.camera_api.SigmaPolicy.calibration_position`.
         A session may record its own (``session.json`` ``focus_calibration_sigma``): pass it to
         :func:`observation_from_lock_event` as ``calibration_position_sigma``.
     fallback_to_af_lock: when the sweep peak is rejected, use the lock position instead (the observation's source
         then says AF_LOCK and the pipeline reports why).
     hunt_samples: the sample selections the sweep fit tries, in order, until one gives an accepted peak:
-        "fine-run" (the hunt's last run of fine steps in one direction, :func:`fine_run_indices`, fitted with
-        ``fine_run_peak``) and/or "all" (every hunt sample, fitted with ``peak``).
+        FINE_RUN (the hunt's last run of fine steps in one direction, :func:`fine_run_indices`, fitted with
+        ``fine_run_peak``) and/or ALL (every hunt sample, fitted with ``peak``).
     fine_run_peak: the peak fit of the fine run. Its flatness threshold is lower than a full sweep's: the fine run
         spans only about +-2 fine steps (+-0.5 D) about the peak, over which a contrast FoM changes by ~1-3 %, so
         the 5 % test meant for a sweep across the whole focus curve would reject every fine run (0.5 % here). The
         curve-noise test is off (``flat_noise_factor=0``): it estimates noise from second differences, which on 5
         samples across a peak are the peak's curvature, not noise; the fit's residual sigma carries the noise.
-    fine_step_factor: in "fine-run", a step is fine when it is at most this factor times the hunt's smallest
+    fine_step_factor: in FINE_RUN, a step is fine when it is at most this factor times the hunt's smallest
         non-zero step (position quantisation makes equal AF steps differ by a unit).
     """
 
-    method: str = "sweep"
-    lock_position_sigma: float = 3.0
-    calibration_position_sigma: float = 2.0
+    method: DffMethod = DffMethod.SWEEP
+    lock_position_sigma: float = DEFAULT_SIGMA_POLICY.af_lock_position
+    calibration_position_sigma: float = DEFAULT_SIGMA_POLICY.calibration_position
     fallback_to_af_lock: bool = True
     peak: PeakFitConfig = field(default_factory=lambda: PeakFitConfig(window_half_width=3, min_samples=5))
     fine_run_peak: PeakFitConfig = field(default_factory=lambda: PeakFitConfig(
         window_half_width=3, min_samples=5, flat_relative_threshold=0.005, flat_noise_factor=0.0))
-    hunt_samples: tuple[str, ...] = ("fine-run", "all")
+    hunt_samples: tuple[HuntSamples, ...] = (HuntSamples.FINE_RUN, HuntSamples.ALL)
     fine_step_factor: float = 1.5
 
     def __post_init__(self) -> None:
-        if self.method not in DFF_METHODS:
-            raise InvalidInputError(f"method must be one of {DFF_METHODS}, got {self.method!r}")
-        if isinstance(self.hunt_samples, str):
-            object.__setattr__(self, "hunt_samples", (self.hunt_samples,))
-        object.__setattr__(self, "hunt_samples", tuple(self.hunt_samples))
-        if not self.hunt_samples or any(h not in HUNT_SAMPLES for h in self.hunt_samples):
-            raise InvalidInputError(f"hunt_samples must name one or more of {HUNT_SAMPLES}, got "
-                                    f"{self.hunt_samples!r}")
+        if not isinstance(self.method, DffMethod):
+            raise InvalidInputError(f"method must be a DffMethod ({', '.join(m.value for m in DffMethod)}), got "
+                                    f"{self.method!r}")
+        samples = (self.hunt_samples,) if isinstance(self.hunt_samples, HuntSamples) else tuple(self.hunt_samples)
+        if not samples or not all(isinstance(h, HuntSamples) for h in samples):
+            raise InvalidInputError(f"hunt_samples must be one or more HuntSamples "
+                                    f"({', '.join(h.value for h in HuntSamples)}), got {self.hunt_samples!r}")
+        object.__setattr__(self, "hunt_samples", samples)
         for name in ("lock_position_sigma", "calibration_position_sigma"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
@@ -237,7 +254,7 @@ def observation_from_lock_event(event: FocusLockEvent, model, config: LockObserv
         if not (math.isfinite(cal_sigma) and cal_sigma >= 0):
             raise InvalidInputError(f"calibration_position_sigma must be finite and >= 0, got "
                                     f"{calibration_position_sigma!r}")
-    if config.method == "sweep":
+    if config.method is DffMethod.SWEEP:
         if event.hunt_foms is None:
             note = "the stream has no AF figure of merit"
         else:
@@ -293,7 +310,7 @@ def _lock_observation(event: FocusLockEvent, model, config: LockObservationConfi
     return observation_from_af_lock(position, model, lens_position_sigma=sigma, timestamp_s=event.timestamp_s), note
 
 
-def _sweep_observation(event: FocusLockEvent, model, config: LockObservationConfig, selection: str,
+def _sweep_observation(event: FocusLockEvent, model, config: LockObservationConfig, selection: HuntSamples,
                        cal_sigma: float, compensation: ActuatorCompensation | None = None
                        ) -> tuple[DffObservation, str]:
     """The sweep observation over one selection of the hunt's samples, and a description of that selection.
@@ -305,7 +322,7 @@ def _sweep_observation(event: FocusLockEvent, model, config: LockObservationConf
     pitches = list(event.hunt_pitch_deg) if event.hunt_pitch_deg is not None else None
     peak_config = config.peak
     what = f"all {len(positions)} hunt frames"
-    if selection == "fine-run":
+    if selection is HuntSamples.FINE_RUN:
         start, stop = fine_run_indices(positions, config.fine_step_factor)
         positions, foms, peak_config = positions[start:stop], foms[start:stop], config.fine_run_peak
         directions = directions[start:stop]

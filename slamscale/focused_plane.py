@@ -24,9 +24,11 @@ from typing import Mapping
 
 import numpy as np
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi, check_roi
+from slamscale.geometry import transform_points
 from slamscale.scale import ScaleObservation, metres_from_mm
 
 _UNIFORM_STD = 1.0 / math.sqrt(12.0)
@@ -105,6 +107,7 @@ class FocusedPlaneStatus(enum.Enum):
     NO_POINTS_IN_ROI = "no_points_in_roi"
     TOO_FEW_POINTS = "too_few_points"
     BEYOND_HYPERFOCAL = "beyond_hyperfocal"  # focused so far that the depth of field reaches infinity
+    READING_REJECTED = "reading_rejected"  # the focus reading gives no distance (slamscale.api: at infinity, ...)
 
 
 class ExclusionReason(enum.Enum):
@@ -140,20 +143,13 @@ class FocusedPlaneSelection:
         )
 
 
-def _check_roi(roi_px) -> tuple[float, float, float, float]:
-    roi = finite_array("roi_px", roi_px, (4,))
-    if roi[2] <= 0 or roi[3] <= 0:
-        raise InvalidInputError(f"roi_px must be (x, y, w, h) with w, h > 0, got {tuple(roi)}")
-    return tuple(float(v) for v in roi)  # type: ignore[return-value]
-
-
 def select_focused_points(
     *,
     keyframe_id: int,
     cam_from_world: np.ndarray,
     points_world: Mapping[int, np.ndarray],
     camera: PinholeCamera,
-    roi_px: tuple[float, float, float, float],
+    roi_px: Roi,
     distance_mm: float,
     sigma_mm: float,
     depth_of_field_mm: tuple[float, float],
@@ -163,14 +159,15 @@ def select_focused_points(
 ) -> FocusedPlaneSelection:
     """Select the map points on the focused plane of one keyframe.
 
-    cam_from_world: (4, 4) float64; points_world: point_id -> (3,) in map units; roi_px: (x, y, w, h) in undistorted
-    pixels of ``camera``; depth_of_field_mm: (near, far) from ``slamscale.lens.ThinLens.depth_of_field_mm``;
-    metres_per_map_unit: the map's scale when it is known (a metric map: 1.0), to choose the ROI's depth cluster
-    (module docstring); scale_tolerance: the relative scale error of such a map allowed for in that choice.
+    cam_from_world: (4, 4) float64; points_world: point_id -> (3,) in map units; roi_px: the AF window in undistorted
+    pixels of ``camera`` (a :class:`slamscale.focus.Roi`: a point is in it when it projects onto one of its pixels);
+    depth_of_field_mm: (near, far) from ``slamscale.lens.ThinLens.depth_of_field_mm``; metres_per_map_unit: the
+    map's scale when it is known (a metric map: 1.0), to choose the ROI's depth cluster (module docstring);
+    scale_tolerance: the relative scale error of such a map allowed for in that choice.
     A reading at or beyond the hyperfocal distance (far = inf) comes back with status BEYOND_HYPERFOCAL.
     """
     t = finite_array("cam_from_world", cam_from_world, (4, 4))
-    x0, y0, w, h = _check_roi(roi_px)
+    roi = check_roi("roi_px", roi_px)
     u = positive_float("distance_mm", distance_mm)
     positive_float("sigma_mm", sigma_mm)
     near, far = (float(v) for v in depth_of_field_mm)
@@ -191,11 +188,11 @@ def select_focused_points(
     if not ids:
         return FocusedPlaneSelection(FocusedPlaneStatus.NO_POINTS_IN_ROI, "the map has no points")
     pts = finite_array("points_world", np.array([points_world[k] for k in points_world], dtype=np.float64), (None, 3))
-    pc = pts @ t[:3, :3].T + t[:3, 3]
+    pc = transform_points(t, pts)
     front = pc[:, 2] > 0
     px = np.full((len(ids), 2), np.nan)
     px[front] = camera.project(pc[front])
-    in_roi = front & (px[:, 0] >= x0) & (px[:, 0] <= x0 + w) & (px[:, 1] >= y0) & (px[:, 1] <= y0 + h)
+    in_roi = front & roi.contains(px)
     for i, pid in enumerate(ids):
         if not front[i]:
             excluded[pid] = ExclusionReason.BEHIND_CAMERA
@@ -204,7 +201,7 @@ def select_focused_points(
     cand = np.flatnonzero(in_roi)
     if cand.size == 0:
         return FocusedPlaneSelection(
-            FocusedPlaneStatus.NO_POINTS_IN_ROI, f"no map point projects into the ROI {(x0, y0, w, h)}", excluded=excluded
+            FocusedPlaneStatus.NO_POINTS_IN_ROI, f"no map point projects into the ROI {roi.as_tuple()} (x, y, width, height)", excluded=excluded
         )
     z = pc[cand, 2]
     reference = z

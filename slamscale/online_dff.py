@@ -16,7 +16,8 @@ as an external host would. Per frame and per keyframe a host does:
 4. :func:`slamscale.factors.reading_depth_factor` is the GTSAM factor of one reading (one per-point m-estimator).
 
 Frames and units: poses are cam_from_world (4, 4) in map units (one unit for all poses and points passed together);
-distances in mm; the AF window ``roi_px`` is (x, y, width, height) in undistorted pixels.
+distances in mm; the AF window ``roi_px`` is a :class:`slamscale.focus.Roi` in undistorted pixels (its edge convention:
+a point is in it when it projects onto one of its pixels).
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import FocusReading
 from slamscale.dff import DffObservation, DffSource, DffStatus
+from slamscale.focus import Roi, check_roi
 from slamscale.focus_events import (AfLockDetector, FocusLockEvent, LockObservationConfig, fine_run_indices,
                                     observation_from_lock_event)
 from slamscale.focused_plane import DffMetricObservation, ExclusionReason, select_focused_points
@@ -72,7 +74,7 @@ class DffReading:
     curve: tuple[tuple[float, ...], tuple[float, ...]] | None = None
     measured_frames: tuple[int, int, int] | None = None
     motion_correction: float = 1.0
-    synthesized: bool = False  # made from a depth map by a simulated module, not read from a camera
+    synthesized: bool = False  # synthesized by a simulated module (slamscale.sim.synthetic_focus), not a camera's
 
     def rejected(self, reason: str) -> "DffReading":
         return replace(self, status=DffReadingStatus.REJECTED, reason=reason)
@@ -121,14 +123,16 @@ class LockReadings:
     or AF-lock position, sigmas); calibration_sigma: the model's lens-position sigma in use (None: the config's),
     or a function of the lock position giving it (a camera API whose sigma depends on the reading, e.g.
     ``FocusSetup.position_sigma_for``); compensation: the unit's measured hysteresis and gravity sag (the model
-    then reads compensated positions).
+    then reads compensated positions); synthesized: the readings are not a camera's but synthesized
+    (``FocusSetup.synthesized``), and every DffReading says so.
     """
 
     def __init__(self, calibration, config: LockObservationConfig = LockObservationConfig(), *,
                  calibration_sigma: float | Callable[[float], float | None] | None = None,
-                 compensation: ActuatorCompensation | None = None) -> None:
+                 compensation: ActuatorCompensation | None = None, synthesized: bool = False) -> None:
         self._calibration, self._config = calibration, config
         self._calibration_sigma, self._compensation = calibration_sigma, compensation
+        self._synthesized = bool(synthesized)
         self._detector = AfLockDetector()
 
     def feed(self, frame_index: int, timestamp_s: float, reading: FocusReading | None, fom: float | None = None,
@@ -142,17 +146,12 @@ class LockReadings:
         obs, how = observation_from_lock_event(event, self._calibration, self._config,
                                                calibration_position_sigma=sigma, compensation=self._compensation)
         out = DffReading(int(frame_index), obs, how, curve=(event.hunt_positions, event.hunt_foms or ()),
-                         measured_frames=measured_frames(event, obs))
+                         measured_frames=measured_frames(event, obs), synthesized=self._synthesized)
         return out if obs.status is DffStatus.OK else out.rejected(obs.reason)
 
 
-def _in_roi(uv: np.ndarray, roi_px) -> np.ndarray:
-    x, y, w, h = roi_px
-    return (uv[:, 0] >= x) & (uv[:, 0] < x + w) & (uv[:, 1] >= y) & (uv[:, 1] < y + h)
-
-
 def motion_corrected(reading: DffReading, cam_from_world: np.ndarray, points_world: np.ndarray,
-                     hunt_cam_from_world: Sequence[np.ndarray] | None, camera: PinholeCamera, roi_px,
+                     hunt_cam_from_world: Sequence[np.ndarray] | None, camera: PinholeCamera, roi_px: Roi,
                      min_points: int) -> DffReading:
     """Refer the reading to the keyframe: the hunt measured the focus a few frames before the keyframe while the
     camera moved, so the distance is scaled by the AF-window points' depth ratio keyframe / hunt reference frame
@@ -167,7 +166,7 @@ def motion_corrected(reading: DffReading, cam_from_world: np.ndarray, points_wor
     front = pc[:, 2] > 1e-9
     if not np.any(front):
         return reading
-    inside = _in_roi(camera.project(pc[front]), roi_px)
+    inside = check_roi("roi_px", roi_px).contains(camera.project(pc[front]))
     X, z_key = points_world[front][inside], pc[front][inside, 2]
     if len(z_key) < min_points:
         return reading
@@ -191,7 +190,7 @@ def depth_of_field_for(distance_mm: float, lens: ThinLens | None, coc_mm: float)
 
 
 def attach_reading(reading: DffReading, *, keyframe_id: int, cam_from_world: np.ndarray, point_ids: Sequence[int],
-                   points_world: np.ndarray, camera: PinholeCamera, roi_px, lens: ThinLens | None, coc_mm: float,
+                   points_world: np.ndarray, camera: PinholeCamera, roi_px: Roi, lens: ThinLens | None, coc_mm: float,
                    min_points: int = 3, hunt_cam_from_world: Sequence[np.ndarray] | None = None,
                    map_is_metric: bool = False, scale_tolerance: float = 0.25) -> DffAttachment:
     """Tie a PENDING reading to keyframe ``keyframe_id``: motion correction, then the focused-plane selection among

@@ -100,24 +100,22 @@ def save_experiment_figures(result, out_dir, stem: str = "dff_accuracy") -> list
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no backend, no global figure state
 
     paths = []
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
+    fig = Figure(figsize=(11, 4.2))
+    axes = fig.subplots(1, 2)
     plot_lens_position_curves(axes[0], result, reading="af_lock")
     plot_lens_position_curves(axes[1], result, reading="sweep")
     fig.tight_layout()
     paths.append(out_dir / f"{stem}_fig2.png")
     _save(fig, paths[-1])
-    plt.close(fig)
 
     keys = [m.key for m in result.methods]
     cols = 3
     rows = (len(keys) + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(13, 3.8 * rows), squeeze=False)
+    fig = Figure(figsize=(13, 3.8 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, key in zip(axes.flat, keys):
         plot_relative_depth_error(ax, result, key)
     for ax in list(axes.flat)[len(keys):]:
@@ -125,12 +123,11 @@ def save_experiment_figures(result, out_dir, stem: str = "dff_accuracy") -> list
     fig.tight_layout()
     paths.append(out_dir / f"{stem}_fig3.png")
     _save(fig, paths[-1])
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig = Figure(figsize=(7, 4.5))
+    ax = fig.subplots()
     plot_max_error_by_method(ax, result)
     fig.tight_layout()
     paths.append(out_dir / f"{stem}_max_error.png")
     _save(fig, paths[-1])
-    plt.close(fig)
     return paths

@@ -21,7 +21,7 @@ from typing import Hashable, Mapping, Sequence
 
 import numpy as np
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
 from slamscale.stats import HUBER_K, MAD_TO_STD, MEDIAN_EFFICIENCY
 

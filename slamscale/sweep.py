@@ -28,6 +28,7 @@ logger = logging.getLogger(__name__)
 __all__ = [
     "FocusCurve",
     "PeakFitConfig",
+    "PeakModel",
     "PeakStatus",
     "SweepPeak",
     "analyse_sweep",
@@ -35,7 +36,13 @@ __all__ = [
     "focus_curve",
 ]
 
-MODELS = ("gaussian", "quadratic")
+
+
+class PeakModel(enum.Enum):
+    """The curve fitted to the focus values about their maximum: a Gaussian plus offset, or a parabola."""
+
+    GAUSSIAN = "gaussian"
+    QUADRATIC = "quadratic"
 
 
 class PeakStatus(enum.Enum):
@@ -123,7 +130,7 @@ class PeakFitConfig:
     secondary_min_prominence: ...and stands out from the valley between them by at least this fraction of the main
         peak's height (and by flat_noise_factor noise sigmas), so shoulders and noise wiggles do not count.
     sigma_floor_steps: the reported peak sigma is never below this fraction of the median position step.
-    model: "gaussian" (Gaussian plus offset, the default) or "quadratic".
+    model: GAUSSIAN (Gaussian plus offset, the default) or QUADRATIC (:class:`PeakModel`).
     min_side_drop: PEAK_AT_EDGE unless the curve falls, on each side of its maximum, by at least this fraction of
         its height (max - min) before the range ends: a maximum on a flat stretch that runs to an end of the range
         (a real webcam's lens that does not move over its first focus values) is no peak, the true focus may lie at
@@ -137,7 +144,7 @@ class PeakFitConfig:
     secondary_peak_ratio: float = 0.5
     secondary_min_prominence: float = 0.2
     sigma_floor_steps: float = 0.01
-    model: str = "gaussian"
+    model: PeakModel = PeakModel.GAUSSIAN
     min_side_drop: float = 0.05
 
     def __post_init__(self) -> None:
@@ -153,8 +160,9 @@ class PeakFitConfig:
                 raise InvalidInputError(f"{name} must be a finite number >= 0, got {value!r}")
         if not isinstance(self.secondary_peak_ratio, (int, float)) or not (0 < self.secondary_peak_ratio <= 1):
             raise InvalidInputError(f"secondary_peak_ratio must be in (0, 1], got {self.secondary_peak_ratio!r}")
-        if self.model not in MODELS:
-            raise InvalidInputError(f"model must be one of {MODELS}, got {self.model!r}")
+        if not isinstance(self.model, PeakModel):
+            raise InvalidInputError(f"model must be a PeakModel ({', '.join(m.value for m in PeakModel)}), got "
+                                    f"{self.model!r}")
 
 
 @dataclass(frozen=True)
@@ -171,7 +179,7 @@ class SweepPeak:
     peak_sigma: float
     curve: FocusCurve
     fit_window: tuple[int, int] | None
-    model: str
+    model: PeakModel
     peak_focus_value: float = math.nan
 
     @property
@@ -203,7 +211,8 @@ def focus_curve(
     roi: Roi | None = None,
     method: str = DEFAULT_FOCUS_MEASURE,
 ) -> FocusCurve:
-    """Frames (each (H, W) or (H, W, 3), all the same size) at ``lens_positions`` (N,) -> a FocusCurve."""
+    """Frames (each (H, W) or (H, W, 3), all the same size) at ``lens_positions`` (N,) -> a FocusCurve. A sweep too
+    short for a peak is not an error here: :func:`find_peak` rejects it as TOO_FEW_SAMPLES."""
     if method not in FOCUS_MEASURES:
         raise InvalidInputError(f"unknown focus measure {method!r}; choose one of {sorted(FOCUS_MEASURES)}")
     if isinstance(frames, np.ndarray) and frames.ndim in (2,):
@@ -214,9 +223,6 @@ def focus_curve(
         raise InvalidInputError(f"got {len(frames)} frames but {len(positions)} lens positions: they must match")
     if timestamps_s is not None:
         _finite_vector("timestamps_s", timestamps_s, len(positions))
-    distinct = len(np.unique(positions))
-    if distinct < 3:
-        raise InvalidInputError(f"a focus sweep needs at least 3 distinct lens positions, got {distinct}")
     values = np.empty(len(frames))
     shape0 = None
     for i, frame in enumerate(frames):
@@ -339,21 +345,21 @@ def find_peak(curve: FocusCurve, config: PeakFitConfig = PeakFitConfig()) -> Swe
 
     lo, hi = max(0, i_max - config.window_half_width), min(n - 1, i_max + config.window_half_width)
     window = (lo, hi)
-    n_params = 4 if config.model == "gaussian" else 3
+    n_params = 4 if config.model is PeakModel.GAUSSIAN else 3
     if hi - lo + 1 < max(config.min_samples, n_params + 1):
         return _reject(PeakStatus.TOO_FEW_SAMPLES,
-                       f"the fit window {window} holds {hi - lo + 1} samples; the {config.model} model needs at "
+                       f"the fit window {window} holds {hi - lo + 1} samples; the {config.model.value} model needs at "
                        f"least {max(config.min_samples, n_params + 1)}", curve, config, window)
     xs, ys, ws = x[lo : hi + 1], y[lo : hi + 1], np.sqrt(counts[lo : hi + 1])
     step = curve.step
-    if config.model == "gaussian":
+    if config.model is PeakModel.GAUSSIAN:
         params, jac, dof, error = _fit_gaussian(xs, ys, ws, step)
     else:
         params, jac, dof, error = _fit_quadratic(xs, ys, ws, step)
     if error is not None:
         return _reject(PeakStatus.FIT_FAILED, error, curve, config, window)
 
-    if config.model == "gaussian":
+    if config.model is PeakModel.GAUSSIAN:
         a, mu, s, c = (float(v) for v in params)
         model_y = c + a * np.exp(-0.5 * ((xs - mu) / s) ** 2)
         grad = np.array([0.0, 1.0, 0.0, 0.0])

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from slamscale._validate import finite_array
+from slamscale.validate import finite_array
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.io_utils import write_text_atomic
 

@@ -33,7 +33,7 @@ def rng():
 def tiny_session(tmp_path_factory):
     """A 1 s simulated session (31 frames, one AF lock at frame 28, ground truth), rendered once per test run.
     Tests that modify it copy it first."""
-    from slamscale.sim.session import simulate_session
+    from slamscale.session_sim import simulate_session
 
     path = tmp_path_factory.mktemp("tiny") / "session"
     simulate_session(path, trajectory="orbit", duration_s=1.0, seed=0)

@@ -8,6 +8,7 @@ import pytest
 
 from slamscale.breathing import fit_linear_actuator_breathing, focus_distance_in_focal_lengths, measure_breathing
 from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi
 from slamscale.sim.cameras import nokia_n900
 from slamscale.sim.defocus import SensorNoise, render_planar_target
 from slamscale.sim.textures import poster_texture
@@ -17,7 +18,7 @@ def _frames(noise: bool):
     """A poster image magnified about (300, 250) by known factors, blurred more as it magnifies (defocus)."""
     import cv2
 
-    base = render_planar_target(nokia_n900(), poster_texture(2), 150.0, 5.3, (1000, 700, 640, 480),
+    base = render_planar_target(nokia_n900(), poster_texture(2), 150.0, 5.3, Roi(1000, 700, 640, 480),
                                 noise=SensorNoise(enabled=False)).astype(np.float32)
     scales = np.array([1.0, 1.008, 1.016, 1.024, 1.032])
     rng = np.random.default_rng(1)

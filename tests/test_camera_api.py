@@ -1,4 +1,4 @@
-"""Tests for slamscale.camera_api: one FocusReading type from four APIs, distance with an honest sigma."""
+"""Tests for slamscale.camera_api: one FocusReading type from four APIs, and the one sigma policy."""
 
 from __future__ import annotations
 
@@ -7,24 +7,9 @@ import math
 import pytest
 
 from slamscale.camera_api import (
-    AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit, reading_to_distance,
+    DEFAULT_SIGMA_POLICY, AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit, SigmaPolicy,
 )
-from slamscale.errors import CalibrationError, InvalidInputError
-
-
-class FakeModel:
-    """u = 1000 / (0.03 (p - 200)) mm (a linear-in-dioptres driver); records the calls."""
-
-    def __init__(self):
-        self.calls = []
-
-    def object_distance_mm(self, position):
-        self.calls.append(("u", position))
-        return 1000.0 / (0.03 * (position - 200.0))
-
-    def distance_sigma_mm(self, position, position_sigma):
-        self.calls.append(("sigma", position, position_sigma))
-        return abs(1000.0 * 0.03 / (0.03 * (position - 200.0)) ** 2) * position_sigma
+from slamscale.errors import InvalidInputError
 
 
 def test_constructors():
@@ -55,37 +40,41 @@ def test_invalid_readings(make, match):
         make()
 
 
-def test_calibrated_dioptres_without_model():
-    d, sigma = reading_to_distance(FocusReading.from_camera2(4.0, CalibrationLevel.CALIBRATED))
-    assert d == pytest.approx(250.0, abs=1e-12)
-    assert sigma == pytest.approx(1000 * 0.03 * 4.0 / 16.0, abs=1e-12)  # 3 % of 4 D -> 7.5 mm
-    d2, sigma2 = reading_to_distance(FocusReading.from_camera2(4.0, CalibrationLevel.APPROXIMATE))
-    assert d2 == d and sigma2 > 3 * sigma
-    d3, sigma3 = reading_to_distance(FocusReading.from_camera2(4.0, 2), calibrated_sigma_fraction=0.01)
-    assert sigma3 == pytest.approx(2.5, abs=1e-12)
-    # the floor dominates near infinity; exactly 0 D is infinity
-    _, s_far = reading_to_distance(FocusReading.from_camera2(0.1, 2))
-    assert s_far == pytest.approx(1000 * 0.02 / 0.01)
-    assert reading_to_distance(FocusReading.from_camera2(0.0, 2)) == (math.inf, math.inf)
+def test_the_dioptre_sigma_per_calibration_level():
+    policy = SigmaPolicy()
+    assert policy.dioptre_sigma(CalibrationLevel.CALIBRATED, 4.0) == pytest.approx(0.03 * 4.0)  # 3 % of the reading
+    assert policy.dioptre_sigma(CalibrationLevel.APPROXIMATE, 4.0) == pytest.approx(0.4)  # 10 %
+    assert policy.dioptre_sigma(CalibrationLevel.CALIBRATED, 0.1) == pytest.approx(0.02)  # the floor near infinity
+    assert policy.dioptre_sigma(CalibrationLevel.APPROXIMATE, 0.0) == pytest.approx(0.1)
+    assert policy.dioptre_sigma(CalibrationLevel.UNCALIBRATED, 4.0) is None  # no physical unit, no dioptre sigma
+    assert SigmaPolicy(calibrated_fraction=0.01).dioptre_sigma(2, 4.0) == pytest.approx(0.04)
 
 
-@pytest.mark.parametrize("reading", [
-    FocusReading.from_v4l2_focus_absolute(300),
-    FocusReading.from_avfoundation(0.5),
-    FocusReading.from_camera2(3.0, CalibrationLevel.UNCALIBRATED),
-])
-def test_unitless_needs_model(reading):
-    with pytest.raises(CalibrationError, match="calibration model"):
-        reading_to_distance(reading)
+def test_the_position_sigma_of_every_kind_of_reading():
+    policy = DEFAULT_SIGMA_POLICY
+    # a driver-unit AF lock read through a calibration: the lock's and the calibration's sigma in quadrature
+    assert policy.position_sigma(FocusReading.from_v4l2_focus_absolute(300)) == pytest.approx(math.hypot(3.0, 2.0))
+    assert SigmaPolicy(af_lock_position=0.0, calibration_position=1.5).driver_position == pytest.approx(1.5)
+    assert policy.position_sigma(FocusReading.from_avfoundation(0.5)) == pytest.approx(0.01)
+    assert policy.position_sigma(FocusReading.from_camera2(4.0, 2)) == pytest.approx(0.12)
+    assert policy.position_sigma(FocusReading.from_libcamera(4.0)) == pytest.approx(0.4)
+    # uncalibrated dioptres (read through a model) get the approximate rule
+    assert policy.position_sigma(FocusReading.from_camera2(4.0, 0)) == pytest.approx(0.4)
 
 
-def test_model_is_used_with_default_and_explicit_sigma():
-    model = FakeModel()
-    d, sigma = reading_to_distance(FocusReading.from_v4l2_focus_absolute(300), model)
-    assert d == pytest.approx(1000 / 3.0)
-    assert model.calls == [("u", 300.0), ("sigma", 300.0, 1.0)]
-    _, sigma5 = reading_to_distance(FocusReading.from_v4l2_focus_absolute(300), model, position_sigma=5.0)
-    assert sigma5 == pytest.approx(5 * sigma)
+@pytest.mark.parametrize("field", ["af_lock_position", "calibrated_floor_d", "normalized_position"])
+@pytest.mark.parametrize("value", [-1.0, math.nan, math.inf, True])
+def test_a_sigma_policy_refuses_a_bad_sigma(field, value):
+    with pytest.raises(InvalidInputError, match=field):
+        SigmaPolicy(**{field: value})
+
+
+def test_the_online_dff_defaults_are_the_policy():
+    from slamscale.focus_events import LockObservationConfig
+
+    config = LockObservationConfig()
+    assert (config.lock_position_sigma, config.calibration_position_sigma) == (
+        DEFAULT_SIGMA_POLICY.af_lock_position, DEFAULT_SIGMA_POLICY.calibration_position)
 
 
 def test_to_mapping():

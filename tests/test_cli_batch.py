@@ -11,7 +11,7 @@ import pytest
 from conftest import shared_path
 from slamscale.batch.table import PARQUET_NAME, read_rows
 from slamscale.cli import main
-from slamscale.sim.session import SessionSimConfig, simulate_session
+from slamscale.session_sim import FocusCalibration, SessionSimConfig, simulate_session
 
 # The KITTI odometry excerpts (shared/data/kitti_odometry_2x51/a and /b) join this plan once the KITTI reader lands
 # in slamscale.sequences.open_sequence: add them here as (label, path, overrides) entries.
@@ -21,7 +21,7 @@ KITTI_EXCERPTS: list[tuple[str, str, dict]] = []
 @pytest.fixture(scope="module")
 def sim_sessions(tmp_path_factory):
     root = tmp_path_factory.mktemp("sim")
-    config = SessionSimConfig(focus_calibration="published")  # the realistic actuator, no per-unit calibration run
+    config = SessionSimConfig(focus_calibration=FocusCalibration.PUBLISHED)  # the realistic actuator, no per-unit calibration run
     for seed in (2, 3):
         simulate_session(root / f"sim{seed}", trajectory="orbit", duration_s=1.5, seed=seed, config=config)
     return [root / "sim2", root / "sim3"]

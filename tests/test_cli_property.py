@@ -43,7 +43,7 @@ def test_any_command_line(tmp_path, monkeypatch, capsys, argv):
     monkeypatch.chdir(tmp_path)
     (tmp_path / "garbage.txt").write_bytes(b"\x00\xff not a trajectory, a CSV or a calibration\n1 2 3\n")
     (tmp_path / "folder").mkdir(exist_ok=True)
-    for target in ("slamscale.sim.session.simulate_session", "tracker.pipeline.run_pipeline",
+    for target in ("slamscale.session_sim.simulate_session", "tracker.pipeline.run_pipeline",
                    "slamscale.dff_experiment.run_dff_experiment"):
         monkeypatch.setattr(target, _reached)
     try:

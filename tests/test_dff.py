@@ -9,16 +9,19 @@ import numpy as np
 import pytest
 
 from slamscale.calibration import LinearDioptreModel, ThinLensActuatorModel
+from slamscale.camera_api import CalibrationLevel, FocusReading, SigmaPolicy
 from slamscale.dff import (
     DffSource,
     DffStatus,
     af_lock_position_sigma,
     observation_from_af_lock,
+    observation_from_reading,
     observation_from_sweep,
     scale_unit_breathing_error,
     scale_unit_mm_per_px,
 )
-from slamscale.errors import InvalidInputError
+from slamscale.errors import CalibrationError, InvalidInputError
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens, sensor_for_fov
 
 N900_LENS = ThinLens(5.2, 2.8)
@@ -50,9 +53,81 @@ def test_af_lock_outside_range_is_rejected_not_raised():
     assert obs.to_dict()["status"] == "rejected" and obs.to_dict()["distance_mm"] is None
 
 
-def test_af_lock_rejects_nan_position():
+def test_af_lock_rejects_nan_position_and_negative_sigma():
     with pytest.raises(InvalidInputError):
         observation_from_af_lock(float("nan"), LinearDioptreModel.fcam_n900(), lens_position_sigma=1.0)
+    with pytest.raises(InvalidInputError, match="lens_position_sigma"):
+        observation_from_af_lock(300.0, LinearDioptreModel.fcam_n900(), lens_position_sigma=-1.0)
+
+
+class FakeModel:
+    """u = 1000 / (0.03 (p - 200)) mm (a linear-in-dioptres driver); records the calls."""
+
+    def __init__(self):
+        self.calls = []
+
+    def object_distance_mm(self, position):
+        self.calls.append(("u", position))
+        return 1000.0 / (0.03 * (position - 200.0))
+
+    def distance_sigma_mm(self, position, position_sigma):
+        self.calls.append(("sigma", position, position_sigma))
+        return abs(1000.0 * 0.03 / (0.03 * (position - 200.0)) ** 2) * position_sigma
+
+
+def test_a_reading_through_a_model_with_the_policy_or_an_explicit_sigma():
+    model = FakeModel()
+    obs = observation_from_reading(FocusReading.from_v4l2_focus_absolute(300, timestamp_s=2.0), model)
+    assert obs.ok and obs.distance_mm == pytest.approx(1000 / 3.0) and obs.timestamp_s == 2.0
+    assert model.calls[-1] == ("sigma", 300.0, pytest.approx(math.hypot(3.0, 2.0)))  # the policy's driver sigma
+    five = observation_from_reading(FocusReading.from_v4l2_focus_absolute(300), model, position_sigma=5.0)
+    assert model.calls[-1] == ("sigma", 300.0, 5.0) and five.lens_position_sigma == 5.0
+    tight = observation_from_reading(FocusReading.from_v4l2_focus_absolute(300), model,
+                                     sigma_policy=SigmaPolicy(af_lock_position=0.0, calibration_position=1.0))
+    assert tight.sigma_mm == pytest.approx(five.sigma_mm / 5.0)
+    with pytest.raises(InvalidInputError, match="position_sigma"):
+        observation_from_reading(FocusReading.from_v4l2_focus_absolute(300), model, position_sigma=-1.0)
+
+
+def test_physical_dioptres_need_no_model():
+    obs = observation_from_reading(FocusReading.from_camera2(4.0, CalibrationLevel.CALIBRATED))
+    assert obs.ok and obs.distance_mm == pytest.approx(250.0, abs=1e-9)
+    assert obs.sigma_mm == pytest.approx(1000 * 0.03 * 4.0 / 16.0, abs=1e-9)  # 3 % of 4 D -> 7.5 mm
+    approx = observation_from_reading(FocusReading.from_camera2(4.0, CalibrationLevel.APPROXIMATE))
+    assert approx.distance_mm == obs.distance_mm and approx.sigma_mm > 3 * obs.sigma_mm
+    far = observation_from_reading(FocusReading.from_camera2(0.1, 2))
+    assert far.sigma_mm == pytest.approx(1000 * 0.02 / 0.01)  # the floor dominates near infinity
+
+
+@pytest.mark.parametrize("reading, why", [
+    (FocusReading.from_camera2(0.0, 2), "infinity"),  # 0 D
+    (FocusReading.from_camera2(250.0, 2), "range"),  # 4 mm: nearer than any lens focuses (beyond 100 D)
+])
+def test_a_reading_without_a_distance_is_rejected_not_raised(reading, why):
+    obs = observation_from_reading(reading, roi=Roi(1, 2, 3, 4))
+    assert obs.status is DffStatus.REJECTED and why in obs.reason and math.isnan(obs.distance_mm)
+    assert obs.roi == Roi(1, 2, 3, 4) and obs.to_dict()["roi"] == [1, 2, 3, 4]
+
+
+def test_a_reading_not_beyond_the_focal_length_is_rejected():
+    model = LinearDioptreModel(1.0, 0.0, (0.0, 500.0))  # reaches 2 mm
+    obs = observation_from_reading(FocusReading.from_camera2(400.0, 0), model, focal_length_mm=5.2)
+    assert obs.status is DffStatus.REJECTED and "focal length" in obs.reason
+
+
+@pytest.mark.parametrize("reading", [
+    FocusReading.from_v4l2_focus_absolute(300),
+    FocusReading.from_avfoundation(0.5),
+    FocusReading.from_camera2(3.0, CalibrationLevel.UNCALIBRATED),
+])
+def test_a_unitless_reading_needs_a_model(reading):
+    with pytest.raises(CalibrationError, match="calibration model"):
+        observation_from_reading(reading)
+
+
+def test_the_roi_is_the_one_roi_type():
+    with pytest.raises(InvalidInputError, match="Roi"):
+        observation_from_af_lock(300.0, LinearDioptreModel.fcam_n900(), lens_position_sigma=1.0, roi=(1, 2, 3, 4))
 
 
 def test_af_lock_sigma_combines_quantisation_hysteresis_and_calibration():

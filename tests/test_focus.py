@@ -199,3 +199,24 @@ def test_bad_images_raise_clear_errors(name):
 def test_unknown_method_lists_the_choices():
     with pytest.raises(InvalidInputError, match="tenengrad"):
         focus_measure(texture(0), method="sharpness")
+
+
+def test_roi_contains_the_points_on_its_pixels():
+    roi = Roi(10, 20, 3, 2)  # pixels x 10..12, y 20..21: continuous [9.5, 12.5) x [19.5, 21.5)
+    points = np.array([[9.5, 20.0], [12.49, 21.49], [11.0, 19.5], [12.5, 20.0], [9.49, 20.0], [11.0, 21.5],
+                       [np.nan, 20.0]])
+    assert roi.contains(points).tolist() == [True, True, True, False, False, False, False]
+    # the pixels a crop keeps are exactly those whose centres it contains
+    yy, xx = np.mgrid[0:40, 0:40]
+    inside = roi.contains(np.column_stack([xx.ravel(), yy.ravel()])).reshape(40, 40)
+    image = np.zeros((40, 40))
+    roi.crop(image)[:] = 1
+    assert np.array_equal(inside, image == 1)
+
+
+def test_check_roi_takes_only_a_roi():
+    from slamscale.focus import check_roi
+
+    assert check_roi("roi", Roi(0, 0, 1, 1)) == Roi(0, 0, 1, 1)
+    with pytest.raises(InvalidInputError, match="my_roi must be a slamscale.focus.Roi"):
+        check_roi("my_roi", (0, 0, 1, 1))

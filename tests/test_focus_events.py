@@ -11,8 +11,8 @@ from slamscale.calibration import LinearDioptreModel
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
 from slamscale.dff import DffSource, DffStatus
 from slamscale.errors import InvalidInputError
-from slamscale.focus_events import (AfLockDetector, FocusLockEvent, LockObservationConfig, fine_run_indices,
-                                    observation_from_lock_event)
+from slamscale.focus_events import (AfLockDetector, DffMethod, FocusLockEvent, HuntSamples, LockObservationConfig,
+                                    fine_run_indices, observation_from_lock_event)
 from slamscale.sim.autofocus import HillClimbConfig, hill_climb_autofocus
 from slamscale.sim.cameras import nokia_n900
 
@@ -61,7 +61,7 @@ def test_fine_run_peak_noise_free_is_exact_where_the_whole_hunt_has_two_maxima()
     assert obs.status is DffStatus.OK and obs.source is DffSource.SWEEP and "fine run" in how
     assert obs.lens_position == pytest.approx(410.3, abs=0.05)
     assert obs.distance_mm == pytest.approx(MODEL.object_distance_mm(410.3), rel=1e-3)
-    old, _ = observation_from_lock_event(event, MODEL, LockObservationConfig(hunt_samples="all"))
+    old, _ = observation_from_lock_event(event, MODEL, LockObservationConfig(hunt_samples=HuntSamples.ALL))
     assert not (old.source is DffSource.SWEEP and abs(old.lens_position - 410.3) < 0.5)  # rejected or biased
 
 
@@ -104,7 +104,7 @@ def test_calibration_sigma_override():
 
 def test_config_rejects_bad_values():
     with pytest.raises(InvalidInputError, match="hunt_samples"):
-        LockObservationConfig(hunt_samples=("fine", "all"))
+        LockObservationConfig(hunt_samples=("fine-run", HuntSamples.ALL))  # a string is not the enum
     with pytest.raises(InvalidInputError, match="hunt_samples"):
         LockObservationConfig(hunt_samples=())
     with pytest.raises(InvalidInputError, match="fine_step_factor"):
@@ -112,8 +112,8 @@ def test_config_rejects_bad_values():
     with pytest.raises(InvalidInputError, match="lock_position_sigma"):
         LockObservationConfig(lock_position_sigma=-1.0)
     with pytest.raises(InvalidInputError, match="method"):
-        LockObservationConfig(method="peak")
-    assert LockObservationConfig(hunt_samples="all").hunt_samples == ("all",)
+        LockObservationConfig(method="af-lock")  # a string is not the enum (the config loader converts it)
+    assert LockObservationConfig(hunt_samples=HuntSamples.ALL).hunt_samples == (HuntSamples.ALL,)
 
 
 def test_detector_emits_one_event_per_hunt():
@@ -202,7 +202,7 @@ def test_compensation_af_lock_and_sigma_terms():
 
     comp = ActuatorCompensation(3.0, 5.0, 0.2, 0.4)
     event = _actuator_hunt(426.5, -60.0)
-    lock_cfg = LockObservationConfig(method="af-lock", lock_position_sigma=3.0)
+    lock_cfg = LockObservationConfig(method=DffMethod.AF_LOCK, lock_position_sigma=3.0)
     obs, how = observation_from_lock_event(event, MODEL, lock_cfg, calibration_position_sigma=0.5, compensation=comp)
     d = event.lock_direction
     assert obs.lens_position == pytest.approx(event.lock_position - 3.0 * d + 5.0 * math.sin(math.radians(60.0)))

@@ -13,12 +13,13 @@ from slamscale.focused_plane import (
     FocusedPlaneStatus,
     select_focused_points,
 )
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 from slamscale.scale import estimate_scale
 from slamscale.sim.geometric import look_at_cam_from_world
 
 CAMERA = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
-ROI = (220.0, 140.0, 200.0, 200.0)
+ROI = Roi(220, 140, 200, 200)
 DOF = ThinLens(5.2, 2.8).depth_of_field_mm(250.0, 0.005)
 
 
@@ -139,7 +140,7 @@ def test_on_a_metric_map_the_plane_is_found_by_absolute_depth():
     depth = np.where(np.arange(60) < 40, 0.15, 0.30)
     points = {i: p for i, p in enumerate(cam.unproject(px, depth))}
     lens = ThinLens(5.2, 2.8)
-    kw = dict(keyframe_id=0, cam_from_world=np.eye(4), points_world=points, camera=cam, roi_px=(240, 180, 160, 120),
+    kw = dict(keyframe_id=0, cam_from_world=np.eye(4), points_world=points, camera=cam, roi_px=Roi(240, 180, 160, 120),
               distance_mm=300.0, sigma_mm=3.0, depth_of_field_mm=lens.depth_of_field_mm(300.0, 0.005))
     relative = select_focused_points(**kw)
     assert relative.ok and set(relative.observation.point_ids) == set(range(40))  # the median's plane

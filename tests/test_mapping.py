@@ -9,6 +9,7 @@ from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
 from slamscale.focused_plane import DffMetricObservation
 from slamscale.focused_plane import select_focused_points
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 from slamscale.sim.geometric import initial_map_estimate, simulate_session
 from tracker.interfaces import KeyframeData, MapPointData
@@ -17,16 +18,15 @@ from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, 
 
 LENS = ThinLens(5.2, 2.8)
 COC_MM = 0.005
-ROI = (220.0, 140.0, 200.0, 200.0)
+ROI = Roi(220, 140, 200, 200)
 MAPPERS = [BatchMapper, IncrementalMapper]
 
 
 def _focus_distance_mm(session, k):
     """What the autofocus measures: the median true depth of the plane landmarks seen inside the ROI."""
-    t = session.cam_from_world[k]
     ids = [i for i in session.plane_point_ids if i in session.observations[k]]
     px = np.array([session.observations[k][i] for i in ids])
-    inside = (px[:, 0] >= ROI[0]) & (px[:, 0] <= ROI[0] + ROI[2]) & (px[:, 1] >= ROI[1]) & (px[:, 1] <= ROI[1] + ROI[3])
+    inside = ROI.contains(px)
     return 1000.0 * float(np.median(session.depths_in(k, np.array(ids)[inside])))
 
 

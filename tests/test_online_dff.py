@@ -9,11 +9,12 @@ import pytest
 
 from slamscale.camera import PinholeCamera
 from slamscale.dff import DffObservation, DffSource, DffStatus
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading, measured_frames, motion_corrected
 
 CAM = PinholeCamera(640, 480, 600.0, 600.0, 319.5, 239.5)
-ROI = (240.0, 180.0, 160.0, 120.0)
+ROI = Roi(240, 180, 160, 120)
 
 
 def _pose_at_z(z: float) -> np.ndarray:

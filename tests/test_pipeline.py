@@ -12,7 +12,9 @@ from tests.conftest import shared_path
 from slamscale.online_dff import DffReadingStatus
 from tracker.local_mapping import BackendKind
 from tracker.mapping_worker import MappingMode
-from tracker.pipeline import PipelineConfig, SyntheticFocusConfig, run_pipeline
+from slamscale.errors import InvalidInputError
+from slamscale.sim.synthetic_focus import SyntheticFocusConfig, with_synthetic_focus
+from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result, format_summary, summary_dict, write_report
 
 DETERMINISTIC = PipelineConfig(mode=MappingMode.DETERMINISTIC)
@@ -23,10 +25,12 @@ def tum():
     return read_tum_rgbd(shared_path("tum_fr1_xyz_37"))
 
 
+SYNTHETIC = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1))
+
+
 @pytest.fixture(scope="module")
 def metric_run(tum):
-    return run_pipeline(tum, PipelineConfig(mode=MappingMode.DETERMINISTIC,
-                                            synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1)))
+    return run_pipeline(with_synthetic_focus(tum, SYNTHETIC.synthetic_focus), SYNTHETIC)
 
 
 def test_synthesized_dff_makes_the_real_map_metric(tum, metric_run):
@@ -34,7 +38,7 @@ def test_synthesized_dff_makes_the_real_map_metric(tum, metric_run):
     assert r.is_metric
     used = [u for u in r.dff if u.status is DffReadingStatus.USED]
     assert len(used) == 1 and used[0].n_points >= 3, r.dff
-    assert used[0].synthesized and r.notes
+    assert used[0].synthesized and any("synthesized" in n for n in r.notes)
     ev = evaluate_result(r, tum.groundtruth)
     # loose correctness tier; the accuracy over many seeds is measured by benchmarks/tum_metric_scale.py
     assert abs(ev["scale_error"]) < 0.10
@@ -54,9 +58,13 @@ def test_without_focus_the_map_stays_up_to_scale(tum):
     assert "metric scale error" not in text and "(metric)" not in text and "up to scale" in text
 
 
+def test_synthetic_focus_must_be_applied_to_the_sequence(tum):
+    with pytest.raises(InvalidInputError, match="with_synthetic_focus"):
+        run_pipeline(tum, SYNTHETIC)
+
+
 def test_batch_and_incremental_agree_on_the_scale(tum, metric_run):
-    config = PipelineConfig(mode=MappingMode.DETERMINISTIC, synthetic_focus=SyntheticFocusConfig(enabled=True, seed=1))
-    batch = run_pipeline(tum, config.with_backend(BackendKind.BATCH))
+    batch = run_pipeline(with_synthetic_focus(tum, SYNTHETIC.synthetic_focus), SYNTHETIC.with_backend(BackendKind.BATCH))
     assert batch.is_metric
     s_inc = evaluate_result(metric_run, tum.groundtruth)["sim3_scale"]
     s_batch = evaluate_result(batch, tum.groundtruth)["sim3_scale"]

@@ -72,3 +72,16 @@ def test_flags_override_the_config():
     m = to_mapping(_pipeline_config(flags))
     assert (m["mapping"]["backend"], m["dff"]["method"], m["max_frames"]) == ("batch", "af-lock", 7)
     assert m["synthetic_focus"]["enabled"] and m["synthetic_focus"]["module"] == "rpi3"
+
+
+def test_the_command_line_choices_are_the_enums():
+    from slamscale import cli
+    from slamscale.focus_events import DffMethod
+    from tracker.local_mapping import BackendKind
+    from tracker.mapping_worker import MappingMode
+    from tracker.pipeline import DffReadingPolicy
+
+    for choices, enum_type in ((cli.BACKENDS, BackendKind), (cli.MAPPING_MODES, MappingMode),
+                               (cli.DFF_METHODS, DffMethod), (cli.DFF_READINGS, DffReadingPolicy)):
+        assert list(choices) == [m.value for m in enum_type] and all(m.value in choices for m in enum_type)
+        assert "not-a-choice" not in choices

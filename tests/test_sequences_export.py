@@ -20,13 +20,14 @@ import cv2
 import numpy as np
 import pytest
 
-from slamscale.camera_api import AfState, CalibrationLevel, FocusUnit, reading_to_distance
+from slamscale.camera_api import AfState, CalibrationLevel, FocusUnit
+from slamscale.dff import observation_from_reading
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.evaluation import evaluate
-from slamscale.focus_events import AfLockDetector, LockObservationConfig, observation_from_lock_event
+from slamscale.focus_events import AfLockDetector, DffMethod, LockObservationConfig, observation_from_lock_event
 from slamscale.sequences import open_sequence, read_session
 from slamscale.sequences.export import EXPORT_FORMATS, export_recording
-from slamscale.sim.session import SessionSimConfig, simulate_session
+from slamscale.session_sim import SessionSimConfig, simulate_session
 
 PHONE_FORMATS = ("mars", "videoimu")
 
@@ -61,7 +62,7 @@ def _events(seq):
 def _lock_observations(seq, events):
     setup = seq.focus_setup
     physical = setup.calibration_level is not None  # Camera2 dioptres: the level's sigma is the whole sigma
-    config = LockObservationConfig(method="af-lock", lock_position_sigma=0.0 if physical else 3.0)
+    config = LockObservationConfig(method=DffMethod.AF_LOCK, lock_position_sigma=0.0 if physical else 3.0)
     return [observation_from_lock_event(e, setup.calibration, config,
                                         calibration_position_sigma=setup.position_sigma_for(e.lock_position),
                                         compensation=setup.compensation)[0] for e in events]
@@ -117,7 +118,7 @@ def test_phone_formats_keep_focus_events_and_dff(native, exported, fmt):
         assert obs.ok and ref.ok
         assert obs.distance_mm == pytest.approx(ref.distance_mm, rel=1e-3)
         # the sigma is the Camera2 level's, by camera_api's one policy
-        assert obs.sigma_mm == pytest.approx(reading_to_distance(seq.focus(event.frame_index))[1], rel=1e-9)
+        assert obs.sigma_mm == pytest.approx(observation_from_reading(seq.focus(event.frame_index)).sigma_mm, rel=1e-9)
 
 
 def test_tracked_trajectories_agree(native, exported):

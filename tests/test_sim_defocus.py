@@ -7,6 +7,7 @@ import pytest
 import cv2
 
 from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi
 from slamscale.sim.autofocus import laplacian_variance
 from slamscale.sim.cameras import nokia_n900, rpi_camera_module_3
 from slamscale.sim.defocus import (
@@ -104,9 +105,9 @@ def test_noise_free_is_deterministic_and_noise_has_the_right_size(n900, tex):
 
 
 def test_roi_default_and_custom(n900, tex):
-    assert default_roi(n900) == ((2576 - 640) // 2, (1936 - 480) // 2, 640, 480)
+    assert default_roi(n900) == Roi((2576 - 640) // 2, (1936 - 480) // 2, 640, 480)
     v = n900.lens.image_distance_mm(300.0)
-    img = render_planar_irradiance(n900, tex, 300.0, v, roi=(0, 0, 320, 200))
+    img = render_planar_irradiance(n900, tex, 300.0, v, roi=Roi(0, 0, 320, 200))
     assert img.shape == (200, 320) and img.dtype == np.float32
     cm3 = rpi_camera_module_3()
     img = render_planar_target(cm3, tex, 200.0, cm3.lens.image_distance_mm(200.0), noise=SensorNoise(enabled=False))
@@ -116,7 +117,7 @@ def test_roi_default_and_custom(n900, tex):
 def test_small_poster_shows_grey_wall_outside():
     m = nokia_n900()
     small = PosterTexture(seed=3, width_mm=20.0, height_mm=20.0)
-    img = render_planar_irradiance(m, small, 500.0, m.lens.image_distance_mm(500.0), roi=(0, 0, 64, 64))
+    img = render_planar_irradiance(m, small, 500.0, m.lens.image_distance_mm(500.0), roi=Roi(0, 0, 64, 64))
     np.testing.assert_allclose(img, 0.5, atol=2 / 255)
 
 
@@ -127,9 +128,9 @@ def test_bad_inputs_raise(n900, tex):
     with pytest.raises(InvalidInputError):
         render_planar_irradiance(n900, tex, -100.0, v)
     with pytest.raises(InvalidInputError, match="roi"):
-        render_planar_irradiance(n900, tex, 300.0, v, roi=(2500, 0, 640, 480))
+        render_planar_irradiance(n900, tex, 300.0, v, roi=Roi(2500, 0, 640, 480))
     with pytest.raises(InvalidInputError, match="roi"):
-        render_planar_irradiance(n900, tex, 300.0, v, roi=(0, 0, 0, 10))
+        render_planar_irradiance(n900, tex, 300.0, v, roi=(0, 0, 10, 10))  # a tuple is not a Roi
     with pytest.raises(InvalidInputError, match="roi"):
         render_planar_irradiance(n900, tex, 300.0, v, roi="centre")
     with pytest.raises(InvalidInputError):

@@ -22,14 +22,12 @@ from slamscale.errors import CalibrationError, DataFormatError
 from slamscale.sequences.session import SessionWriter
 from slamscale.sim.actuator import make_units
 from slamscale.sim.defocus import SensorNoise
-from slamscale.sim.session import (
-    KeyframeFocusStatus, SessionSimConfig, af_window, module_camera, published_focus_calibration,
-    simulate_session, synthesize_focus_at_keyframe,
-)
+from slamscale.session_sim import FocusCalibration, SessionSimConfig, af_window, module_camera, simulate_session
+from slamscale.sim.keyframe_focus import KeyframeFocusStatus, synthesize_focus_at_keyframe
 from slamscale.trajectory import Trajectory
 
-IDEAL = SessionSimConfig(realistic_actuator=False, focus_calibration="published")
-PUBLISHED = SessionSimConfig(focus_calibration="published")
+IDEAL = SessionSimConfig(realistic_actuator=False, focus_calibration=FocusCalibration.PUBLISHED)
+PUBLISHED = SessionSimConfig(focus_calibration=FocusCalibration.PUBLISHED)
 QUICK_UNIT_CAL = SessionSimConfig(calibration_distances_mm=(90.0, 250.0), calibration_repetitions=1,
                                   calibration_roi_px=(192, 144))
 
@@ -71,7 +69,7 @@ def test_af_window_is_the_native_pitch_crop_behind_the_roi():
 
 
 def test_published_calibration_is_the_fcam_map():
-    model = published_focus_calibration(nokia_n900())
+    model = nokia_n900().published_calibration()
     assert model == LinearDioptreModel.fcam_n900()
     assert model.dioptres(227.0 + 100.0) == pytest.approx(3.15)
 
@@ -102,7 +100,7 @@ def test_session_reads_back_with_ground_truth(tmp_path):
     foms = [seq.focus_fom(i) for i in range(len(seq))]
     assert all(f is not None and f > 0 for f in foms)
     assert seq.focus_setup.af_roi == summary.af_roi and seq.focus_setup.af_roi.as_tuple() == (240, 180, 160, 120)
-    assert isinstance(seq.focus_setup.calibration, ThinLensActuatorModel) and summary.focus_calibration == "per-unit"
+    assert isinstance(seq.focus_setup.calibration, ThinLensActuatorModel) and summary.focus_calibration is FocusCalibration.PER_UNIT
     # the calibration measured the unit's hysteresis (3 units) and gravity sag (5 units per sin(pitch)); the sigma
     # is the model's residual after compensating them (the compensation's own sigma is added per reading)
     assert seq.focus_setup.calibration_sigma == pytest.approx(summary.focus_calibration_sigma)
@@ -171,7 +169,7 @@ def test_session_rejects_bad_input(tmp_path):
     with pytest.raises(InvalidInputError, match="roi_fraction"):
         SessionSimConfig(roi_fraction=0.0)
     with pytest.raises(InvalidInputError, match="focus_calibration"):
-        SessionSimConfig(focus_calibration="factory")
+        SessionSimConfig(focus_calibration="per-unit")  # a string is not the enum
 
 
 # --- the session's calibration ------------------------------------------------------------------------------

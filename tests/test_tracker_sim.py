@@ -8,7 +8,7 @@ from collections import Counter
 import pytest
 
 from slamscale.sequences import read_session
-from slamscale.sim.session import simulate_session
+from slamscale.session_sim import simulate_session
 from tracker.tracker import Tracker
 from tracker.two_view import InitStatus, TwoViewModel
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slamscale.camera import PinholeCamera
+from slamscale.focus import Roi
 from slamscale.geometry import camera_centres, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
@@ -89,12 +90,12 @@ class LocalMappingConfig:
 
 @dataclass(frozen=True)
 class DffContext:
-    """What attaching a DFF reading needs: the undistorted camera, its AF window (x, y, w, h) px, the thin lens
+    """What attaching a DFF reading needs: the undistorted camera, its AF window (a slamscale.focus.Roi), the thin lens
     (None: unknown, +-10 % depth of field), the circle of confusion, the minimum number of focused points and, once
     the map is metric, the scale error allowed for when points are chosen by their absolute depth."""
 
     camera: PinholeCamera
-    roi_px: tuple[float, float, float, float]
+    roi_px: Roi
     lens: ThinLens | None = None
     coc_mm: float = 0.005
     min_points: int = 3

@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 
 from slamscale.camera import PinholeCamera
 from tracker.local_mapping import DffContext, LocalMapping, LocalMappingConfig
-from tracker.messages import KeyframeMessage, MapUpdate, failure_update
+from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate, failure_update
 
 logger = logging.getLogger(__name__)
 
@@ -218,7 +218,7 @@ class ProcessMapping:
             if isinstance(item, str):
                 logger.debug("mapping worker traceback:\n%s", item)
                 continue
-            if item.status.name != "OK":
+            if item.status is not MapperStatus.OK:
                 self._failed = True
                 logger.error("%s", item.reason)
             self._last_version = item.version

@@ -9,8 +9,10 @@ deterministic mode) triangulates, attaches each reading to the map points on the
 a prior on the first pose only, so the metric scale comes from DFF and nowhere else. The pipeline uses slamscale
 exactly as an external host would.
 
-Sequences without focus readings but with real depth (TUM RGB-D) can get a focus reading synthesized from the real
-depth map at a keyframe through a simulated camera module (``synthetic_focus``): the results then say so.
+Sequences without focus readings but with real depth (TUM RGB-D) can get focus readings synthesized from the real
+depth maps through a simulated camera module: ``PipelineConfig.synthetic_focus`` is applied by the code that opens the
+sequence (``slamscale.sim.synthetic_focus.with_synthetic_focus``, as the CLI does), and the pipeline reads the result
+like any recording; the results then say so (``FocusSetup.synthesized``).
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
+from slamscale.focus import Roi
 from slamscale.focus_events import LockObservationConfig
 from slamscale.geometry import camera_centres, invert_rigid
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, LockReadings, skipped
-from slamscale.sim.keyframe_focus import SyntheticFocusConfig, synthesized_reading
+from slamscale.sim.synthetic_focus import SyntheticFocusConfig
 from slamscale.trajectory import Trajectory
 from tracker.local_mapping import BackendKind, DffContext, LocalMappingConfig
 from tracker.mapping_worker import MappingMode, MappingSpec, open_mapping
@@ -57,7 +60,9 @@ class PipelineConfig:
     parallel (a worker process: real time) or deterministic (in-process, reproducible); history_interval_s: the
     map's state is sampled for the scale-over-time evaluation at most this often (and after each DFF reading);
     opencv_threads: OpenCV's thread count in the tracking loop during the run (1: the mapping worker has the other
-    core; 0: OpenCV's default); dff_readings: every DFF reading, or only until the map is metric."""
+    core; 0: OpenCV's default); dff_readings: every DFF reading, or only until the map is metric; synthetic_focus:
+    for the code that opens the sequence (module docstring), run_pipeline refuses it enabled on a sequence that it
+    was not applied to."""
 
     tracker: TrackerConfig = TrackerConfig()
     mapping: LocalMappingConfig = field(default_factory=LocalMappingConfig)
@@ -122,11 +127,9 @@ class PipelineResult:
     notes: tuple[str, ...] = ()
 
 
-def _af_roi(roi, camera: PinholeCamera) -> tuple[float, float, float, float]:
-    if roi is not None:
-        return (roi.x, roi.y, roi.width, roi.height)
-    w, h = camera.width_px, camera.height_px
-    return (w * 0.375, h * 0.375, w * 0.25, h * 0.25)
+def _af_roi(roi: Roi | None, camera: PinholeCamera) -> Roi:
+    """The recording's AF window, or the centre quarter."""
+    return roi if roi is not None else Roi.centered((camera.height_px, camera.width_px), 0.25)
 
 
 class _Readings:
@@ -172,10 +175,12 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         coc_mm = setup.coc_mm
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
-    synth = config.synthetic_focus
-    notes: list[str] = []
+    if config.synthetic_focus.enabled and not setup.synthesized:
+        raise InvalidInputError("synthetic_focus is enabled but the sequence has no synthesized focus: open it with "
+                                "slamscale.sim.synthetic_focus.with_synthetic_focus(sequence, config.synthetic_focus)")
+    notes: list[str] = [setup.synthesized] if setup.synthesized else []
     locks = None
-    if calibration is None and not synth.enabled:
+    if calibration is None:
         calibration = setup.calibration
         if calibration is not None and setup.calibration_level is not None:
             # a camera API's own distances (Camera2 dioptres): their sigma is the API level's, per reading, and
@@ -184,16 +189,15 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                                  calibration_sigma=setup.position_sigma_for, compensation=setup.compensation)
         elif calibration is not None:
             locks = LockReadings(calibration, config.dff, calibration_sigma=setup.calibration_sigma,
-                                 compensation=setup.compensation)
+                                 compensation=setup.compensation, synthesized=bool(setup.synthesized))
         else:
             notes.append(f"no DFF: {setup.no_calibration_reason}; the map stays up to scale")
-    elif calibration is not None:
-        locks = LockReadings(calibration, config.dff)
+    else:
+        locks = LockReadings(calibration, config.dff, synthesized=bool(setup.synthesized))
     dff = DffContext(camera, _af_roi(setup.af_roi, camera), lens, coc_mm or 0.005, config.min_focused_points)
     tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
     readings = _Readings()
-    loop = _TrackingLoop(sequence, tracker, readings, locks, synth, camera, config.history_interval_s,
-                         config.dff_readings)
+    loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings)
     threads = cv2.getNumThreads()
     try:
         if config.opencv_threads > 0:
@@ -204,8 +208,6 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     finally:
         tracker.close()
         cv2.setNumThreads(threads)
-    if synth.enabled:
-        notes.append(loop.synthetic_note())
     if loop.init_frame is None:
         notes.append(f"the tracker never initialised a map ({loop.why_not_initialised()})")
     stats = tracker.mapping_stats
@@ -239,19 +241,16 @@ class _TrackingLoop:
     """The per-frame loop of run_pipeline: frame in, focus reading to online DFF, frame to the tracker."""
 
     def __init__(self, sequence, tracker: Tracker, readings: _Readings, locks: LockReadings | None,
-                 synth: SyntheticFocusConfig, camera: PinholeCamera, history_interval_s: float,
-                 policy: DffReadingPolicy = DffReadingPolicy.EVERY) -> None:
+                 history_interval_s: float, policy: DffReadingPolicy = DffReadingPolicy.EVERY) -> None:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
-        self.policy = policy
-        self.synth, self.camera, self.history_interval_s = synth, camera, history_interval_s
+        self.policy, self.history_interval_s = policy, history_interval_s
         self.times: list[float] = []
         self.cpu_times: list[float] = []
         self.io_times: list[float] = []
         self.skipped_frames: list[tuple[int, str]] = []
         self.history: list[ScaleSample] = []
-        self.n_tracked, self.init_frame, self.kf_count = 0, None, 0
+        self.n_tracked, self.init_frame = 0, None
         self.init_reasons: dict[str, tuple[int, str]] = {}
-        self.synth_state = "not tried"
         self._last_sample_t = -np.inf
         self._n_dff_seen = 0
         self._t = 0.0
@@ -278,21 +277,16 @@ class _TrackingLoop:
                 self.n_tracked += 1
                 if self.init_frame is None:
                     self.init_frame = i
-            self.kf_count += int(result.keyframe_created)
             if result.map_updates:
                 self.sample()
             if progress is not None:
                 progress(i + 1, n)
 
     def _feed_focus(self, i: int, t: float) -> None:
-        reading = None
-        if self.locks is not None:
-            seq = self.sequence
-            reading = self.locks.feed(i, t, seq.focus(i), seq.focus_fom(i), seq.pitch_deg(i))
-        elif self.synth.enabled and self.synth_state == "not tried" and self.tracker.state is TrackerState.TRACKING \
-                and self.kf_count > self.synth.keyframe:
-            reading = synthesized_reading(self.sequence, i, self.camera, self.synth)
-            self.synth_state = "made" if reading is not None else f"no depth map at frame {i}"
+        if self.locks is None:
+            return
+        seq = self.sequence
+        reading = self.locks.feed(i, t, seq.focus(i), seq.focus_fom(i), seq.pitch_deg(i))
         if reading is None:
             return
         if reading.status is not DffReadingStatus.PENDING:
@@ -326,10 +320,3 @@ class _TrackingLoop:
             return "no frame had enough features to start"
         status, (count, reason) = max(self.init_reasons.items(), key=lambda kv: kv[1][0])
         return f"{status} on {count} frames, e.g. {reason}"
-
-    def synthetic_note(self) -> str:
-        if self.synth_state == "made":
-            return f"focus reading synthesized from the real depth map through a simulated {self.synth.module} module"
-        if self.synth_state == "not tried":
-            return "no focus reading was synthesized: the tracker never reached the keyframe it was due at"
-        return f"no focus reading was synthesized: {self.synth_state}"

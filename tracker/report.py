@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import os
 from pathlib import Path
 from typing import Mapping
@@ -15,6 +14,7 @@ import numpy as np
 
 from slamscale.errors import InvalidInputError, SlamScaleError
 from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
+from slamscale.dff import DffSource
 from slamscale.online_dff import DffReadingStatus
 from slamscale.outputs import OutputKind, claim_output
 from slamscale.trajectory import Trajectory
@@ -93,10 +93,13 @@ def scale_over_time(result: PipelineResult, groundtruth: Trajectory | None,
     return out
 
 
+#: what a reading of a finished run is (PENDING ones became SKIPPED)
+_FINAL_STATUSES = (DffReadingStatus.USED, DffReadingStatus.REJECTED, DffReadingStatus.SKIPPED)
+
+
 def _count_statuses(result: PipelineResult) -> dict[str, int]:
-    """How many DFF readings were used, rejected and skipped."""
-    statuses = [u.status.value for u in result.dff]
-    return {k: statuses.count(k) for k in ("used", "rejected", "skipped")}
+    """How many DFF readings were used, rejected and skipped (keyed by the status value)."""
+    return {s.value: sum(u.status is s for u in result.dff) for s in _FINAL_STATUSES}
 
 
 def _percentiles(name: str, values_ms: np.ndarray) -> dict[str, float]:
@@ -180,10 +183,10 @@ def format_summary(summary: dict) -> str:
     counts = summary.get("dff_readings") or {}
     if summary["scale_source"]:
         lines.append(f"DFF readings        {len(summary['scale_source'])}: " +
-                     ", ".join(f"{counts.get(k, 0)} {k}" for k in ("used", "rejected", "skipped")))
+                     ", ".join(f"{counts.get(s.value, 0)} {s.value}" for s in _FINAL_STATUSES))
     for s in summary["scale_source"]:
-        if s["status"] == "used":
-            how = "focus sweep peak" if s["source"] == "sweep" else "AF-lock position"
+        if DffReadingStatus(s["status"]) is DffReadingStatus.USED:
+            how = "focus sweep peak" if DffSource(s["source"]) is DffSource.SWEEP else "AF-lock position"
             if s["synthesized"]:
                 how += ", synthesized from real depth"
             if abs(s["motion_correction"] - 1.0) > 1e-6:
@@ -296,10 +299,7 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
     old report is replaced atomically, only once the new one is complete. ``include``: extra files or folders
     (name in the report -> path on the same file system) moved into the report, e.g. the demo's session.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no backend, no global figure state
 
     evaluation = evaluate_result(result, groundtruth)
     history = scale_over_time(result, groundtruth)
@@ -316,13 +316,10 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
                                                                             metric=result.is_metric)),
                            ("focus_curve.png", lambda ax: plot_focus_curve(ax, result)),
                            ("scale.png", lambda ax: plot_scale_history(ax, history, dff_times))):
-            fig, ax = plt.subplots(figsize=(6, 4.5))
-            try:
-                draw(ax)
-                fig.tight_layout()
-                fig.savefig(tmp / name, dpi=110)
-            finally:
-                plt.close(fig)
+            fig = Figure(figsize=(6, 4.5))
+            draw(fig.subplots())
+            fig.tight_layout()
+            fig.savefig(tmp / name, dpi=110)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
         for name, source in (include or {}).items():
             os.replace(source, tmp / name)

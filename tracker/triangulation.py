@@ -10,8 +10,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array
+from slamscale.validate import finite_array
 from slamscale.errors import InvalidInputError
+from slamscale.geometry import camera_centre, transform_points
 
 
 @dataclass(frozen=True)
@@ -42,11 +43,6 @@ class Triangulation:
     depth_2: np.ndarray
 
 
-def camera_centre(cam_from_world: np.ndarray) -> np.ndarray:
-    """(3,) position of the camera centre in the world frame."""
-    return -cam_from_world[:3, :3].T @ cam_from_world[:3, 3]
-
-
 def parallax_deg(points_world: np.ndarray, centre_1: np.ndarray, centre_2: np.ndarray) -> np.ndarray:
     """(N,) angle between the rays from two camera centres (3,) to each point (N, 3)."""
     a = points_world - centre_1
@@ -58,7 +54,7 @@ def parallax_deg(points_world: np.ndarray, centre_1: np.ndarray, centre_2: np.nd
 def reprojection_px(K: np.ndarray, cam_from_world: np.ndarray, points_world: np.ndarray,
                     points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(N,) pixel error of (N, 3) points against (N, 2) observations, and (N,) depths (error inf if depth <= 0)."""
-    pc = points_world @ cam_from_world[:3, :3].T + cam_from_world[:3, 3]
+    pc = transform_points(cam_from_world, points_world)
     z = pc[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (pc @ K.T)[:, :2] / z[:, None]

@@ -17,7 +17,7 @@ from enum import Enum
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array
+from slamscale.validate import finite_array
 from slamscale.errors import InvalidInputError
 from tracker.triangulation import TriangulationConfig, triangulate
 
@@ -164,17 +164,60 @@ def initialise_two_view(points1_px: np.ndarray, points2_px: np.ndarray, K: np.nd
     """Relative pose and an up-to-scale map from N correspondences (undistorted pixels (N, 2)) of two frames.
 
     K: (3, 3). seed: OpenCV's RNG seed for RANSAC, so results are repeatable. The returned cam2_from_cam1 has the
-    map scaled to median depth 1 in camera 1.
+    map scaled to median depth 1 in camera 1. The steps: fit and score both models (refusing a pure rotation),
+    choose one by R_H, triangulate its decompositions and pick the best, check parallax and ambiguity, normalise.
     """
     p1 = finite_array("points1_px", points1_px, (None, 2))
     p2 = finite_array("points2_px", points2_px, (None, 2))
     if p1.shape != p2.shape:
         raise InvalidInputError(f"points1_px {p1.shape} and points2_px {p2.shape} must have the same shape")
     K = finite_array("K", K, (3, 3))
-    n = len(p1)
-    if n < config.min_tracks:
-        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{n} correspondences, need >= {config.min_tracks}")
+    if len(p1) < config.min_tracks:
+        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{len(p1)} correspondences, need >= {config.min_tracks}")
     cv2.setRNGSeed(int(seed))
+    fits = _fit_models(p1, p2, K, config)
+    if isinstance(fits, TwoViewResult):
+        return fits
+    if fits.score_h + fits.score_f <= 0:
+        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, "neither model has inliers", score_h=fits.score_h,
+                             score_f=fits.score_f)
+    r_h = fits.score_h / (fits.score_h + fits.score_f)
+    common = dict(score_h=fits.score_h, score_f=fits.score_f, homography_ratio=r_h)
+    if r_h > config.homography_ratio_threshold:
+        model, M, inl = TwoViewModel.HOMOGRAPHY, fits.H, fits.inliers_h
+    else:
+        model, M, inl = TwoViewModel.ESSENTIAL, fits.E, fits.inliers_f
+    if M is None or inl.sum() < config.min_triangulated:
+        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{model.value}: {int(inl.sum())} inliers, need >= "
+                             f"{config.min_triangulated}", model=model, **common)
+    hyps = _candidates(model, M, K, p1, p2, inl)
+    if not hyps and model is TwoViewModel.HOMOGRAPHY and fits.E is not None \
+            and fits.inliers_f.sum() >= config.min_triangulated:
+        # OpenCV's homography decomposition returns NaN in some near-degenerate cases; the five-point model
+        # still handles planar scenes, so fall back to it rather than refuse
+        logger.debug("homography decomposition failed; falling back to the essential matrix")
+        model, M, inl = TwoViewModel.ESSENTIAL, fits.E, fits.inliers_f
+        hyps = _candidates(model, M, K, p1, p2, inl)
+    return _accepted_decomposition(model, hyps, K, p1, p2, inl, config, common)
+
+
+@dataclass(frozen=True, eq=False)
+class _ModelFits:
+    """Both models fitted and scored: the homography and the best essential matrix (None when none was found),
+    each with its score and (N,) inlier mask."""
+
+    H: np.ndarray | None
+    score_h: float
+    inliers_h: np.ndarray
+    E: np.ndarray | None
+    score_f: float
+    inliers_f: np.ndarray
+
+
+def _fit_models(p1: np.ndarray, p2: np.ndarray, K: np.ndarray, config: TwoViewConfig) -> _ModelFits | TwoViewResult:
+    """Fit the homography (RANSAC) and the essential matrix (five-point, USAC_ACCURATE) and score both, or the
+    PURE_ROTATION result when a rotation alone explains the homography's inliers."""
+    n = len(p1)
     gate_h = float(np.sqrt(CHI2_2DOF_95)) * config.sigma_px
     gate_f = float(np.sqrt(CHI2_1DOF_95)) * config.sigma_px
     H, _ = cv2.findHomography(p1, p2, cv2.RANSAC, gate_h, maxIters=config.ransac_iterations,
@@ -199,26 +242,14 @@ def initialise_two_view(points1_px: np.ndarray, points2_px: np.ndarray, K: np.nd
             s, inl = score_fundamental(Kinv.T @ Ei @ Kinv, p1, p2, config.sigma_px)
             if s > s_f:
                 best_e, s_f, inl_f = Ei, s, inl
-    if s_h + s_f <= 0:
-        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, "neither model has inliers", score_h=s_h, score_f=s_f)
-    r_h = s_h / (s_h + s_f)
-    common = dict(score_h=s_h, score_f=s_f, homography_ratio=r_h)
+    return _ModelFits(H, s_h, inl_h, best_e, s_f, inl_f)
 
-    if r_h > config.homography_ratio_threshold:
-        model, M, inl = TwoViewModel.HOMOGRAPHY, H, inl_h
-    else:
-        model, M, inl = TwoViewModel.ESSENTIAL, best_e, inl_f
-    if M is None or inl.sum() < config.min_triangulated:
-        return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{model.value}: {int(inl.sum())} inliers, need >= "
-                             f"{config.min_triangulated}", model=model, **common)
+
+def _accepted_decomposition(model: TwoViewModel, hyps: list[np.ndarray], K: np.ndarray, p1: np.ndarray,
+                            p2: np.ndarray, inl: np.ndarray, config: TwoViewConfig, common: dict) -> TwoViewResult:
+    """Triangulate every decomposition of the chosen model, take the one with the most valid points, and accept it
+    when its parallax is enough, it is clearly better than the runner-up and enough points triangulate well."""
     tri_cfg = config.triangulation
-    hyps = _candidates(model, M, K, p1, p2, inl)
-    if not hyps and model is TwoViewModel.HOMOGRAPHY and best_e is not None and inl_f.sum() >= config.min_triangulated:
-        # OpenCV's homography decomposition returns NaN in some near-degenerate cases; the five-point model
-        # still handles planar scenes, so fall back to it rather than refuse
-        logger.debug("homography decomposition failed; falling back to the essential matrix")
-        model, M, inl = TwoViewModel.ESSENTIAL, best_e, inl_f
-        hyps = _candidates(model, M, K, p1, p2, inl)
     evaluated = []
     for T21 in hyps:
         tri = triangulate(K, np.eye(4), T21, p1, p2, tri_cfg)
@@ -230,29 +261,37 @@ def initialise_two_view(points1_px: np.ndarray, points2_px: np.ndarray, K: np.nd
     n_second = evaluated[order[1]][0] if len(order) > 1 else 0
     valid = tri.valid & inl
     par = float(np.median(tri.parallax_deg[valid])) if valid.any() else 0.0
-    common.update(model=model, median_parallax_deg=par)
+    common = dict(common, model=model, median_parallax_deg=par)
     if par < config.min_median_parallax_deg:
         return TwoViewResult(InitStatus.TOO_LITTLE_PARALLAX, f"median parallax {par:.2f} deg < "
                              f"{config.min_median_parallax_deg} deg", **common)
     if n_second >= config.ambiguity_ratio * n_best:
         return TwoViewResult(InitStatus.AMBIGUOUS, f"{model.value}: runner-up decomposition triangulates {n_second}"
                              f" points vs best {n_best} (ratio >= {config.ambiguity_ratio})", **common)
-    # rescale: median depth 1 in camera 1, then re-triangulate so good/valid/parallax refer to the final scale
-    depth = float(np.median(tri.depth_1[valid]))
-    T21 = T21.copy()
-    T21[:3, 3] /= depth
-    tri = triangulate(K, np.eye(4), T21, p1, p2, tri_cfg)
-    good = tri.good & inl
+    T21, points_world, good = _normalised(T21, float(np.median(tri.depth_1[valid])), K, p1, p2, inl, tri_cfg)
     n_good = int(good.sum())
-    points_world = tri.points_world
-    if n_good:  # exact median depth 1 over the points actually returned (triangulation is linear in scale)
-        d_good = float(np.median(tri.depth_1[good]))
-        T21[:3, 3] /= d_good
-        points_world = points_world / d_good
     need = max(config.min_triangulated, int(np.ceil(config.min_good_fraction * inl.sum())))
     if n_good < config.min_triangulated or n_best < config.min_good_fraction * inl.sum():
         return TwoViewResult(InitStatus.TOO_FEW_TRACKS, f"{model.value}: {n_good} well-triangulated points of "
                              f"{int(inl.sum())} inliers (valid {n_best}), need >= {need}", n_good=n_good, **common)
-    logger.debug("two-view init: %s, R_H=%.2f, %d points, parallax %.2f deg", model.value, r_h, n_good, par)
+    logger.debug("two-view init: %s, R_H=%.2f, %d points, parallax %.2f deg", model.value,
+                 common["homography_ratio"], n_good, par)
     return TwoViewResult(InitStatus.OK, f"{model.value} with {n_good} points", cam2_from_cam1=T21,
                          points_world=points_world, good=good, n_good=n_good, **common)
+
+
+def _normalised(T21: np.ndarray, median_depth: float, K: np.ndarray, p1: np.ndarray, p2: np.ndarray,
+                inl: np.ndarray, tri_cfg: TriangulationConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(cam2_from_cam1, points_world, good mask) with the map at median depth 1 in camera 1: rescaled, then
+    re-triangulated so good/valid refer to the final scale, then exactly 1 over the points returned (triangulation is
+    linear in scale)."""
+    T21 = T21.copy()
+    T21[:3, 3] /= median_depth
+    tri = triangulate(K, np.eye(4), T21, p1, p2, tri_cfg)
+    good = tri.good & inl
+    points_world = tri.points_world
+    if good.any():
+        d_good = float(np.median(tri.depth_1[good]))
+        T21[:3, 3] /= d_good
+        points_world = points_world / d_good
+    return T21, points_world, good

@@ -11,6 +11,7 @@ from slamscale.camera import PinholeCamera
 from slamscale.camera_api import FocusReading
 from slamscale.calibration import LinearDioptreModel
 from slamscale.factors import pose3_from_cam_from_world
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 
 camera = PinholeCamera(640, 480, 600.0, 600.0, 319.5, 239.5)
@@ -21,7 +22,7 @@ keyframe = FocusedKeyframe(0, np.eye(4), points_world, FocusReading.from_v4l2_fo
 
 X = lambda k: gtsam.symbol("x", k)  # noqa: E731  the host's own keys
 L = lambda p: gtsam.symbol("l", p)  # noqa: E731
-factors = dff_factors(keyframe, camera=camera, lens=ThinLens(5.2, 2.8), roi_px=(240, 180, 160, 120),
+factors = dff_factors(keyframe, camera=camera, lens=ThinLens(5.2, 2.8), roi_px=Roi(240, 180, 160, 120),
                       pose_key=X, point_key=L, model=LinearDioptreModel.fcam_n900(), position_sigma=1.0)
 
 graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()

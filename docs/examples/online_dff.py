@@ -16,6 +16,7 @@ from slamscale.calibration import LinearDioptreModel
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, FocusReading
 from slamscale.factors import pose3_from_cam_from_world, reading_depth_factor
+from slamscale.focus import Roi
 from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReadingStatus, LockReadings, attach_reading
 
@@ -41,7 +42,7 @@ rng = np.random.default_rng(3)
 pixels = np.column_stack([rng.uniform(40, 600, 150), rng.uniform(40, 440, 150)])
 points_map = camera.unproject(pixels, 0.2) / 0.5
 attached = attach_reading(reading, keyframe_id=7, cam_from_world=np.eye(4), point_ids=np.arange(len(points_map)),
-                          points_world=points_map, camera=camera, roi_px=(240, 180, 160, 120),
+                          points_world=points_map, camera=camera, roi_px=Roi(240, 180, 160, 120),
                           lens=ThinLens(5.2, 2.8), coc_mm=0.005)
 obs = attached.observation
 print(f"tied to {len(obs.point_ids)} map points on the focused plane ({attached.reading.status.value})")

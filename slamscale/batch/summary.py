@@ -14,6 +14,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from slamscale.batch.runner import TaskStatus
 from slamscale.io_utils import atomic_path, write_json_atomic
 
 __all__ = ["ConfigSummary", "Stat", "format_summaries", "plot_drift_against_distance",
@@ -58,10 +59,11 @@ def summarise(rows: Sequence[dict[str, Any]]) -> tuple[ConfigSummary, ...]:
     for name in dict.fromkeys(r["config"] for r in rows):
         sel = [r for r in rows if r["config"] == name]
         metric = [r for r in sel if r["metric"]]
-        ran = [r for r in sel if r["status"] != "failed"]
+        status = [TaskStatus(r["status"]) for r in sel]
+        ran = [r for r, st in zip(sel, status) if st is not TaskStatus.FAILED]
         out.append(ConfigSummary(
-            name, len(sel), sum(r["status"] == "ok" for r in sel),
-            sum(r["status"] == "never_initialised" for r in sel), sum(r["status"] == "failed" for r in sel),
+            name, len(sel), status.count(TaskStatus.OK), status.count(TaskStatus.NEVER_INITIALISED),
+            status.count(TaskStatus.FAILED),
             len(metric),
             Stat.of([None if r["scale_error"] is None else 100.0 * abs(r["scale_error"]) for r in metric]),
             Stat.of([r["ate_se3_mm"] for r in metric]),

@@ -17,7 +17,7 @@ import abc
 import math
 from typing import Any, ClassVar
 
-from slamscale._validate import finite_float
+from slamscale.validate import finite_float
 from slamscale.errors import CalibrationError, DataFormatError, InvalidInputError, OutOfRangeError
 
 
@@ -38,6 +38,10 @@ def checked_range(name: str, value: Any) -> tuple[float, float]:
     return (lo, hi)
 
 
+#: kind -> model class, filled as the concrete models are defined (slamscale.calibration.models)
+MODEL_CLASSES: dict[str, type["LensPositionModel"]] = {}
+
+
 class LensPositionModel(abc.ABC):
     """A map between a lens position (motor count, driver code, dioptre reading) and the object distance u (mm).
 
@@ -47,6 +51,17 @@ class LensPositionModel(abc.ABC):
 
     kind: ClassVar[str]
     position_range: tuple[float, float]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        """Every concrete model that names its ``kind`` is registered for :meth:`from_dict` (no import of the models
+        from here: they import this module)."""
+        super().__init_subclass__(**kwargs)
+        kind = cls.__dict__.get("kind")
+        if kind is not None:
+            if kind in MODEL_CLASSES and MODEL_CLASSES[kind] is not cls:
+                raise TypeError(f"two lens-position models named {kind!r}: {MODEL_CLASSES[kind].__qualname__} and "
+                                f"{cls.__qualname__}")
+            MODEL_CLASSES[kind] = cls
 
     # --- what a concrete model provides (unchecked, scalar) -------------------------------------------------------
     @abc.abstractmethod
@@ -160,8 +175,6 @@ class LensPositionModel(abc.ABC):
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> LensPositionModel:
         """Build a model from ``to_dict`` output. On the base class, dispatch on d["model"]; strict keys."""
-        from slamscale.calibration.models import MODEL_CLASSES  # local: models imports this module
-
         if not isinstance(d, dict):
             raise DataFormatError(f"a calibration must be a JSON object, got {type(d).__name__}")
         kind = d.get("model")

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 from scipy.optimize import least_squares
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.calibration._base import LensPositionModel, checked_range
 from slamscale.calibration.models import (
     MODEL_NAMES,
@@ -248,92 +248,88 @@ def _numeric_jacobian(problem: _Problem, x: np.ndarray, w: np.ndarray) -> np.nda
     return jac
 
 
-def _fit_two_point(u: np.ndarray, p: np.ndarray, f: float | None, options: dict[str, Any]) -> LensPositionModel:
-    if f is None:
-        raise InvalidInputError("two-point needs focal_length_mm (the lens focal length in mm)")
-    near = options.pop("near_distance_mm", None)
-    far = options.pop("far_distance_mm", None)
-    rng = options.pop("position_range", None)
-    _reject_unknown("two-point", options)
-    dists = np.unique(u)
-    if near is None and far is None:
-        if dists.size != 2:
-            raise CalibrationError(
-                f"two-point uses exactly two calibration distances, got {dists.size} ({dists[:6]} ...); pass "
-                "near_distance_mm= and far_distance_mm= to choose two of them"
-            )
-        near, far = dists
-    chosen = []
-    for name, d in (("near_distance_mm", near), ("far_distance_mm", far)):
-        d = positive_float(name, d)
-        sel = np.abs(u - d) <= 1e-9 * d
-        if not sel.any():
-            raise CalibrationError(f"two-point: no sample at {name}={d} mm; sample distances: {dists}")
-        chosen.append((d, float(np.median(p[sel]))))
-    position_range = None if rng is None else checked_range("position_range", rng)
-    return TwoPointThinLens.from_two_focusings(f, chosen[0], chosen[1], position_range=position_range)
-
-
-def _reject_unknown(kind: str, options: dict[str, Any]) -> None:
-    if options:
-        raise InvalidInputError(f"unknown option(s) for {kind}: {sorted(options)}")
+#: the options that only some kinds take (every kind takes position_sigma and position_range)
+_KIND_OPTIONS = {
+    "two-point": ("near_distance_mm", "far_distance_mm"),
+    "thin-lens-actuator": ("quadratic",),
+    "hyperbolic-one-step": ("reference_positions", "reference_distance_mm"),
+}
 
 
 def fit_calibration(kind: str, distances_mm: Any, positions: Any, *, focal_length_mm: float | None = None,
-                    **options: Any) -> CalibrationFit:
+                    position_sigma: float | None = None, loss: str = "soft_l1",
+                    position_range: tuple[float, float] | None = None, quadratic: bool = False,
+                    reference_positions: Any = None, reference_distance_mm: float | None = None,
+                    near_distance_mm: float | None = None, far_distance_mm: float | None = None) -> CalibrationFit:
     """Fit model ``kind`` (one of MODEL_NAMES) to samples ``distances_mm`` (N,) and ``positions`` (N,).
 
     ``focal_length_mm`` is required by "two-point" and "thin-lens-actuator" and ignored by the others.
-    Options: ``position_sigma`` (position noise, sets the robust f_scale and monotonicity tolerance), ``loss``
-    (least_squares loss, default "soft_l1"), ``position_range`` (default: covers the inlier positions and the
-    predictions at the nearest and farthest sample distances); "hyperbolic-one-step": ``reference_positions``
-    (each sample's unit m_ref, (N,) or scalar; required) and ``reference_distance_mm`` (default 70);
-    "thin-lens-actuator": ``quadratic`` (bool, adds a q (p - offset)^2 actuator term; needs >= 4 distinct distances);
-    "two-point": ``near_distance_mm``/``far_distance_mm`` to choose two of more distances.
+    Every kind: ``position_sigma`` (position noise, sets the robust f_scale and monotonicity tolerance),
+    ``position_range`` (default: covers the inlier positions and the predictions at the nearest and farthest sample
+    distances); every kind but "two-point": ``loss`` (least_squares loss, default "soft_l1"). Per kind:
+    "hyperbolic-one-step": ``reference_positions`` (each sample's unit m_ref, (N,) or scalar; required) and
+    ``reference_distance_mm`` (default 70); "thin-lens-actuator": ``quadratic`` (adds a q (p - offset)^2 actuator
+    term; needs >= 4 distinct distances); "two-point": ``near_distance_mm``/``far_distance_mm`` to choose two of more
+    distances. An option of another kind is an InvalidInputError.
     """
     if kind not in MODEL_NAMES:
         raise InvalidInputError(f"unknown calibration model {kind!r}; choose one of {MODEL_NAMES}")
+    given = {"quadratic": quadratic or None, "reference_positions": reference_positions,
+             "reference_distance_mm": reference_distance_mm, "near_distance_mm": near_distance_mm,
+             "far_distance_mm": far_distance_mm}
+    unknown = sorted(k for k, v in given.items() if v is not None and k not in _KIND_OPTIONS.get(kind, ()))
+    if unknown:
+        raise InvalidInputError(f"unknown option(s) for {kind}: {unknown}")
     u, p = _check_samples(distances_mm, positions)
     f = None if focal_length_mm is None else positive_float("focal_length_mm", focal_length_mm)
     if kind in ("two-point", "thin-lens-actuator") and f is None:
         raise InvalidInputError(f"{kind} needs focal_length_mm (the lens focal length in mm)")
     if kind not in ("two-point", "thin-lens-actuator") and f is not None:
         logger.debug("focal_length_mm=%s is not used by the %s model", f, kind)
-    options = dict(options)
-    w = 1.0 / u
+    sigma = None if position_sigma is None else positive_float("position_sigma", position_sigma)
+    rng = None if position_range is None else checked_range("position_range", position_range)
     if kind == "two-point":
-        _require_samples(kind, u, 2)
-        sigma = options.pop("position_sigma", None)
-        sigma = None if sigma is None else positive_float("position_sigma", sigma)
-        model = _fit_two_point(u, p, f, options)
-        y_pred = np.array([model._position_from_inverse_distance(wi) for wi in w])
-        direction = 1.0 if y_pred[np.argmax(u)] > y_pred[np.argmin(u)] else -1.0
-        _check_monotonic(kind, u, p, direction, sigma)  # every sample, not only the two the model goes through
-        return _summarise(model, u, p, p, y_pred, np.zeros(u.size, bool), {})
-
-    sigma = options.pop("position_sigma", None)
-    sigma = None if sigma is None else positive_float("position_sigma", sigma)
-    loss = options.pop("loss", "soft_l1")
+        return _fit_two_point(u, p, f, sigma, near_distance_mm, far_distance_mm, rng)
     if loss not in _LOSSES:
         raise InvalidInputError(f"loss must be one of {_LOSSES}, got {loss!r}")
-    rng = options.pop("position_range", None)
-    quadratic = bool(options.pop("quadratic", False)) if kind == "thin-lens-actuator" else False
-    ref_d = 70.0
-    y = p
+    y, ref_d = p, 70.0
     if kind == "hyperbolic-one-step":
-        if "reference_positions" not in options:
-            raise InvalidInputError("hyperbolic-one-step needs reference_positions (each sample's unit m_ref)")
-        m_ref = finite_array("reference_positions", options.pop("reference_positions"))
-        if m_ref.shape not in ((), p.shape):
-            raise InvalidInputError(f"reference_positions must be a scalar or match positions {p.shape}, "
-                                    f"got shape {m_ref.shape}")
-        ref_d = positive_float("reference_distance_mm", options.pop("reference_distance_mm", 70.0))
-        y = m_ref - p  # dm, the paper's sign convention
-    _reject_unknown(kind, options)
+        y, ref_d = _one_step_space(p, reference_positions, reference_distance_mm)
     n_params = 3 if quadratic else 2
     _require_samples(kind, u, n_params, n_params + 1 if quadratic else n_params)
-
+    w = 1.0 / u
     problem = _problem(kind, w, y, f, quadratic, ref_d)
+    x, y_pred, outlier, sigmas = _robust_fit(kind, problem, u, w, y, sigma, loss, n_params)
+    if quadratic and not abs(x[2]) > 2.0 * sigmas.get("quadratic_mm_per_position2", math.nan):
+        logger.warning("thin-lens-actuator: quadratic term %.3g is not significant (sigma %.3g); prefer the "
+                       "two-parameter model", x[2], sigmas.get("quadratic_mm_per_position2", math.nan))
+    if rng is None:  # the inlier positions and the predictions at the nearest and farthest distances
+        cover = np.concatenate([y[~outlier], problem.predict(x, np.array([w.max(), w.min()]))])
+        rng = (float(cover.min()), float(cover.max()))
+    try:
+        model = problem.build(x, rng)
+    except CalibrationError as exc:
+        raise _refuse_misfit(kind, exc, u, y_pred - y) from None
+    return _summarise(model, u, p, y, y_pred, outlier, sigmas)
+
+
+def _one_step_space(p: np.ndarray, reference_positions: Any, reference_distance_mm: float | None
+                    ) -> tuple[np.ndarray, float]:
+    """The one-step model's fit space: dm = m_ref - m (the paper's sign convention), and the reference distance."""
+    if reference_positions is None:
+        raise InvalidInputError("hyperbolic-one-step needs reference_positions (each sample's unit m_ref)")
+    m_ref = finite_array("reference_positions", reference_positions)
+    if m_ref.shape not in ((), p.shape):
+        raise InvalidInputError(f"reference_positions must be a scalar or match positions {p.shape}, "
+                                f"got shape {m_ref.shape}")
+    ref_d = positive_float("reference_distance_mm", 70.0 if reference_distance_mm is None else reference_distance_mm)
+    return m_ref - p, ref_d
+
+
+def _robust_fit(kind: str, problem: _Problem, u: np.ndarray, w: np.ndarray, y: np.ndarray, sigma: float | None,
+                loss: str, n_params: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    """The robust least-squares fit from the closed-form start: (parameters, prediction, outlier mask, parameter
+    sigmas). Refuses samples that are not monotonic or that this model cannot follow (CalibrationError)."""
     r0 = problem.predict(problem.initial, w) - y
     if not np.all(np.isfinite(r0)):
         raise CalibrationError(f"{kind}: the closed-form initial fit is not finite; the samples do not fit this model")
@@ -355,28 +351,45 @@ def fit_calibration(kind: str, distances_mm: Any, positions: Any, *, focal_lengt
     if inl.sum() < n_params or np.unique(u[inl]).size < n_params:
         raise CalibrationError(f"{kind}: {int(outlier.sum())} of {u.size} samples are outliers (|residual| > "
                                f"{3 * f_scale:.3g}); the samples do not follow this model")
+    return x, y_pred, outlier, _parameter_sigmas(problem, x, w[inl], resid[inl], n_params)
 
-    sigmas: dict[str, float] = {}
-    dof = int(inl.sum()) - n_params
-    jac = _numeric_jacobian(problem, x, w[inl])
+
+def _parameter_sigmas(problem: _Problem, x: np.ndarray, w: np.ndarray, resid: np.ndarray,
+                      n_params: int) -> dict[str, float]:
+    """First-order parameter sigmas from the inliers' Jacobian and residual variance (NaN when singular)."""
+    dof = resid.size - n_params
+    jac = _numeric_jacobian(problem, x, w)
     try:
-        cov = np.linalg.inv(jac.T @ jac) * (float(np.sum(resid[inl] ** 2)) / dof if dof > 0 else math.nan)
-        sigmas = {n: float(math.sqrt(abs(cov[i, i]))) for i, n in enumerate(problem.names)}
+        cov = np.linalg.inv(jac.T @ jac) * (float(np.sum(resid ** 2)) / dof if dof > 0 else math.nan)
     except np.linalg.LinAlgError:
-        sigmas = {n: math.nan for n in problem.names}
-    if quadratic and not abs(x[2]) > 2.0 * sigmas.get("quadratic_mm_per_position2", math.nan):
-        logger.warning("thin-lens-actuator: quadratic term %.3g is not significant (sigma %.3g); prefer the "
-                       "two-parameter model", x[2], sigmas.get("quadratic_mm_per_position2", math.nan))
+        return {n: math.nan for n in problem.names}
+    return {n: float(math.sqrt(abs(cov[i, i]))) for i, n in enumerate(problem.names)}
 
-    if rng is None:
-        ends = problem.predict(x, np.array([w.max(), w.min()]))
-        cover = np.concatenate([y[inl], ends])
-        rng = (float(cover.min()), float(cover.max()))
-    try:
-        model = problem.build(x, checked_range("position_range", rng))
-    except CalibrationError as exc:
-        raise _refuse_misfit(kind, exc, u, resid) from None
-    return _summarise(model, u, p, y, y_pred, outlier, sigmas)
+
+def _fit_two_point(u: np.ndarray, p: np.ndarray, f: float | None, sigma: float | None, near: float | None,
+                   far: float | None, position_range: tuple[float, float] | None) -> CalibrationFit:
+    """The paper's mode 1 through two distances (each its median position); every sample is checked for
+    monotonicity, not only the two the model goes through."""
+    _require_samples("two-point", u, 2)
+    dists = np.unique(u)
+    if near is None and far is None:
+        if dists.size != 2:
+            raise CalibrationError(
+                f"two-point uses exactly two calibration distances, got {dists.size} ({dists[:6]} ...); pass "
+                "near_distance_mm= and far_distance_mm= to choose two of them"
+            )
+        near, far = dists
+    chosen = []
+    for name, d in (("near_distance_mm", near), ("far_distance_mm", far)):
+        d = positive_float(name, d)
+        sel = np.abs(u - d) <= 1e-9 * d
+        if not sel.any():
+            raise CalibrationError(f"two-point: no sample at {name}={d} mm; sample distances: {dists}")
+        chosen.append((d, float(np.median(p[sel]))))
+    model = TwoPointThinLens.from_two_focusings(f, chosen[0], chosen[1], position_range=position_range)
+    y_pred = np.array([model._position_from_inverse_distance(wi) for wi in 1.0 / u])
+    _check_monotonic("two-point", u, p, 1.0 if y_pred[np.argmax(u)] > y_pred[np.argmin(u)] else -1.0, sigma)
+    return _summarise(model, u, p, p, y_pred, np.zeros(u.size, bool), {})
 
 
 def _summarise(model: LensPositionModel, u: np.ndarray, p: np.ndarray, y: np.ndarray, y_pred: np.ndarray,

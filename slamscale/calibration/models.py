@@ -24,8 +24,8 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any, ClassVar, Sequence
 
-from slamscale._validate import finite_float, positive_float
-from slamscale.calibration._base import LensPositionModel, checked_range
+from slamscale.validate import finite_float, positive_float
+from slamscale.calibration._base import MODEL_CLASSES, LensPositionModel, checked_range
 from slamscale.errors import CalibrationError, InvalidInputError, OutOfRangeError
 
 
@@ -357,8 +357,4 @@ class ThinLensActuatorModel(LensPositionModel):
                 "quadratic_mm_per_position2": self.quadratic_mm_per_position2}
 
 
-MODEL_CLASSES: dict[str, type[LensPositionModel]] = {
-    cls.kind: cls
-    for cls in (TwoPointThinLens, HyperbolicModel, HyperbolicOneStepModel, LinearDioptreModel, ThinLensActuatorModel)
-}
 MODEL_NAMES: tuple[str, ...] = tuple(MODEL_CLASSES)

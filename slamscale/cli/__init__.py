@@ -15,13 +15,20 @@ import textwrap
 from pathlib import Path
 from typing import Callable, Sequence
 
-from slamscale.cli._common import CliError
+from slamscale.cli._common import CliError, EnumChoices
 from slamscale.cli.batch_commands import add_batch_parsers, cmd_batch, cmd_batch_report
 from slamscale.cli.commands import cmd_calibrate, cmd_dff, cmd_eval, cmd_simulate, cmd_study
 from slamscale.cli.config_commands import add_config_option, add_config_parser, cmd_config
 from slamscale.cli.pipeline_commands import cmd_demo, cmd_measure, cmd_run
 from slamscale.cli.record_commands import add_record_parsers, cmd_export, cmd_preset, cmd_sweep
 from slamscale.errors import SlamScaleError
+from slamscale.sim.cameras import MODULE_ALIASES
+
+# the choices of the options are the enums' values (tracker's are imported only when an option needs them)
+BACKENDS = EnumChoices("tracker.local_mapping:BackendKind")
+MAPPING_MODES = EnumChoices("tracker.mapping_worker:MappingMode")
+DFF_READINGS = EnumChoices("tracker.pipeline:DffReadingPolicy")
+DFF_METHODS = EnumChoices("slamscale.focus_events:DffMethod")
 
 log = logging.getLogger("slamscale")
 
@@ -117,12 +124,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_SEED, default=0, help="random seed of the simulated session, >= 0 (default: %(default)s)")
     p.add_argument("--duration-s", type=_DURATION, default=6.0,
                    help=f"length of the simulated session, in (0, {MAX_DURATION_S:g}] s (default: %(default)s)")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default=None,
-                   help="incremental (iSAM2, the default) or batch (Levenberg-Marquardt); overrides --config")
+    p.add_argument("--mapping", choices=BACKENDS, metavar="BACKEND", default=None,
+                   help="%(choices)s: incremental (iSAM2, the default), batch (Levenberg-Marquardt) or none (no "
+                        "optimisation: the tracker's own poses and points); overrides --config")
     add_config_option(p, "pipeline")
     p.add_argument("--keep-session", action="store_true", help="keep the simulated session in OUT/session")
-    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default=None,
-                   help="parallel (the default) or deterministic mapping (see slamscale run --help)")
+    p.add_argument("--mapping-mode", choices=MAPPING_MODES, metavar="MODE", default=None,
+                   help="%(choices)s: parallel (the default) or deterministic mapping (see slamscale run --help)")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     _add_common(p)
 
@@ -182,7 +190,7 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale simulate --trajectory fr1_xyz_groundtruth.txt --out session/")
     p.add_argument("--trajectory", default=None,
                    help="TUM trajectory file (world_from_cam), or a generated one: orbit, rotation, planar, long")
-    p.add_argument("--module", default="n900", choices=("n900", "rpi3"), help="simulated camera module")
+    p.add_argument("--module", default="n900", choices=sorted(MODULE_ALIASES), help="simulated camera module")
     p.add_argument("--out", type=_path, required=True, help="the session folder to create (must not exist)")
     p.add_argument("--duration-s", type=_DURATION, default=None,
                    help=f"length in (0, {MAX_DURATION_S:g}] s (default: the whole file, 10 s for a generated one)")
@@ -195,24 +203,25 @@ def _parser() -> argparse.ArgumentParser:
                        epilog="example:\n  slamscale run session/ --mapping batch --out report/")
     p.add_argument("sequence", type=_path, help="a recorded session, TUM RGB-D, EuRoC mav0, KITTI odometry, MARS "
                    "logger or VideoIMUCapture folder")
-    p.add_argument("--mapping", choices=("incremental", "batch"), default=None,
-                   help="incremental (iSAM2, the default) or batch (Levenberg-Marquardt); overrides --config")
+    p.add_argument("--mapping", choices=BACKENDS, metavar="BACKEND", default=None,
+                   help="%(choices)s: incremental (iSAM2, the default), batch (Levenberg-Marquardt) or none (no "
+                        "optimisation: the tracker's own poses and points); overrides --config")
     p.add_argument("--out", type=_path, default=Path("slamscale-report"),
                    help="report folder: new, or a slamscale report to replace (default: %(default)s)")
     add_config_option(p, "pipeline")
-    p.add_argument("--dff-method", choices=("sweep", "af-lock"), default=None,
-                   help="DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position "
+    p.add_argument("--dff-method", choices=DFF_METHODS, metavar="METHOD", default=None,
+                   help="%(choices)s: DFF from a sub-step peak of the recorded AF figure of merit (sweep) or the AF-lock position "
                         "(overrides --config)")
-    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=sorted(MODULE_ALIASES),
                    help="for recordings without focus readings but with depth (TUM RGB-D): synthesize an AF lock "
                         "from the real depth map through this simulated camera module")
     p.add_argument("--max-frames", type=_int_at_least(0), default=None,
                    help="stop after this many frames (0: all; overrides --config)")
-    p.add_argument("--dff-readings", choices=("every", "until-metric"), default=None,
-                   help="use every DFF reading (the default), or only those until the map is metric (to see how the "
+    p.add_argument("--dff-readings", choices=DFF_READINGS, metavar="POLICY", default=None,
+                   help="%(choices)s: use every DFF reading (the default), or only those until the map is metric (to see how the "
                         "scale drifts from one reading at initialisation); overrides --config")
-    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default=None,
-                   help="parallel (the default): mapping in a worker process beside tracking (real time); "
+    p.add_argument("--mapping-mode", choices=MAPPING_MODES, metavar="MODE", default=None,
+                   help="%(choices)s: parallel (the default): mapping in a worker process beside tracking (real time); "
                         "deterministic: each keyframe mapped before tracking goes on (reproducible); overrides --config")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
@@ -224,10 +233,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--points", required=True, help="X1,Y1,X2,Y2 in pixels of that frame")
     p.add_argument("--follow", type=_int_at_least(0), default=30,
                    help="frames to follow the pair with pyramidal LK after --frame (default: %(default)s)")
-    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=("n900", "rpi3"),
+    p.add_argument("--synthetic-focus", default=None, metavar="MODULE", choices=sorted(MODULE_ALIASES),
                    help="as for run: synthesize the focus reading from real depth")
-    p.add_argument("--mapping-mode", choices=("parallel", "deterministic"), default="deterministic",
-                   help="as for run; deterministic by default: a measurement on a recording is reproducible")
+    p.add_argument("--mapping-mode", choices=MAPPING_MODES, metavar="MODE", default="deterministic",
+                   help="%(choices)s, as for run; deterministic by default: a measurement on a recording is reproducible")
     p.add_argument("--json", type=_path, default=None,
                    help="also write the measurements as JSON (new, or one to replace)")
     p.add_argument("--no-progress", action="store_true")

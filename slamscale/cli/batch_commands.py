@@ -50,18 +50,18 @@ def add_batch_parsers(sub, add_common) -> None:
 # --- the task: one sequence through the reference pipeline (runs on a Dask worker) -------------------------------
 def pipeline_task(spec: TaskSpec) -> TaskResult:
     """Run ``spec``'s sequence through ``tracker.pipeline.run_pipeline`` and write its report."""
-    from slamscale.sequences import open_sequence
-    from tracker.pipeline import run_pipeline
-    from tracker.report import write_report
-
     from dataclasses import replace
 
+    from slamscale.cli.pipeline_commands import for_pipeline
+    from slamscale.sequences import open_sequence
     from tracker.mapping_worker import MappingMode
+    from tracker.pipeline import run_pipeline
+    from tracker.report import write_report
 
     sequence = open_sequence(spec.sequence_path)
     # each task has a core of its own already: its mapping runs in the task's process, keyframe by keyframe (a
     # mapping worker beside it would only compete with the other tasks and make the result depend on timing)
-    result = run_pipeline(sequence, replace(spec.config, mode=MappingMode.DETERMINISTIC))
+    result = run_pipeline(for_pipeline(sequence, spec.config), replace(spec.config, mode=MappingMode.DETERMINISTIC))
     summary = write_report(spec.report_dir, result, sequence.groundtruth, spec.sequence)
     status = TaskStatus.NEVER_INITIALISED if result.init_frame is None else TaskStatus.OK
     return TaskResult(status, pipeline_metrics(summary, result.trajectory, sequence.groundtruth))

@@ -3,10 +3,9 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
-from slamscale.cli._common import CliError
+from slamscale.cli._common import CliError, progress_bar, stage_progress_bars
 from slamscale.cli.config_commands import build_config
 from slamscale.config import resolve_config
 from slamscale.errors import SlamScaleError
@@ -72,13 +71,8 @@ def cmd_dff(args) -> int:
     roi = _parse_roi(args.roi)
     if roi is not None:
         h, w = recording.frames[0].shape[:2]
-        if roi.x < 0 or roi.y < 0 or roi.x + roi.width > w or roi.y + roi.height > h:
+        if roi.x + roi.width > w or roi.y + roi.height > h:
             raise CliError(f"--roi {args.roi} lies outside the {w}x{h} frames")
-    if len(recording.frames) < 3:
-        obs = {"status": "rejected", "distance_mm": None, "sigma_mm": None,
-               "reason": f"a sweep needs at least 3 frames at distinct lens positions, got {len(recording.frames)}"}
-        print(json.dumps(obs))
-        return 0
     observation = observation_from_sweep(
         list(recording.frames), recording.lens_positions, model, roi=roi,
         timestamps_s=recording.timestamps_s, method=args.method,
@@ -106,13 +100,13 @@ def cmd_eval(args) -> int:
 
 def cmd_simulate(args) -> int:
     from slamscale.outputs import OutputKind, claim_output
-    from slamscale.sim.session import simulate_session
+    from slamscale.session_sim import simulate_session
 
     trajectory_file = args.trajectory if args.trajectory and Path(args.trajectory).exists() else None
     with claim_output(args.out, OutputKind.SESSION, inputs=[trajectory_file]):
-        s = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
-                             module=args.module, config=build_config(args, "simulate"),
-                             progress=not args.no_progress)
+        with progress_bar(not args.no_progress, "simulate") as progress:
+            s = simulate_session(args.out, trajectory=args.trajectory, duration_s=args.duration_s, seed=args.seed,
+                                 module=args.module, config=build_config(args, "simulate"), progress=progress)
     print(f"wrote {args.out}: {s.n_frames} frames ({s.duration_s:g} s at {s.fps:g} fps) from the {s.module_name} "
           f"camera model, {len(s.lock_frames)} AF lock(s) in {s.n_hunts} hunt(s)")
     return 0
@@ -143,23 +137,5 @@ def cmd_study(args) -> int:
 def _study(config, no_progress: bool):
     from slamscale.dff_experiment import run_dff_experiment
 
-    progress, close = None, (lambda: None)
-    if not no_progress:
-        from tqdm import tqdm
-
-        state: dict = {}
-
-        def stage_bar(stage: str, done: int, total: int) -> None:
-            if state.get("stage") != stage:
-                if "bar" in state:
-                    state["bar"].close()
-                state["stage"], state["bar"] = stage, tqdm(total=total, desc=stage, leave=False, file=sys.stderr)
-            state["bar"].n = done
-            state["bar"].refresh()
-
-        progress = stage_bar
-        close = lambda: state["bar"].close() if "bar" in state else None  # noqa: E731
-    try:
+    with stage_progress_bars(not no_progress) as progress:
         return run_dff_experiment(config, progress=progress)
-    finally:
-        close()

@@ -17,7 +17,7 @@ from slamscale.config import dump_config, preset_names, resolve_config, with_ove
 # kind -> the configuration class ("module:attribute", imported when used: the pipeline's lives in tracker)
 CONFIG_KINDS = {
     "pipeline": "tracker.pipeline:PipelineConfig",
-    "simulate": "slamscale.sim.session:SessionSimConfig",
+    "simulate": "slamscale.session_sim:SessionSimConfig",
     "study": "slamscale.dff_experiment:DffExperimentConfig",
 }
 

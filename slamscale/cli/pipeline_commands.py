@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import sys
 from contextlib import nullcontext
-from pathlib import Path
 
 import numpy as np
 
@@ -32,6 +31,14 @@ def _pipeline_config(args):
         "synthetic_focus.enabled": None if synthetic is None else True,
         "synthetic_focus.module": synthetic,
     })
+
+
+def for_pipeline(sequence, config):
+    """The sequence the pipeline runs on: with synthesized focus readings when ``config.synthetic_focus`` says so
+    (:func:`slamscale.sim.synthetic_focus.with_synthetic_focus`), else the sequence itself."""
+    from slamscale.sim.synthetic_focus import with_synthetic_focus
+
+    return with_synthetic_focus(sequence, config.synthetic_focus)
 
 
 def check_sequence(sequence, where: str, n_frames: int, synthetic_focus: str | None) -> None:
@@ -60,11 +67,8 @@ def _run_and_report(out, sequence, config, show_progress: bool, desc: str, name:
     from tracker.pipeline import run_pipeline
     from tracker.report import format_summary, write_report
 
-    progress, close = progress_bar(show_progress, desc)
-    try:
-        result = run_pipeline(sequence, config, progress=progress)
-    finally:
-        close()
+    with progress_bar(show_progress, desc) as progress:
+        result = run_pipeline(for_pipeline(sequence, config), config, progress=progress)
     summary = write_report(out.path, result, sequence.groundtruth, name or sequence.name, include=include)
     print(format_summary(summary))
     files = ", ".join(sorted(p.name for p in out.path.iterdir() if not p.name.startswith(".")))
@@ -77,7 +81,7 @@ def cmd_demo(args) -> int:
 
     from slamscale.outputs import clean_legacy_demo_folders
     from slamscale.sequences import read_session
-    from slamscale.sim.session import simulate_session
+    from slamscale.session_sim import simulate_session
 
     t0 = time.perf_counter()
     with claim_output(args.out, OutputKind.REPORT) as out:
@@ -85,8 +89,9 @@ def cmd_demo(args) -> int:
         session_dir = out.work_dir() / "session"  # next to the report: moved into it by --keep-session
         print(f"simulating a {args.duration_s:g} s hand-held AR session (Nokia N900 camera model, 640x480, 30 fps)...",
               file=sys.stderr)
-        simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
-                         progress=not args.no_progress)
+        with progress_bar(not args.no_progress, "simulate") as progress:
+            simulate_session(session_dir, trajectory="orbit", duration_s=args.duration_s, seed=args.seed,
+                             progress=progress)
         sequence = read_session(session_dir)
         _run_and_report(out, sequence, _pipeline_config(args), not args.no_progress, "tracking + mapping",
                         name=f"simulated orbit session (seed {args.seed}, {args.duration_s:g} s)",
@@ -118,7 +123,10 @@ def _parse_points(text: str) -> tuple[float, float, float, float]:
 
 
 def cmd_measure(args) -> int:
-    from slamscale.metre import MeasureStatus, follow_pair, measure_distance
+    from dataclasses import replace
+
+    from slamscale.metre import MetreStatus, map_scale_relative_sigma, measure_along
+    from slamscale.online_dff import DffReadingStatus
     from slamscale.sequences import open_sequence
     from tracker.pipeline import run_pipeline
 
@@ -133,59 +141,31 @@ def cmd_measure(args) -> int:
             raise CliError(f"--points {args.points} lie outside the {w}x{h} frames")
         last = min(len(sequence), args.frame + 1 + args.follow)
         check_sequence(sequence, str(args.sequence), last, args.synthetic_focus)
-        from dataclasses import replace
-
         config = replace(_pipeline_config(args), max_frames=last)
-        progress, close = progress_bar(not args.no_progress, f"measure {sequence.name}")
-        try:
-            result = run_pipeline(sequence, config, progress=progress)
-        finally:
-            close()
+        with progress_bar(not args.no_progress, f"measure {sequence.name}") as progress:
+            result = run_pipeline(for_pipeline(sequence, config), config, progress=progress)
         if not result.is_metric:
             raise CliError("the map never became metric (no usable DFF observation up to the measured frames): "
                            "there is no scale to measure with")
-        from slamscale.online_dff import DffReadingStatus
-
         used = [u for u in result.dff if u.status is DffReadingStatus.USED]
-        scale_rel_sigma = min(u.observation.relative_sigma for u in used)
-        traj = result.trajectory
-        poses = {float(t): np.linalg.inv(T) for t, T in zip(traj.timestamps_s, traj.world_from_cam())}
-        frames = list(range(args.frame, last))
-        images = [sequence.image(i, grey=True, undistort=True) for i in frames]
-        tracks = follow_pair(images, (x1, y1), (x2, y2))
-        rows, stop = [], None
-        for k, i in enumerate(frames):
-            t = float(sequence.timestamps_s[i])
-            pose = poses.get(t)
-            if pose is None or not np.all(np.isfinite(tracks[k])):
-                if k == 0:
-                    raise CliError(f"frame {i} has no tracked pose (the tracker initialised at frame "
-                                   f"{result.init_frame}); pick a later --frame")
-                stop = (f"the tracker lost the camera at frame {i}" if pose is None else
-                        f"pyramidal LK lost the pair at frame {i}")
-                break
-            m = measure_distance(result.camera, pose, result.points_world, tracks[k, 0], tracks[k, 1],
-                                 scale_relative_sigma=scale_rel_sigma)
-            if m.status is not MeasureStatus.OK and k == 0:
-                raise CliError(f"cannot measure at frame {i}: {m.reason}")
-            ok = m.status is MeasureStatus.OK
-            rows.append({"frame": i, "point_a_px": tracks[k, 0].tolist(), "point_b_px": tracks[k, 1].tolist(),
-                         "status": m.status.value, "distance_mm": m.distance_mm if ok else None,
-                         "sigma_mm": m.sigma_mm if ok else None, **({} if ok else {"reason": m.reason})})
-        if stop is None and last < args.frame + 1 + args.follow:
-            stop = f"the sequence ends at frame {len(sequence) - 1}"
-        followed = len(rows) - 1
-        first = rows[0]
-        print(f"distance at frame {first['frame']}: {first['distance_mm']:.1f} +- {first['sigma_mm']:.1f} mm "
-              f"(scale from {len(used)} DFF observation(s), relative sigma {100 * scale_rel_sigma:.1f} %)")
-        measured = [r["distance_mm"] for r in rows if r["distance_mm"] is not None]
-        line = f"followed over {followed} of {args.follow} requested frame(s) with pyramidal LK"
+        metre = measure_along(sequence, result.trajectory, result.points_world, result.camera,
+                              frame_index=args.frame, pixel_a=(x1, y1), pixel_b=(x2, y2), follow=args.follow,
+                              scale_relative_sigma=map_scale_relative_sigma(u.observation.relative_sigma for u in used))
+        if metre.status is MetreStatus.NO_POSE:
+            raise CliError(f"{metre.reason} (the tracker initialised at frame {result.init_frame}); pick a later "
+                           "--frame")
+        if metre.status is not MetreStatus.OK:
+            raise CliError(metre.reason)
+        first = metre.frames[0].measurement
+        print(f"distance at frame {args.frame}: {first.distance_mm:.1f} +- {first.sigma_mm:.1f} mm "
+              f"(scale from {len(used)} DFF observation(s), relative sigma {100 * metre.scale_relative_sigma:.1f} %)")
+        measured = metre.distances_mm()
+        line = f"followed over {metre.followed_frames} of {args.follow} requested frame(s) with pyramidal LK"
         if len(measured) > 1:
             line += f": {np.mean(measured):.1f} mm mean, {np.std(measured):.1f} mm std over {len(measured)} frames"
-        if stop is not None:
-            line += f" (stopped: {stop})"
+        if metre.stopped is not None:
+            line += f" (stopped: {metre.stopped})"
         print(line)
         if out is not None:
-            out.write_json({"measurements": rows, "scale_relative_sigma": scale_rel_sigma,
-                            "follow_requested": args.follow, "followed_frames": followed, "follow_stopped": stop})
+            out.write_json(metre.to_dict())
     return 0

@@ -79,11 +79,10 @@ def cmd_sweep(args) -> int:
     if args.out.exists():
         raise CliError(f"--out {args.out} already exists; choose a new folder")
     capture, clock = _open_camera(args.device)
-    progress, close = progress_bar(not args.no_progress, "sweep")
     try:
-        result = capture_sweep(capture, args.out, config, clock=clock, progress=progress)
+        with progress_bar(not args.no_progress, "sweep") as progress:
+            result = capture_sweep(capture, args.out, config, clock=clock, progress=progress)
     finally:
-        close()
         capture.release()
     print(f"wrote {result.out_dir}: {len(result.lens_positions)} frames, focus {result.lens_positions[0]:g} .. "
           f"{result.lens_positions[-1]:g}")

@@ -14,6 +14,7 @@ from slamscale.errors import InvalidInputError
 from slamscale.focus import DEFAULT_FOCUS_MEASURE, FOCUS_MEASURES
 from slamscale.sim.actuator import ActuatorImperfections
 from slamscale.sim.defocus import SensorNoise
+from slamscale.sweep import PeakModel
 
 __all__ = ["AfLockDesign", "SweepDesign", "DffExperimentConfig", "PAPER_DISTANCES_MM"]
 
@@ -54,7 +55,7 @@ class SweepDesign:
     focus_measure: str = "auto"
     candidate_measures: tuple[str, ...] = tuple(FOCUS_MEASURES)
     peak_window_half_width: int = 5
-    peak_model: str = "gaussian"
+    peak_model: PeakModel = PeakModel.GAUSSIAN
     edge_margin_samples: int = 2
 
     def __post_init__(self) -> None:

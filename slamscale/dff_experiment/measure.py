@@ -15,7 +15,7 @@ import numpy as np
 
 from slamscale.dff_experiment.config import DffExperimentConfig, SweepDesign
 from slamscale.errors import InvalidInputError
-from slamscale.focus import focus_measure
+from slamscale.focus import Roi, focus_measure
 from slamscale.sim.actuator import Actuator
 from slamscale.sim.autofocus import HillClimbConfig, hill_climb_autofocus, laplacian_variance
 from slamscale.sim.cameras import CameraModule
@@ -57,7 +57,7 @@ class PhoneRig:
     module: CameraModule
     actuator: Actuator
     texture: PosterTexture
-    roi: tuple[int, int, int, int]
+    roi: Roi  # the rendered window at full sensor resolution
     af_config: HillClimbConfig
 
 
@@ -68,7 +68,7 @@ def make_af_config(module: CameraModule, config: DffExperimentConfig) -> HillCli
                                          position_quantum=1.0 if config.imperfections.quantisation else 0.0)
 
 
-def make_roi(module: CameraModule, config: DffExperimentConfig) -> tuple[int, int, int, int]:
+def make_roi(module: CameraModule, config: DffExperimentConfig) -> Roi:
     w, h = config.roi_size_px
     return default_roi(module, int(w), int(h))
 

@@ -3,13 +3,13 @@ with and without the focus-breathing correction, and the frozen result with ``to
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from slamscale.config import to_mapping
 from slamscale.dff import scale_unit_mm_per_px, scale_unit_breathing_error
 from slamscale.lens import Sensor, ThinLens
 
@@ -131,7 +131,7 @@ class DffExperimentResult:
         raise KeyError(f"no method {key!r}; have {[m.key for m in self.methods]}")
 
     def to_dict(self) -> dict:
-        return {"config": dataclasses.asdict(self.config), "focal_length_mm": self.focal_length_mm,
+        return {"config": to_mapping(self.config), "focal_length_mm": self.focal_length_mm,
                 "methods": {m.key: {"label": m.label, "calibration_data": m.calibration, "notes": list(m.notes),
                                     "models": list(m.models), **m.summary} for m in self.methods},
                 "lens_curves": self.lens_curves, "breathing": self.breathing, "counts": self.counts,

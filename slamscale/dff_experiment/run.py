@@ -128,10 +128,46 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
         raise InvalidInputError(f"config must be a DffExperimentConfig, got {type(config).__name__}")
     t0 = time.perf_counter()
     module = nokia_n900()
-    f_mm = module.focal_length_mm
     units = make_units(module.actuator, config.n_phones, np.random.default_rng(config.unit_seed), config.imperfections)
     cal_seed, test_seed = np.random.SeedSequence(config.seed).spawn(2)
+    cal = _calibration_session(config, units, cal_seed, progress, map_tasks)
+    t_cal = time.perf_counter() - t0
+    n = config.n_phones
+    plan_test = [(u, ph, r) for u in config.distances_mm for ph in range(n) for r in range(config.repetitions)]
+    (test,) = _session("test", config, units, test_seed, config.poster_seed, [(plan_test, True, (cal.measure,))],
+                       progress, map_tasks)
+    t_test = time.perf_counter() - t0 - t_cal
 
+    readouts = read_all_methods(config, module.focal_length_mm, cal.af, cal.reference, cal.sweep, test)
+    u = np.array([m.distance_mm for m in test])
+    phones = np.array([m.phone for m in test])
+    methods = tuple(summarise_method(r, u, phones, n, config.ranges_mm, module.lens, module.sensor) for r in readouts)
+    dists = sorted(set(config.distances_mm))
+    counts = _counts(cal, test)
+    total = time.perf_counter() - t0
+    frames = counts["frames_calibration"] + counts["frames_test_af"] + counts["frames_test_sweep"]
+    timing = {"total": round(total, 2), "calibration_session": round(t_cal, 2), "test_session": round(t_test, 2),
+              "ms_per_frame": round(1e3 * (t_cal + t_test) / max(frames, 1), 3)}
+    logger.info("DFF experiment: %d test measurements, %d frames, %.1f s", len(test), frames, total)
+    return DffExperimentResult(config, module.focal_length_mm, u, phones, methods,
+                               _lens_curves(test, readouts, n, dists), breathing_table(dists, module.lens), counts,
+                               timing)
+
+
+@dataclass(frozen=True)
+class _Calibration:
+    """The calibration session: AF locks at the calibration distances and at the one-step reference, the sweeps,
+    and the focus measure chosen on them (with the statistics it was chosen by)."""
+
+    af: list[Measurement]
+    reference: list[Measurement]
+    sweep: list[Measurement]
+    measure: str
+    measure_stats: dict
+
+
+def _calibration_session(config: DffExperimentConfig, units, seed: np.random.SeedSequence,
+                         progress: Progress | None, map_tasks: TaskMap | None) -> _Calibration:
     n = config.n_phones
     plan_af = [(u, ph, r) for u in config.af_calibration_distances_mm for ph in range(n)
                for r in range(config.af_calibration_repetitions)]
@@ -139,54 +175,49 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
     plan_sw = [(u, ph, r) for u in config.sweep_calibration_distances_mm for ph in range(n)
                for r in range(config.sweep_calibration_repetitions)]
     cal_af, cal_ref, cal_sweep = _session(
-        "calibration", config, units, cal_seed, config.calibration_poster_seed,
+        "calibration", config, units, seed, config.calibration_poster_seed,
         [(plan_af, False, ()), (plan_ref, False, ()), (plan_sw, True, config.sweep.calibration_measures)],
         progress, map_tasks)
-    if config.sweep.focus_measure == "auto":
-        chosen, measure_stats = select_focus_measure(cal_sweep)
-        cal_sweep = with_measure(cal_sweep, chosen)
-        logger.info("focus measure chosen on the calibration sweeps: %s", chosen)
-    else:
-        chosen, measure_stats = config.sweep.focus_measure, {}
-    t_cal = time.perf_counter() - t0
+    if config.sweep.focus_measure != "auto":
+        return _Calibration(cal_af, cal_ref, cal_sweep, config.sweep.focus_measure, {})
+    chosen, measure_stats = select_focus_measure(cal_sweep)
+    logger.info("focus measure chosen on the calibration sweeps: %s", chosen)
+    return _Calibration(cal_af, cal_ref, with_measure(cal_sweep, chosen), chosen, measure_stats)
 
-    plan_test = [(u, ph, r) for u in config.distances_mm for ph in range(n) for r in range(config.repetitions)]
-    (test,) = _session("test", config, units, test_seed, config.poster_seed, [(plan_test, True, (chosen,))],
-                       progress, map_tasks)
-    t_test = time.perf_counter() - t0 - t_cal
 
-    readouts = read_all_methods(config, f_mm, cal_af, cal_ref, cal_sweep, test)
-    u = np.array([m.distance_mm for m in test])
-    phones = np.array([m.phone for m in test])
-    methods = tuple(summarise_method(r, u, phones, n, config.ranges_mm, module.lens, module.sensor) for r in readouts)
-
-    dists = sorted(set(config.distances_mm))
+def _lens_curves(test: list[Measurement], readouts, n_phones: int, dists: list[float]) -> dict:
+    """Mean lens positions per phone and distance, and each method's model over a distance grid (paper Fig. 2)."""
     grid = np.geomspace(min(dists), max(dists), 60)
     by_key = {r.key: r for r in readouts}
-    lens_curves = {
+    return {
         "distances_mm": dists,
-        "af_lock_mean_position_per_phone": _phone_means(test, "af_position", n, dists),
-        "sweep_peak_mean_position_per_phone": _phone_means(test, "sweep_position", n, dists),
+        "af_lock_mean_position_per_phone": _phone_means(test, "af_position", n_phones, dists),
+        "sweep_peak_mean_position_per_phone": _phone_means(test, "sweep_position", n_phones, dists),
         "grid_mm": [round(float(g), 4) for g in grid],
         "mode1_position_per_phone": [_curve(m, grid) for m in by_key["paper_mode1"].models],
         "mode2_position": _curve(by_key["paper_mode2"].models[0], grid),
         "ours_position_per_phone": [_curve(m, grid) for m in by_key["ours"].models],
     }
+
+
+def _counts(cal: _Calibration, test: list[Measurement]) -> dict:
+    """What the study measured (frames, failures, statuses) and its diagnostics against the truth."""
     sw_err = np.array([m.sweep_position - m.truth_up_position for m in test])
     af_err = np.array([m.af_position - m.truth_up_position for m in test])
-    counts = {
+    calibration = cal.af + cal.reference + cal.sweep
+    return {
         "test_measurements": len(test),
-        "calibration_af_locks": len(cal_af) + len(cal_ref),
-        "calibration_sweeps": len(cal_sweep),
-        "frames_calibration": int(sum(m.af_frames + m.sweep_frames for m in cal_af + cal_ref + cal_sweep)),
+        "calibration_af_locks": len(cal.af) + len(cal.reference),
+        "calibration_sweeps": len(cal.sweep),
+        "frames_calibration": int(sum(m.af_frames + m.sweep_frames for m in calibration)),
         "frames_test_af": int(sum(m.af_frames for m in test)),
         "frames_test_sweep": int(sum(m.sweep_frames for m in test)),
-        "focus_measure": {"chosen": chosen, "rule": "fewest rejected calibration sweeps, then the largest "
+        "focus_measure": {"chosen": cal.measure, "rule": "fewest rejected calibration sweeps, then the largest "
                           "5th-percentile curve contrast, on the calibration sweeps only",
-                          "calibration_statistics": measure_stats},
+                          "calibration_statistics": cal.measure_stats},
         "test_af_failures": int(sum(not m.af_ok for m in test)),
         "test_sweep_status": dict(Counter(m.sweep_status for m in test)),
-        "calibration_sweep_status": dict(Counter(m.sweep_status for m in cal_sweep)),
+        "calibration_sweep_status": dict(Counter(m.sweep_status for m in cal.sweep)),
         "diagnostic_sweep_position_error_ticks": {
             "description": "sweep peak - the exact-focus commanded position (upward approach, this pitch); "
                            "truth no method sees",
@@ -196,10 +227,3 @@ def run_dff_experiment(config: DffExperimentConfig, *, progress: Progress | None
             "mean": round(float(np.nanmean(af_err)), 4), "std": round(float(np.nanstd(af_err)), 4),
             "max_abs": round(float(np.nanmax(np.abs(af_err))), 4)},
     }
-    total = time.perf_counter() - t0
-    frames = counts["frames_calibration"] + counts["frames_test_af"] + counts["frames_test_sweep"]
-    timing = {"total": round(total, 2), "calibration_session": round(t_cal, 2), "test_session": round(t_test, 2),
-              "ms_per_frame": round(1e3 * (t_cal + t_test) / max(frames, 1), 3)}
-    logger.info("DFF experiment: %d test measurements, %d frames, %.1f s", len(test), frames, total)
-    return DffExperimentResult(config, f_mm, u, phones, methods, lens_curves, breathing_table(dists, module.lens),
-                               counts, timing)

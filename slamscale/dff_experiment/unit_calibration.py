@@ -118,7 +118,7 @@ def calibrate_unit(module: CameraModule, unit: ActuatorUnit, rng: np.random.Gene
     widened to the module's AF search range, and the fit on the calibration sweeps (``fit.rms_position_residual``:
     the sweeps' scatter about it, in the unit's lens-position units). Positions are COMMANDED positions approached
     from below at pitch 0: the unit's hysteresis and gravity sag at that posture are inside the model, a use with
-    another approach direction or posture is not (see :mod:`slamscale.sim.session` for the sigma of that).
+    another approach direction or posture is not (see :mod:`slamscale.session_sim` for the sigma of that).
     Raises CalibrationError when fewer than two distances give an accepted sweep peak.
     """
     if not isinstance(unit, ActuatorUnit):

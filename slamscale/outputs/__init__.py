@@ -42,9 +42,9 @@ from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 from slamscale.errors import OutputError, SlamScaleError
-from slamscale.io_utils import LEFTOVER_INFIX, atomic_path, sibling_name
-from slamscale.outputs.filesystem import (PathLock, clean_leftovers, clean_legacy_demo_folders, exchange_paths,
-                                          move_noreplace, remove_path)
+from slamscale.io_utils import (LEFTOVER_INFIX, atomic_path, exchange_paths, fresh_sibling_folder, move_noreplace,
+                                remove_path, sibling_name)
+from slamscale.outputs.filesystem import PathLock, clean_leftovers, clean_legacy_demo_folders
 from slamscale.outputs.kinds import (LEGACY_JSON_KEYS, MARKER_FILE, MARKER_VERSION, OutputKind, folder_problem,
                                      inputs_problem, output_problem, read_marker, real_path)
 
@@ -186,15 +186,10 @@ class OutputSlot:
     def _fresh_sibling(self, role: str) -> Path:
         """A new hidden folder ``.NAME.slamscale-ROLE-TOKEN`` beside the output (mode 0777 minus the umask)."""
         c = self._claim
-        while True:
-            path = sibling_name(c.real, role)
-            try:
-                os.mkdir(path, 0o777)
-                return path
-            except FileExistsError:  # pragma: no cover - 32 random bits collided
-                continue
-            except OSError as exc:
-                raise OutputError(f"cannot write {c.display}: {exc.strerror}") from None
+        try:
+            return fresh_sibling_folder(c.real, role)
+        except OSError as exc:
+            raise OutputError(f"cannot write {c.display}: {exc.strerror}") from None
 
     @contextmanager
     def _naming_user_paths(self, staging: Path | None) -> Iterator[None]:

@@ -1,21 +1,16 @@
-"""The file-system side of ``slamscale.outputs``: atomic renames (Linux renameat2), the per-output lock, and the
-leftovers of interrupted runs."""
+"""The file-system side of ``slamscale.outputs``: the per-output lock and the leftovers of interrupted runs (the
+atomic renames are :mod:`slamscale.io_utils`'s)."""
 
 from __future__ import annotations
 
-import ctypes
-import errno
-import functools
 import logging
 import os
 import re
-import shutil
-import sys
 import time
 from pathlib import Path
 
 from slamscale.errors import OutputError
-from slamscale.io_utils import LEFTOVER_INFIX
+from slamscale.io_utils import LEFTOVER_INFIX, remove_path
 from slamscale.outputs.kinds import LEGACY_FILES, LEGACY_SESSION_FILES, OutputKind, legacy_folder_ok, read_marker
 
 try:  # POSIX; without it (Windows) outputs are not locked against a concurrent command
@@ -24,61 +19,6 @@ except ImportError:  # pragma: no cover
     fcntl = None  # type: ignore[assignment]
 
 log = logging.getLogger("slamscale.outputs")
-
-
-# --- atomic renames ------------------------------------------------------------------------------------------------
-_RENAME_NOREPLACE, _RENAME_EXCHANGE, _AT_FDCWD = 1, 2, -100
-
-
-@functools.lru_cache(maxsize=1)
-def _renameat2_function():
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn = ctypes.CDLL(None, use_errno=True).renameat2  # glibc >= 2.28
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
-    fn.restype = ctypes.c_int
-    return fn
-
-
-def _renameat2(src: Path, dst: Path, flags: int) -> bool:
-    """True when done; False when this platform or file system cannot do it (the caller falls back)."""
-    fn = _renameat2_function()
-    if fn is None:
-        return False
-    if fn(_AT_FDCWD, os.fsencode(src), _AT_FDCWD, os.fsencode(dst), flags) == 0:
-        return True
-    err = ctypes.get_errno()
-    if err in (errno.EINVAL, errno.ENOSYS, errno.EOPNOTSUPP, errno.ENOTSUP):
-        return False
-    raise OSError(err, os.strerror(err), str(dst))
-
-
-def exchange_paths(a: Path, b: Path) -> bool:
-    """Atomically swap two existing paths (Linux renameat2 RENAME_EXCHANGE); False when unsupported here."""
-    return _renameat2(a, b, _RENAME_EXCHANGE)
-
-
-def move_noreplace(src: Path, dst: Path, display: str) -> None:
-    if _renameat2(src, dst, _RENAME_NOREPLACE):
-        return
-    if os.path.lexists(dst):
-        raise OutputError(f"{display} appeared while slamscale was writing it; nothing was replaced")
-    os.rename(src, dst)
-
-
-def remove_path(path: Path) -> None:
-    try:
-        if path.is_dir() and not path.is_symlink():
-            shutil.rmtree(path)
-        else:
-            path.unlink()
-    except FileNotFoundError:
-        pass
-    except OSError as exc:
-        log.warning("could not remove %s (%s); the next slamscale command writing there retries", path, exc.strerror)
 
 
 # --- the lock ------------------------------------------------------------------------------------------------------

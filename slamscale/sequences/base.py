@@ -18,11 +18,11 @@ from typing import Any
 import cv2
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera
-from slamscale.camera_api import CalibrationLevel, FocusReading, dioptre_sigma_for_level
+from slamscale.camera_api import DEFAULT_SIGMA_POLICY, CalibrationLevel, FocusReading
 from slamscale.focus import Roi
 from slamscale.errors import CorruptFrameError, DataFormatError, InvalidInputError
 from slamscale.trajectory import Trajectory
@@ -71,11 +71,13 @@ class FocusSetup:
     calibration_level: for readings that are physical dioptres read through
     :meth:`~slamscale.calibration.LinearDioptreModel.physical_dioptres` (Android Camera2, libcamera), their
     calibration level (CALIBRATED or APPROXIMATE); :meth:`position_sigma_for` then gives the reading's sigma by the
-    one policy of :func:`slamscale.camera_api.dioptre_sigma_for_level`, which depends on the reading (a fraction of
+    one policy of :meth:`slamscale.camera_api.SigmaPolicy.dioptre_sigma`, which depends on the reading (a fraction of
     it, with a floor), so it cannot be a single ``calibration_sigma``. None for every other recording.
     coc_mm: the circle of confusion of the focus measurement in mm (two pixels of the sensor at the resolution the
     autofocus measures at: its native pitch, not the recorded video's), which decides the depth of field of a
     reading; None: two pixels of the recorded frames (a wider, more permissive depth of field).
+    synthesized: when the readings are not a camera's but were synthesized (:mod:`slamscale.sim.synthetic_focus`),
+    how and from what truth, for the results to say so; empty for a recording's own readings.
     """
 
     calibration: LensPositionModel | None = None
@@ -85,6 +87,7 @@ class FocusSetup:
     no_calibration_reason: str = "the recording has no focus readings"
     calibration_level: CalibrationLevel | None = None
     coc_mm: float | None = None
+    synthesized: str = ""
 
     def __post_init__(self) -> None:
         if self.calibration is not None and not isinstance(self.calibration, LensPositionModel):
@@ -117,9 +120,9 @@ class FocusSetup:
     def position_sigma_for(self, position: float) -> float | None:
         """The lens-position standard deviation (reading units) of a reading at ``position``: ``calibration_sigma``
         when set; for physical dioptres at a ``calibration_level``, that level's dioptre sigma
-        (:func:`slamscale.camera_api.dioptre_sigma_for_level`); None otherwise (the observation's default)."""
+        (:meth:`slamscale.camera_api.SigmaPolicy.dioptre_sigma`); None otherwise (the observation's default)."""
         if self.calibration_level is not None:
-            return dioptre_sigma_for_level(self.calibration_level, position)
+            return DEFAULT_SIGMA_POLICY.dioptre_sigma(self.calibration_level, position)
         return self.calibration_sigma
 
 

@@ -4,7 +4,7 @@
 Camera2's ``LENS_FOCUS_DISTANCE`` is in dioptres (1/m, 0 = infinity). What it means depends on the phone's
 ``LENS_INFO_FOCUS_DISTANCE_CALIBRATION``: CALIBRATED and APPROXIMATE readings are physical dioptres (read through
 :meth:`~slamscale.calibration.LinearDioptreModel.physical_dioptres`, with the level's sigma from
-:func:`slamscale.camera_api.dioptre_sigma_for_level`); UNCALIBRATED readings are a monotonic number with 0 at
+:meth:`slamscale.camera_api.SigmaPolicy.dioptre_sigma`); UNCALIBRATED readings are a monotonic number with 0 at
 infinity and no metric meaning, so a recording of them has no calibration until the phone is calibrated with
 ``slamscale calibrate``.
 

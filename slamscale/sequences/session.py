@@ -28,7 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array, finite_float, positive_float
+from slamscale.validate import finite_array, finite_float, positive_float
 from slamscale.actuator_compensation import ActuatorCompensation
 from slamscale.calibration import LensPositionModel
 from slamscale.camera import PinholeCamera

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError, InvalidInputError
 from slamscale.io_utils import staged_folder

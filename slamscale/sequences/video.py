@@ -11,7 +11,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array
+from slamscale.validate import finite_array
 from slamscale.camera import PinholeCamera
 from slamscale.errors import DataFormatError
 from slamscale.sequences.base import Sequence

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slamscale._validate import finite_float
+from slamscale.validate import finite_float
 from slamscale.errors import InvalidInputError, OutOfRangeError
 from slamscale.sim.cameras import ActuatorSpec
 

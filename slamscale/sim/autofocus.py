@@ -22,7 +22,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_float
+from slamscale.validate import finite_float
 from slamscale.errors import InvalidInputError
 
 __all__ = ["AfStatus", "HillClimbConfig", "AutofocusResult", "hill_climb_autofocus", "laplacian_variance"]

@@ -21,7 +21,8 @@ from typing import Callable
 
 import numpy as np
 
-from slamscale._validate import finite_float, positive_float
+from slamscale.validate import finite_float, positive_float
+from slamscale.calibration import LinearDioptreModel
 from slamscale.errors import InvalidInputError
 from slamscale.lens import Sensor, ThinLens, sensor_for_fov
 
@@ -31,6 +32,8 @@ __all__ = [
     "nokia_n900",
     "rpi_camera_module_3",
     "CAMERA_MODULES",
+    "MODULE_ALIASES",
+    "resolve_module",
 ]
 
 _POSITION_UNITS = ("ticks", "code")
@@ -154,6 +157,12 @@ class CameraModule:
         """(near, far) DoF limits for the module's circle of confusion ``coc_px``."""
         return self.lens.depth_of_field_mm(focus_distance_mm, self.coc_mm)
 
+    def published_calibration(self) -> LinearDioptreModel:
+        """The module's published first-order dioptre map as a calibration model (N900: dioptres = 0.0315 (ticks -
+        227)) over the AF search range (0..20 D). Approximate by construction: the truth is the exact thin lens."""
+        a = self.actuator
+        return LinearDioptreModel(a.gain_dioptres_per_unit, a.position_at_zero_dioptres, a.af_range)
+
 
 def _first_order_gain_mm(focal_length_mm: float, gain_dioptres_per_unit: float) -> float:
     """Lens displacement per unit so that v - f = f^2 D / 1000 reproduces the published dioptre map."""
@@ -220,7 +229,22 @@ def rpi_camera_module_3() -> CameraModule:
     )
 
 
+#: the one registry of simulated camera modules: name -> factory
 CAMERA_MODULES: dict[str, Callable[[], CameraModule]] = {
     "nokia_n900": nokia_n900,
     "rpi_camera_module_3": rpi_camera_module_3,
 }
+#: short names (the command line's) -> registry names
+MODULE_ALIASES: dict[str, str] = {"n900": "nokia_n900", "rpi3": "rpi_camera_module_3"}
+
+
+def resolve_module(module: "str | CameraModule") -> CameraModule:
+    """A CameraModule from a registry name (:data:`CAMERA_MODULES`), a short name (:data:`MODULE_ALIASES`: "n900",
+    "rpi3") or an instance."""
+    if isinstance(module, CameraModule):
+        return module
+    name = MODULE_ALIASES.get(str(module), str(module))
+    if name not in CAMERA_MODULES:
+        known = sorted(set(CAMERA_MODULES) | set(MODULE_ALIASES))
+        raise InvalidInputError(f"unknown camera module {module!r}; choose one of {known}")
+    return CAMERA_MODULES[name]()

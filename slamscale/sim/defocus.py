@@ -31,8 +31,9 @@ from typing import Callable
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_float, positive_float
+from slamscale.validate import finite_float, positive_float
 from slamscale.errors import InvalidInputError
+from slamscale.focus import Roi, check_roi
 from slamscale.sim.actuator import Actuator
 from slamscale.sim.cameras import CameraModule
 from slamscale.sim.textures import PosterTexture
@@ -73,25 +74,21 @@ class SensorNoise:
             raise InvalidInputError(f"exposure_scale must be in (0, 1], got {self.exposure_scale!r}")
 
 
-def default_roi(module: CameraModule, width_px: int = 640, height_px: int = 480) -> tuple[int, int, int, int]:
-    """A centred (x, y, w, h) window at full sensor resolution."""
+def default_roi(module: CameraModule, width_px: int = 640, height_px: int = 480) -> Roi:
+    """A centred window of ``width_px`` x ``height_px`` at full sensor resolution."""
     s = module.sensor
-    return ((s.width_px - width_px) // 2, (s.height_px - height_px) // 2, width_px, height_px)
+    return Roi((s.width_px - width_px) // 2, (s.height_px - height_px) // 2, width_px, height_px)
 
 
-def _check_roi(module: CameraModule, roi) -> tuple[int, int, int, int]:
+def _check_roi(module: CameraModule, roi: Roi | None) -> Roi:
     if roi is None:
         return default_roi(module)
-    try:
-        x, y, w, h = (int(v) for v in roi)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"roi must be (x, y, w, h) integers, got {roi!r}") from None
+    roi = check_roi("roi", roi)
     s = module.sensor
-    if w <= 0 or h <= 0 or x < 0 or y < 0 or x + w > s.width_px or y + h > s.height_px:
-        raise InvalidInputError(
-            f"roi {roi!r} must lie inside the {s.width_px}x{s.height_px} sensor with positive size"
-        )
-    return (x, y, w, h)
+    if roi.x + roi.width > s.width_px or roi.y + roi.height > s.height_px:
+        raise InvalidInputError(f"roi {roi.as_tuple()} (x, y, width, height) must lie inside the "
+                                f"{s.width_px}x{s.height_px} sensor")
+    return roi
 
 
 def blur_diameter_px(module: CameraModule, object_distance_mm: float, image_distance_mm: float) -> float:
@@ -178,7 +175,7 @@ def render_planar_irradiance(
     texture: PosterTexture,
     object_distance_mm: float,
     image_distance_mm: float,
-    roi=None,
+    roi: Roi | None = None,
     axis_point_mm: tuple[float, float] | None = None,
 ) -> np.ndarray:
     """Noise-free blurred irradiance in the ROI: (h, w) float32 in [0, 1]. See the module docstring."""
@@ -189,7 +186,7 @@ def render_planar_irradiance(
     v_s = positive_float("image_distance_mm", image_distance_mm)
     if v_s > 2.0 * f:
         raise InvalidInputError(f"image_distance_mm {v_s} exceeds 2 f (1:1 macro) for f = {f} mm; check units")
-    x, y, w, h = _check_roi(module, roi)
+    x, y, w, h = _check_roi(module, roi).as_tuple()
     axis = (texture.width_mm / 2, texture.height_mm / 2) if axis_point_mm is None else (
         finite_float("axis_point_mm[0]", axis_point_mm[0]), finite_float("axis_point_mm[1]", axis_point_mm[1]))
     pitch = module.sensor.pixel_pitch_mm
@@ -226,12 +223,12 @@ def render_planar_target(
     texture: PosterTexture,
     object_distance_mm: float,
     image_distance_mm: float,
-    roi=None,
+    roi: Roi | None = None,
     rng: np.random.Generator | None = None,
     noise: SensorNoise = SensorNoise(),
     axis_point_mm: tuple[float, float] | None = None,
 ) -> np.ndarray:
-    """The 8-bit image (h, w) uint8 of the ``roi`` (x, y, w, h at full sensor resolution; default a 640x480 centre
+    """The 8-bit image (h, w) uint8 of the ``roi`` (a Roi at full sensor resolution; default a 640x480 centre
     window) of a poster at ``object_distance_mm`` with the sensor ``image_distance_mm`` behind the lens."""
     if noise.enabled and rng is None:
         raise InvalidInputError("rng is required when sensor noise is enabled (pass np.random.default_rng(seed))")
@@ -246,7 +243,7 @@ def planar_focus_probe(
     object_distance_mm: float,
     focus_fn: Callable[[np.ndarray], float],
     rng: np.random.Generator | None = None,
-    roi=None,
+    roi: Roi | None = None,
     noise: SensorNoise = SensorNoise(),
 ) -> Callable[[float], float]:
     """A ``measure_at(position)`` for :func:`slamscale.sim.autofocus.hill_climb_autofocus`: move the actuator,

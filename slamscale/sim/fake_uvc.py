@@ -18,11 +18,11 @@ import math
 import cv2
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.errors import InvalidInputError
 from slamscale.sim.actuator import Actuator, ActuatorImperfections, ActuatorUnit
-from slamscale.sim.defocus import render_planar_target
-from slamscale.sim.keyframe_focus import resolve_module
+from slamscale.sim.defocus import default_roi, render_planar_target
+from slamscale.sim.cameras import resolve_module
 from slamscale.sim.textures import poster_texture
 
 __all__ = ["FakeUvcCamera"]
@@ -47,9 +47,7 @@ class FakeUvcCamera:
         self._texture = poster_texture(seed)
         unit = ActuatorUnit(self.module.actuator, imperfections=ActuatorImperfections.ideal())
         self._actuator = Actuator(unit, self._rng, 0.0, focal_length_mm=self.module.focal_length_mm)
-        s = self.module.sensor
-        self._roi = ((s.width_px - self.width_px) // 2, (s.height_px - self.height_px) // 2, self.width_px,
-                     self.height_px)
+        self._roi = default_roi(self.module, self.width_px, self.height_px)
         self._time_s = 0.0
         self._autofocus = True
         self._focus = lo  # commanded

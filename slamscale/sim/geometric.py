@@ -16,6 +16,7 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.geometry import camera_centre, transform_points
 
 
 def rotation_from_axis_angle(rotvec: np.ndarray) -> np.ndarray:
@@ -68,7 +69,7 @@ class GeometricSession:
         """(M,) true depths (m) of ``point_ids`` in keyframe ``keyframe_index``."""
         t = self.cam_from_world[keyframe_index]
         p = self.landmarks_world[list(point_ids)]
-        return (p @ t[:3, :3].T + t[:3, 3])[:, 2]
+        return transform_points(t, p)[:, 2]
 
 
 def simulate_session(
@@ -116,7 +117,7 @@ def simulate_session(
     poses_arr = np.array(poses)
     observations = []
     for t in poses_arr:
-        pc = landmarks @ t[:3, :3].T + t[:3, 3]
+        pc = transform_points(t, landmarks)
         obs: dict[int, tuple[float, float]] = {}
         front = pc[:, 2] > 1e-3
         px = np.full((len(landmarks), 2), np.nan)
@@ -201,7 +202,7 @@ class ExploringSession:
     def depths_in(self, keyframe_index: int, point_ids) -> np.ndarray:
         """(M,) true depths (m) of ``point_ids`` in keyframe ``keyframe_index``."""
         t = self.cam_from_world[keyframe_index]
-        return (self.landmarks_world[list(point_ids)] @ t[:3, :3].T + t[:3, 3])[:, 2]
+        return transform_points(t, self.landmarks_world[list(point_ids)])[:, 2]
 
 
 def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndarray, camera: PinholeCamera,
@@ -221,7 +222,7 @@ def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndar
     for k, t in enumerate(poses):
         obs: dict[int, tuple[float, float]] = {}
         if active:
-            pc = np.array([landmarks[i] for i in active]) @ t[:3, :3].T + t[:3, 3]
+            pc = transform_points(t, np.array([landmarks[i] for i in active]))
             front = pc[:, 2] > 1e-3
             px = np.full((len(active), 2), -1e9)
             px[front] = camera.project(pc[front])
@@ -234,7 +235,7 @@ def simulate_exploring_session(rng: np.random.Generator, cam_from_world: np.ndar
             active = keep
         cap = int(config.max_new_points_per_keyframe) if k else int(config.target_tracked_points)
         n_new = min(cap, max(0, int(config.target_tracked_points) - len(active)))
-        world_from_cam_r, centre = t[:3, :3].T, -t[:3, :3].T @ t[:3, 3]
+        world_from_cam_r, centre = t[:3, :3].T, camera_centre(t)
         m = config.margin_px
         px_new = np.column_stack([rng.uniform(m, camera.width_px - 1 - m, n_new),
                                   rng.uniform(m, camera.height_px - 1 - m, n_new)])

@@ -2,7 +2,8 @@
 
 For real images with real depth (e.g. TUM RGB-D keyframes), :func:`synthesize_focus_at_keyframe` gives the AF-lock
 reading of the module's actuator truth (hysteresis, gravity, lock noise, quantisation) for the median depth of a ROI,
-and optionally a sweep: the image defocused by its depth map for each lens position, and its focus values.
+and optionally a sweep: the image defocused by its depth map for each lens position, and its focus values. A whole
+recording with synthesized focus readings: :mod:`slamscale.sim.synthetic_focus`.
 """
 
 from __future__ import annotations
@@ -18,24 +19,10 @@ from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusS
 from slamscale.errors import InvalidInputError
 from slamscale.focus import Roi, focus_measure
 from slamscale.sim.actuator import Actuator, ActuatorUnit, make_units
-from slamscale.sim.cameras import CameraModule, nokia_n900, rpi_camera_module_3
+from slamscale.sim.cameras import CameraModule, resolve_module
 from slamscale.sim.scene_render import DefocusConfig, NoiseConfig, add_sensor_noise, apply_layered_defocus, blur_diameter_px
 
-__all__ = ["resolve_module", "KeyframeFocusStatus", "KeyframeFocus", "SyntheticFocusConfig", "synthesize_focus_at_keyframe",
-           "synthesized_reading"]
-
-_MODULES = {"n900": nokia_n900, "nokia_n900": nokia_n900, "rpi3": rpi_camera_module_3,
-            "rpi_camera_module_3": rpi_camera_module_3}
-
-
-def resolve_module(module: str | CameraModule) -> CameraModule:
-    """A CameraModule from a name ("n900", "rpi3" or their full names) or an instance."""
-    if isinstance(module, CameraModule):
-        return module
-    try:
-        return _MODULES[str(module)]()
-    except KeyError:
-        raise InvalidInputError(f"unknown camera module {module!r}; choose one of {sorted(_MODULES)}") from None
+__all__ = ["KeyframeFocusStatus", "KeyframeFocus", "contrast_weighted_distance_mm", "synthesize_focus_at_keyframe"]
 
 
 class KeyframeFocusStatus(enum.Enum):
@@ -158,61 +145,3 @@ def _sweep_real_image(image, depth, roi, module, unit, rng, pitch_deg, positions
         frame = add_sensor_noise(blurred, rng, noise if noise is not None else NoiseConfig(enabled=False))
         values.append(focus_measure(frame, roi, measure))
     return positions.copy(), np.asarray(values)
-
-
-@dataclass(frozen=True)
-class SyntheticFocusConfig:
-    """Synthesize a focus reading from real depth (for sequences without focus readings, e.g. TUM RGB-D).
-
-    keyframe: which keyframe (0 = the first after initialisation) gets the reading; module: simulated camera module
-    whose actuator and published calibration are used; roi_fraction: centre AF window (fraction of width/height).
-    A phone module resolves distance best below ~0.3 m (one driver unit is u * 3 % of depth at u metres for the
-    N900), so on a desk scene at ~1 m the reading is coarse: the results say what it was.
-    """
-
-    enabled: bool = False
-    keyframe: int = 0
-    module: str = "n900"
-    roi_fraction: float = 0.25
-    lock_noise_units: float = 1.0  # std of the reading in driver units (1: an AF lock; the study's sweep peak: ~0.38)
-    seed: int = 0
-
-
-def synthesized_reading(sequence, frame_index: int, camera, cfg: SyntheticFocusConfig):
-    """A DffReading (PENDING, or REJECTED with the reason) of an AF lock at ``frame_index`` made from the sequence's
-    real depth map through a simulated module; None when the frame has no depth map.
-
-    The module is taken as calibrated (an ideal actuator unit whose truth its published dioptre map describes to
-    first order, continuous positions) with a Gaussian reading noise of ``cfg.lock_noise_units`` driver units.
-    """
-    from slamscale.calibration import LinearDioptreModel
-    from slamscale.dff import DffObservation, DffSource, DffStatus, observation_from_af_lock
-    from slamscale.online_dff import DffReading
-    from slamscale.sim.actuator import ActuatorImperfections
-
-    depth = sequence.depth_m(frame_index)
-    if depth is None:
-        return None
-    module = resolve_module(cfg.module)
-    w, h = camera.width_px, camera.height_px
-    rw, rh = int(w * cfg.roi_fraction), int(h * cfg.roi_fraction)
-    roi = Roi((w - rw) // 2, (h - rh) // 2, rw, rh)
-    rng = np.random.default_rng(cfg.seed)
-    unit = make_units(module.actuator, 1, rng, imperfections=ActuatorImperfections.ideal())[0]
-    image = sequence.image(frame_index, grey=True, undistort=True)
-    focus = synthesize_focus_at_keyframe(depth, roi, module, rng, unit=unit, image=image,
-                                         lock_noise_units=cfg.lock_noise_units)
-    spec = module.actuator
-    model = LinearDioptreModel(spec.gain_dioptres_per_unit, spec.position_at_zero_dioptres,
-                               (spec.position_at_zero_dioptres, spec.position_max))
-    how = (f"AF lock synthesized from the real depth map ({module.name}, true contrast-weighted ROI depth "
-           f"{focus.true_distance_mm:.0f} mm)")
-    if focus.status is not KeyframeFocusStatus.OK:
-        obs = DffObservation(DffStatus.REJECTED, f"{focus.status.value}: {focus.reason}", math.nan, math.nan,
-                             math.nan, math.nan, DffSource.AF_LOCK)
-        return DffReading(frame_index, obs, how, synthesized=True).rejected(obs.reason)
-    # the reading's only simulated error is its noise; the depth it reads is the contrast-weighted one
-    obs = observation_from_af_lock(focus.lens_position, model, lens_position_sigma=cfg.lock_noise_units,
-                                   roi=roi.as_tuple(), timestamp_s=float(sequence.timestamps_s[frame_index]))
-    reading = DffReading(frame_index, obs, how, synthesized=True)
-    return reading if obs.status is DffStatus.OK else reading.rejected(obs.reason)

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.errors import DataFormatError, InvalidInputError
 
 __all__ = ["SceneConfig", "TexturedPlane", "Scene", "build_scene", "procedural_texture"]

@@ -25,10 +25,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
 from slamscale.focus import Roi
+from slamscale.geometry import invert_rigid, transform_points
 from slamscale.lens import ThinLens
 from slamscale.sim.scene import Scene, TexturedPlane
 
@@ -107,13 +108,14 @@ def _clip_near(points_cam: np.ndarray, near_m: float) -> np.ndarray:
     return np.array(out).reshape(-1, 3)
 
 
-def _render_plane(plane: TexturedPlane, k: np.ndarray, r_cw: np.ndarray, t_cw: np.ndarray, near_m: float,
-                  image: np.ndarray, zbuf: np.ndarray) -> None:
-    """Draw one plane into ``image`` / ``zbuf`` (modified in place) with z-buffering."""
-    centre_cam = -r_cw.T @ t_cw  # camera centre in the world
-    if plane.normal @ (centre_cam - plane.origin_m) <= 0:
+def _render_plane(plane: TexturedPlane, k: np.ndarray, cam_from_world: np.ndarray, centre_world: np.ndarray,
+                  near_m: float, image: np.ndarray, zbuf: np.ndarray) -> None:
+    """Draw one plane into ``image`` / ``zbuf`` (modified in place) with z-buffering; ``centre_world``: the camera
+    centre."""
+    r_cw, t_cw = cam_from_world[:3, :3], cam_from_world[:3, 3]
+    if plane.normal @ (centre_world - plane.origin_m) <= 0:
         return  # back face (or edge-on)
-    poly_cam = _clip_near(plane.corners_m() @ r_cw.T + t_cw, near_m)
+    poly_cam = _clip_near(transform_points(cam_from_world, plane.corners_m()), near_m)
     if len(poly_cam) < 3:
         return
     height, width = zbuf.shape
@@ -170,12 +172,11 @@ def render_view(scene: Scene, camera: PinholeCamera, world_from_cam: np.ndarray,
     r_wc = wfc[:3, :3]
     if np.abs(r_wc.T @ r_wc - np.eye(3)).max() > 1e-6 or np.linalg.det(r_wc) < 0:
         raise InvalidInputError("world_from_cam must be a rigid transform (orthonormal rotation, det +1)")
-    r_cw = r_wc.T
-    t_cw = -r_cw @ wfc[:3, 3]
+    cam_from_world = invert_rigid(wfc)
     image = np.full((camera.height_px, camera.width_px), config.background_grey, np.uint8)
     zbuf = np.full((camera.height_px, camera.width_px), np.inf, np.float32)
     for plane in scene.planes:
-        _render_plane(plane, camera.K, r_cw, t_cw, config.near_m, image, zbuf)
+        _render_plane(plane, camera.K, cam_from_world, wfc[:3, 3], config.near_m, image, zbuf)
     return RenderedView(image, zbuf)
 
 

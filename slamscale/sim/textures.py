@@ -19,7 +19,7 @@ import math
 import cv2
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.errors import InvalidInputError
 
 __all__ = ["PosterTexture", "poster_texture", "A3_SIZE_MM"]

@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from slamscale._validate import finite_array, positive_float
+from slamscale.validate import finite_array, positive_float
 from slamscale.errors import InvalidInputError
 from slamscale.trajectory import Trajectory
 

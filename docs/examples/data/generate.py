@@ -25,7 +25,7 @@ import cv2
 
 from slamscale.sequences import read_session
 from slamscale.sim.fake_uvc import FakeUvcCamera
-from slamscale.sim.session import SessionSimConfig, simulate_session
+from slamscale.session_sim import SessionSimConfig, simulate_session
 from slamscale.sweep import analyse_sweep
 from slamscale.sweep_capture import SweepCaptureConfig, capture_sweep
 from slamscale.sweep_io import read_sweep_dir

@@ -26,9 +26,9 @@ truth (``focus_truth.json``: per lock and per
 frame, the distance the lens truly focuses at). The recorded image is 640 pixels wide (height: the module's sensor
 aspect, rounded to a multiple of 8; 480 for the N900): the module's sensor binned, pixel pitch = sensor width / 640.
 Intrinsics are those at infinity focus (focus breathing is not rendered). Focus readings for real frames with real
-depth: :mod:`slamscale.sim.keyframe_focus` (re-exported here).
+depth: :mod:`slamscale.sim.keyframe_focus`.
 
-The calibration (``SessionSimConfig.focus_calibration``): "per-unit" (default) calibrates the session's own phone
+The calibration (``SessionSimConfig.focus_calibration``): PER_UNIT ("per-unit", the default) calibrates the session's own phone
 unit before the session, as a user or factory would, with the DFF study's procedure
 (:func:`slamscale.dff_experiment.unit_calibration.calibrate_unit`: upward focus sweeps on a poster on a wall, pitch
 0, at ``calibration_distances_mm``; its own random stream, so the session itself is identical in both modes), and
@@ -42,7 +42,7 @@ residual RMS after compensation (a reader adds the compensation's own per-readin
 :func:`~slamscale.dff_experiment.unit_calibration.use_position_sigma` of the fit's residual RMS, the actuator's
 hysteresis (hunts approach from both sides, calibration only from below) and its gravity sag over the session's
 largest |pitch|. Every frame records ``pitch_deg``, the optical axis's elevation as a phone's accelerometer gives it:
-the ground-truth pose's plus Gaussian noise of ``imu_pitch_noise_deg`` (its own random stream). "published" records the module's published first-order dioptre map (``linear-dioptre``; the
+the ground-truth pose's plus Gaussian noise of ``imu_pitch_noise_deg`` (its own random stream). PUBLISHED ("published") records the module's published first-order dioptre map (``linear-dioptre``; the
 simulator's truth is the exact thin lens with a unit-specific actuator, so the map is approximate, as on a real
 phone) and no sigma.
 """
@@ -50,15 +50,16 @@ phone) and no sigma.
 from __future__ import annotations
 
 import dataclasses
+import enum
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from slamscale._validate import positive_float
-from slamscale.calibration import LinearDioptreModel
+from slamscale.validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.camera_api import AfState, CalibrationLevel, FocusReading, FocusSource, FocusUnit
 from slamscale.errors import InvalidInputError
@@ -67,19 +68,23 @@ from slamscale.sequences.base import LensInfo
 from slamscale.sequences.session import FocusTruth, SessionWriter
 from slamscale.sim.actuator import Actuator, ActuatorImperfections, make_units
 from slamscale.sim.autofocus import HillClimbConfig, hill_climb_autofocus
-from slamscale.sim.cameras import CameraModule
-from slamscale.sim.keyframe_focus import (KeyframeFocus, KeyframeFocusStatus, resolve_module,
-                                          synthesize_focus_at_keyframe)
+from slamscale.sim.cameras import CameraModule, resolve_module
 from slamscale.sim.scene import SceneConfig, build_scene
 from slamscale.sim.scene_render import DefocusConfig, RenderConfig, render_frame, render_view, sensor_window_camera
 from slamscale.sim.trajectories import PlacementConfig, make_trajectory
 from slamscale.trajectory import Trajectory
 
-FOCUS_CALIBRATIONS = ("per-unit", "published")
 
-__all__ = ["FOCUS_CALIBRATIONS", "SessionSimConfig", "SessionSummary", "simulate_session", "resolve_module", "module_camera", "af_window",
-           "published_focus_calibration", "dof_window_mm", "KeyframeFocusStatus", "KeyframeFocus",
-           "synthesize_focus_at_keyframe"]
+
+class FocusCalibration(enum.Enum):
+    """What session.json records as the unit's calibration: the unit calibrated before the session, or the module's
+    published map (module docstring)."""
+
+    PER_UNIT = "per-unit"
+    PUBLISHED = "published"
+
+__all__ = ["FocusCalibration", "SessionSimConfig", "SessionSummary", "simulate_session", "module_camera", "af_window",
+           "dof_window_mm"]
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +113,7 @@ class SessionSimConfig:
     realistic_actuator: bool = True     # unit-to-unit spread, hysteresis, gravity, jitter; False: ideal unit
     save_depth: bool = True
     scene_seed: int | None = None       # None: the session seed
-    focus_calibration: str = "per-unit"  # "per-unit": calibrate the session's unit first; "published": module's map
+    focus_calibration: FocusCalibration = FocusCalibration.PER_UNIT  # PER_UNIT: calibrate the unit first
     calibration_distances_mm: tuple[float, ...] = (70.0, 100.0, 150.0, 250.0, 400.0)  # per-unit poster distances
     calibration_repetitions: int = 2     # per-unit sweeps per distance
     calibration_roi_px: tuple[int, int] = (384, 288)  # per-unit sweep window at the native pitch
@@ -128,8 +133,9 @@ class SessionSimConfig:
                 raise InvalidInputError(f"{name} must be an integer >= 1, got {value!r}")
         positive_float("refocus_dof_factor", self.refocus_dof_factor)
         positive_float("dof_coc_px", self.dof_coc_px)
-        if self.focus_calibration not in FOCUS_CALIBRATIONS:
-            raise InvalidInputError(f"focus_calibration must be one of {FOCUS_CALIBRATIONS}, got "
+        if not isinstance(self.focus_calibration, FocusCalibration):
+            raise InvalidInputError(f"focus_calibration must be a FocusCalibration "
+                                    f"({', '.join(c.value for c in FocusCalibration)}), got "
                                     f"{self.focus_calibration!r}")
 
 
@@ -152,7 +158,7 @@ class SessionSummary:
     lock_centre_distance_mm: tuple[float, ...]       # true median scene distance in the AF window at the lock
     af_roi: Roi | None = None                        # the AF window in frame pixels
     af_camera: PinholeCamera | None = None           # the AF window's camera at the native pixel pitch
-    focus_calibration: str = "published"             # which calibration session.json records
+    focus_calibration: FocusCalibration = FocusCalibration.PUBLISHED  # which calibration session.json records
     focus_calibration_sigma: float | None = None     # its recorded lens-position sigma in use (None: none recorded)
 
 
@@ -177,13 +183,6 @@ def af_window(module: CameraModule, camera: PinholeCamera, roi_fraction: float) 
     native_pitch_mm = module.sensor.pixel_pitch_mm
     scale = module.sensor.width_mm / camera.width_px / native_pitch_mm
     return roi, sensor_window_camera(camera, roi, scale), native_pitch_mm
-
-
-def published_focus_calibration(module: CameraModule) -> LinearDioptreModel:
-    """The module's published first-order dioptre map as a calibration model (N900: dioptres = 0.0315 (ticks - 227),
-    over the AF search range 0..20 D). Approximate by construction: the truth is the exact thin lens."""
-    spec = module.actuator
-    return LinearDioptreModel(spec.gain_dioptres_per_unit, spec.position_at_zero_dioptres, spec.af_range)
 
 
 def _pitch_deg(world_from_cam: np.ndarray) -> float:
@@ -260,22 +259,22 @@ class _Recorder:
         self.index += 1
         self.n_scanning += af_state is AfState.SCANNING
         if self.progress is not None:
-            self.progress.update(1)
+            self.progress(self.index, len(self.times))
         return fom
 
 
 def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path | None = None,
                      duration_s: float | None = None, fps: float = 30.0, module: str | CameraModule = "n900",
                      seed: int = 0, config: SessionSimConfig | None = None,
-                     progress: bool = False) -> SessionSummary:
+                     progress: Callable[[int, int], None] | None = None) -> SessionSummary:
     """Render a recorded session to ``out_dir`` (a new folder) and return what happened.
 
     trajectory: a Trajectory in scene coordinates, a TUM file (placed over the table with ``config.placement``),
     or a generated one by name ("orbit" (default), "rotation", "planar", "long"). duration_s: None = the whole
-    file / the generator's default. progress: show a tqdm bar (on stderr). Ground truth (poses, depth when
-    ``config.save_depth``, and focus_truth.json) is written with the frames, and session.json carries the AF
-    window (``af_roi``), the calibration (``focus_calibration``, per ``config.focus_calibration``) and, for a
-    per-unit calibration, its position sigma (``focus_calibration_sigma``).
+    file / the generator's default. progress: called with (frames written, frames of the session) after each
+    frame. Ground truth (poses, depth when ``config.save_depth``, and focus_truth.json) is written with the frames,
+    and session.json carries the AF window (``af_roi``), the calibration (``focus_calibration``, per
+    ``config.focus_calibration``) and, for a per-unit calibration, its position sigma (``focus_calibration_sigma``).
     """
     config = config or SessionSimConfig()
     fps = positive_float("fps", fps)
@@ -291,89 +290,103 @@ def simulate_session(out_dir: str | Path, *, trajectory: Trajectory | str | Path
     actuator = Actuator(unit, rng, 0.0, focal_length_mm=cam_module.focal_length_mm)
     roi, af_camera, af_pitch_mm = af_window(cam_module, camera, config.roi_fraction)
     calibration, calibration_sigma, compensation = _session_calibration(cam_module, unit, traj, seed, config)
-    af_range = cam_module.actuator.af_range
-    first_hunt = config.hill_climb or HillClimbConfig.from_dioptres(cam_module.actuator)
     lens_info = LensInfo(cam_module.focal_length_mm, cam_module.lens.f_number, pitch_mm * 1000.0)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(traj), desc="simulate", unit="frame")
-    hunts = failed = 0
-    lock_frames: list[int] = []
-    lock_positions: list[float] = []
-    lock_true: list[float] = []
-    lock_centre: list[float] = []
-    try:
-        with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi,
-                           focus_calibration=calibration, focus_calibration_sigma=calibration_sigma,
-                           actuator_compensation=compensation, focus_coc_mm=cam_module.coc_mm) as writer:
-            rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
-                            af_pitch_mm, bar, np.random.default_rng([int(seed), 0x1A0]))
-            need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
-            while not rec.done:
-                if need_hunt:
-                    hunts += 1
-
-                    def measure_at(position: float) -> float:
-                        return rec.frame(AfState.SCANNING, position)
-
-                    hunt_config, start = first_hunt, None
-                    if hunts > 1:  # a refocus starts where the lens is
-                        hunt_config, start = dataclasses.replace(first_hunt, start="current"), \
-                            actuator.commanded_position
-                    try:
-                        result = hill_climb_autofocus(measure_at, af_range, hunt_config, start_position=start)
-                    except _SessionEnded:
-                        log.info("session ended during an AF hunt")
-                        break
-                    need_hunt, out_of_dof = False, 0
-                    if result.success:
-                        if not hunt_config.move_to_lock:
-                            actuator.move_to(result.locked_position)
-                        state = AfState.LOCKED
-                        lock_frames.append(rec.index)
-                        lock_positions.append(float(actuator.commanded_position))
-                        lock_true.append(actuator.in_focus_distance_mm())
-                        lock_centre.append(rec.last_centre_mm)
-                    else:
-                        failed += 1
-                        state, wait = AfState.FAILED, config.retry_after_failure_frames
-                        log.info("AF hunt failed at frame %d: %s", rec.index, result.reason)
-                    continue
-                rec.frame(state)
-                if state is AfState.FAILED:
-                    wait -= 1
-                    need_hunt = wait <= 0
-                    continue
-                lo, hi = dof_window_mm(cam_module, actuator.in_focus_distance_mm(), config.dof_coc_px * pitch_mm,
-                                       config.refocus_dof_factor)
-                out_of_dof = out_of_dof + 1 if not lo <= rec.last_centre_mm <= hi else 0
-                if out_of_dof >= config.refocus_after_frames:
-                    need_hunt = True
-            writer.set_focus_truth(FocusTruth(tuple(lock_frames), tuple(lock_positions), tuple(lock_true),
-                                              tuple(lock_centre), tuple(rec.frame_focus_mm),
-                                              tuple(rec.frame_centre_mm)))
-    finally:
-        if bar is not None:
-            bar.close()
+    with SessionWriter(out_dir, camera, lens_info, "motor_count", af_roi=roi, focus_calibration=calibration,
+                       focus_calibration_sigma=calibration_sigma, actuator_compensation=compensation,
+                       focus_coc_mm=cam_module.coc_mm) as writer:
+        rec = _Recorder(writer, traj, scene, camera, pitch_mm, cam_module, actuator, rng, config, af_camera,
+                        af_pitch_mm, progress, np.random.default_rng([int(seed), 0x1A0]))
+        locks = _autofocus_loop(rec, config.hill_climb or HillClimbConfig.from_dioptres(cam_module.actuator))
+        writer.set_focus_truth(FocusTruth(tuple(locks.frames), tuple(locks.positions), tuple(locks.true_mm),
+                                          tuple(locks.centre_mm), tuple(rec.frame_focus_mm),
+                                          tuple(rec.frame_centre_mm)))
     n = rec.index
     return SessionSummary(
         out_dir=Path(out_dir), n_frames=n, duration_s=float(traj.timestamps_s[n - 1]) if n else 0.0, fps=fps,
-        module_name=cam_module.name, camera=camera, n_hunts=hunts, n_failed_hunts=failed,
-        n_scanning_frames=rec.n_scanning,
-        lock_frames=tuple(lock_frames), lock_positions=tuple(lock_positions),
-        lock_true_focus_distance_mm=tuple(lock_true), lock_centre_distance_mm=tuple(lock_centre),
+        module_name=cam_module.name, camera=camera, n_hunts=locks.hunts, n_failed_hunts=locks.failed,
+        n_scanning_frames=rec.n_scanning, lock_frames=tuple(locks.frames), lock_positions=tuple(locks.positions),
+        lock_true_focus_distance_mm=tuple(locks.true_mm), lock_centre_distance_mm=tuple(locks.centre_mm),
         af_roi=roi, af_camera=af_camera, focus_calibration=config.focus_calibration,
         focus_calibration_sigma=calibration_sigma,
     )
 
 
+@dataclass
+class _Locks:
+    """What the autofocus did over a session: hunts, failed hunts, and per lock its frame, commanded position, the
+    distance it truly focuses at and the true AF-window distance (mm)."""
+
+    hunts: int = 0
+    failed: int = 0
+    frames: list[int] = field(default_factory=list)
+    positions: list[float] = field(default_factory=list)
+    true_mm: list[float] = field(default_factory=list)
+    centre_mm: list[float] = field(default_factory=list)
+
+
+def _autofocus_loop(rec: _Recorder, first_hunt: HillClimbConfig) -> _Locks:
+    """The phone's continuous AF over the whole trajectory: hunt and lock; while locked, watch the AF window and
+    hunt again (from where the lens is) once its distance has left the depth of field for
+    ``refocus_after_frames`` frames; after a failed hunt wait ``retry_after_failure_frames`` frames."""
+    config, actuator = rec.config, rec.actuator
+    locks = _Locks()
+    need_hunt, state, out_of_dof, wait = True, AfState.SCANNING, 0, 0
+    while not rec.done:
+        if need_hunt:
+            locks.hunts += 1
+            result = _hunt(rec, first_hunt, refocus=locks.hunts > 1)
+            if result is None:
+                break
+            need_hunt, out_of_dof = False, 0
+            if result.success:
+                state = AfState.LOCKED
+                locks.frames.append(rec.index)
+                locks.positions.append(float(actuator.commanded_position))
+                locks.true_mm.append(actuator.in_focus_distance_mm())
+                locks.centre_mm.append(rec.last_centre_mm)
+            else:
+                locks.failed += 1
+                state, wait = AfState.FAILED, config.retry_after_failure_frames
+                log.info("AF hunt failed at frame %d: %s", rec.index, result.reason)
+            continue
+        rec.frame(state)
+        if state is AfState.FAILED:
+            wait -= 1
+            need_hunt = wait <= 0
+            continue
+        lo, hi = dof_window_mm(rec.module, actuator.in_focus_distance_mm(), config.dof_coc_px * rec.pitch_mm,
+                               config.refocus_dof_factor)
+        out_of_dof = out_of_dof + 1 if not lo <= rec.last_centre_mm <= hi else 0
+        need_hunt = out_of_dof >= config.refocus_after_frames
+    return locks
+
+
+def _hunt(rec: _Recorder, first_hunt: HillClimbConfig, refocus: bool):
+    """One AF hunt, one frame per AF step (a refocus starts where the lens is): the AutofocusResult, or None when
+    the session ended during the hunt."""
+    actuator = rec.actuator
+
+    def measure_at(position: float) -> float:
+        return rec.frame(AfState.SCANNING, position)
+
+    config, start = first_hunt, None
+    if refocus:
+        config, start = dataclasses.replace(first_hunt, start="current"), actuator.commanded_position
+    try:
+        result = hill_climb_autofocus(measure_at, rec.module.actuator.af_range, config, start_position=start)
+    except _SessionEnded:
+        log.info("session ended during an AF hunt")
+        return None
+    if result.success and not config.move_to_lock:
+        actuator.move_to(result.locked_position)
+    return result
+
+
 def _session_calibration(module: CameraModule, unit, traj: Trajectory, seed: int, config: SessionSimConfig):
     """(model, position sigma or None, ActuatorCompensation or None) that session.json records for
     ``config.focus_calibration`` and ``config.actuator_compensation``."""
-    if config.focus_calibration == "published":
-        return published_focus_calibration(module), None, None
+    if config.focus_calibration is FocusCalibration.PUBLISHED:
+        return module.published_calibration(), None, None
     from slamscale.dff_experiment.unit_calibration import (calibrate_unit, calibrate_unit_with_compensation,
                                                            use_position_sigma)
 
