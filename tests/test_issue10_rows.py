@@ -272,8 +272,9 @@ ROWS = [
     Row("synthetic focus without depth", lambda e: ["run", e.p("tum"), "--synthetic-focus", "n900", "--out", e.p("R")],
         "--synthetic-focus n900 makes the focus reading from depth maps, and .*tum has none",
         setup=_tum_without_depth, guard="tracker.pipeline:run_pipeline"),
+    # both pixels on textured corners of frame 28 (360,260 lies on a bare patch: support 1, refused as it should be)
     Row("measure reports how far it followed",
-        lambda e: ["measure", e.p("S"), "--frame", "28", "--points", "300,220,360,260", "--follow", "5", "--no-progress",
+        lambda e: ["measure", e.p("S"), "--frame", "28", "--points", "300,220,390,300", "--follow", "5", "--no-progress",
                    "--json", e.p("m.json")], r"distance at frame 28: \d", ok=True, exit_code=0, setup=_session,
         output="m.json", check=_follow_reported),
     # --- the official TUM fr2/desk ground truth ------------------------------------------------------------------
