@@ -117,7 +117,7 @@ def _from_summary(summary: dict) -> dict:
         "median_abs_scale_error_over_time": float(np.median(np.abs(total))) if total.size else None,
         "scale_history": [(round(h["timestamp_s"], 2), h["scale_error"], h.get("local_scale_error"))
                           for h in history],
-        "notes": summary.get("notes", []),
+        "earlier_maps": len(summary.get("earlier_maps", [])), "notes": summary.get("notes", []),
     }
 
 

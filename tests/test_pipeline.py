@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pytest
 
 from slamscale.cli import main
@@ -14,6 +15,7 @@ from tracker.local_mapping import BackendKind
 from tracker.mapping_worker import MappingMode
 from slamscale.errors import InvalidInputError
 from slamscale.sim.synthetic_focus import SyntheticFocusConfig, with_synthetic_focus
+from slamscale.trajectory import Trajectory
 from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result, format_summary, summary_dict, write_report
 
@@ -81,6 +83,25 @@ def test_report_is_written_whole(tmp_path, tum, metric_run):
     assert on_disk["metric"] is True and on_disk["evaluation"]["matched_poses"] == summary["evaluation"]["matched_poses"]
     ply = (out / "map.ply").read_text().splitlines()
     assert ply[0] == "ply" and f"element vertex {len(metric_run.points_world)}" in ply
+
+
+def test_report_keeps_an_earlier_map(tmp_path, tum, metric_run):
+    """A map set aside by a re-initialisation is written beside the last one and named in the summary."""
+    from dataclasses import replace
+
+    from slamscale.geometry import invert_rigid
+    from tracker.tracker import EarlierMap
+
+    traj = metric_run.trajectory
+    earlier = EarlierMap(0, 12, traj.timestamps_s[:5], invert_rigid(traj.world_from_cam()[:5]),
+                         metric_run.points_world[:40], 2, True)
+    summary = write_report(tmp_path / "report", replace(metric_run, earlier_maps=(earlier,)), tum.groundtruth,
+                           tum.name)
+    assert summary["earlier_maps"] == [{"generation": 0, "lost_at_frame": 12, "tracked_frames": 5, "keyframes": 2,
+                                        "map_points": 40, "metric": True, "folder": "earlier_maps/map_0"}]
+    back = Trajectory.read_tum(tmp_path / "report" / "earlier_maps" / "map_0" / "trajectory.txt")
+    np.testing.assert_allclose(back.positions_m, traj.positions_m[:5], atol=1e-6)
+    assert "element vertex 40" in (tmp_path / "report" / "earlier_maps" / "map_0" / "map.ply").read_text()
 
 
 def test_interrupted_report_leaves_nothing(tmp_path, tum, metric_run, monkeypatch):

@@ -173,3 +173,35 @@ def test_distorted_camera_rejected(tum):
 
     with pytest.raises(InvalidInputError, match="undistort"):
         Tracker(read_camera_yaml(tum[0] / "camera.yaml"))
+
+
+def test_reinitialisation_keeps_the_earlier_map(tum):
+    """Lost for longer than ``reinitialise_after_lost_frames``: the map is set aside with its trajectory and points
+    (an EarlierMap, never dropped) and a new map initialises on the frames that follow."""
+    from dataclasses import replace
+
+    from tracker.tracker import TrackerConfig
+
+    folder, cam, frames = tum
+    config = TrackerConfig()
+    config = replace(config, tracking=replace(config.tracking, reinitialise_after_lost_frames=3))
+    tracker = Tracker(cam, config)
+    for t, img in frames[:20]:
+        tracker.process(img, t)
+    assert tracker.state is TrackerState.TRACKING
+    ts_before, poses_before = tracker.trajectory()
+    points_before = len(tracker.map.points_array()[1])
+    rng = np.random.default_rng(0)
+    t0 = frames[19][0]
+    states = [tracker.process(rng.integers(0, 256, (480, 640), dtype=np.uint8), t0 + 0.01 * (k + 1)).state
+              for k in range(3)]
+    assert states[:2] == [TrackerState.LOST] * 2 and states[2] is TrackerState.INITIALISING  # the 3rd lost frame
+    (earlier,) = tracker.earlier_maps
+    assert earlier.lost_at_frame == 20 and earlier.n_keyframes >= 2
+    np.testing.assert_array_equal(earlier.timestamps_s, ts_before)
+    np.testing.assert_allclose(earlier.cam_from_world, poses_before)
+    assert len(earlier.points_world) == points_before > 0
+    assert len(tracker.trajectory()[0]) == 0  # the new map starts empty
+    for t, img in frames[20:]:
+        tracker.process(img, t + 1.0)
+    assert tracker.state is TrackerState.TRACKING and len(tracker.earlier_maps) == 1

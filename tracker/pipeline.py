@@ -38,7 +38,7 @@ from slamscale.trajectory import Trajectory
 from tracker.local_mapping import BackendKind, DffContext, LocalMappingConfig
 from tracker.mapping_worker import MappingMode, MappingSpec, open_mapping
 from tracker.messages import MapperStatus
-from tracker.tracker import MappingStats, Tracker, TrackerConfig, TrackerState
+from tracker.tracker import EarlierMap, MappingStats, Tracker, TrackerConfig, TrackerState
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +125,7 @@ class PipelineResult:
     frame_cpu_ms: np.ndarray = field(default_factory=lambda: np.zeros(0))
     skipped_frames: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
+    earlier_maps: tuple[EarlierMap, ...] = ()  # maps set aside by re-initialisations (trajectory is the last map's)
 
 
 def _af_roi(roi: Roi | None, camera: PinholeCamera) -> Roi:
@@ -216,6 +217,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     if loop.skipped_frames:
         notes.append(f"{len(loop.skipped_frames)} frame(s) could not be read and were skipped, e.g. frame "
                      f"{loop.skipped_frames[0][0]}: {loop.skipped_frames[0][1]}")
+    for m in tracker.earlier_maps:
+        notes.append(f"tracking was lost at frame {m.lost_at_frame} and not re-localised: a new map was started; the "
+                     f"earlier map ({len(m.timestamps_s)} tracked frames, {m.n_keyframes} keyframes, "
+                     f"{len(m.points_world)} points, {'metric' if m.is_metric else 'up to scale'}) is kept in the "
+                     f"report (earlier_maps/map_{m.generation}); trajectory and evaluation are the last map's")
     ts, cam_from_world = tracker.trajectory()
     trajectory = None if len(ts) == 0 else Trajectory.from_matrices(ts, invert_rigid(cam_from_world))
     keyframes = _keyframe_trajectory(tracker)
@@ -225,7 +231,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         dff=readings.final(tracker), scale_history=tuple(loop.history), n_frames=n, n_tracked=loop.n_tracked,
         init_frame=loop.init_frame, frame_times_ms=np.asarray(loop.times), mapping=config.mapping.backend,
         mode=config.mode, elapsed_s=time.perf_counter() - t_start, mapping_stats=stats,
-        io_times_ms=np.asarray(loop.io_times), frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes))
+        io_times_ms=np.asarray(loop.io_times), frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes),
+        earlier_maps=tracker.earlier_maps)
 
 
 def _keyframe_trajectory(tracker: Tracker) -> Trajectory | None:

@@ -14,6 +14,7 @@ import numpy as np
 
 from slamscale.errors import InvalidInputError, SlamScaleError
 from slamscale.evaluation import EvaluationResult, evaluate, umeyama_alignment
+from slamscale.geometry import invert_rigid
 from slamscale.dff import DffSource
 from slamscale.online_dff import DffReadingStatus
 from slamscale.outputs import OutputKind, claim_output
@@ -165,6 +166,12 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             **_percentiles("frame_read", result.io_times_ms),
         },
         "mapper": _mapper_summary(result),
+        "earlier_maps": [
+            {"generation": m.generation, "lost_at_frame": m.lost_at_frame, "tracked_frames": len(m.timestamps_s),
+             "keyframes": m.n_keyframes, "map_points": int(len(m.points_world)), "metric": m.is_metric,
+             "folder": f"earlier_maps/map_{m.generation}"}
+            for m in result.earlier_maps
+        ],
         "notes": list(result.notes),
     }
 
@@ -312,6 +319,13 @@ def write_report(out_dir: str | Path, result: PipelineResult, groundtruth: Traje
         if result.keyframes is not None:
             result.keyframes.write_tum(tmp / "keyframes.txt")
         write_ply(tmp / "map.ply", result.points_world)
+        for m in result.earlier_maps:
+            folder = tmp / "earlier_maps" / f"map_{m.generation}"
+            folder.mkdir(parents=True)
+            if len(m.timestamps_s):
+                Trajectory.from_matrices(m.timestamps_s, invert_rigid(m.cam_from_world)).write_tum(
+                    folder / "trajectory.txt")
+            write_ply(folder / "map.ply", m.points_world)
         for name, draw in (("trajectory.png", lambda ax: plot_trajectory_xy(ax, result.trajectory, groundtruth,
                                                                             metric=result.is_metric)),
                            ("focus_curve.png", lambda ax: plot_focus_curve(ax, result)),

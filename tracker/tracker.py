@@ -2,7 +2,7 @@
 
 State machine: WAITING (no reference frame) -> INITIALISING (tracking from a reference frame until the two-view
 initialisation accepts) -> TRACKING <-> LOST (re-localisation against recent keyframes; after
-``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is dropped and initialisation restarts).
+``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an :class:`EarlierMap`) and initialisation restarts).
 
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
@@ -132,6 +132,21 @@ class MappingStats:
     graph_points: int = 0
 
 
+@dataclass(frozen=True, eq=False)
+class EarlierMap:
+    """A map the tracker set aside to re-initialise after being lost for too long: kept with its trajectory, never
+    silently dropped. Its world frame (and unit, unless ``is_metric``) is its own: it cannot be joined to the next
+    map without a relocalisation across them (not built yet)."""
+
+    generation: int
+    lost_at_frame: int  # the first frame of the loss that ended the map
+    timestamps_s: np.ndarray  # (N,) tracked frames of the map
+    cam_from_world: np.ndarray  # (N, 4, 4) their poses at the time the map was set aside
+    points_world: np.ndarray  # (P, 3)
+    n_keyframes: int
+    is_metric: bool
+
+
 def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
     return SynchronousMapping(MappingSpec(camera.without_distortion(), LocalMappingConfig(backend=BackendKind.NONE)))
 
@@ -169,6 +184,7 @@ class Tracker:
         self._culled: list[np.ndarray] = []
         # trajectory of the current map: per tracked frame (t, reference keyframe, cam_from_reference, unit epoch)
         self._traj: list[tuple[float, int, np.ndarray, int]] = []
+        self._earlier: list[EarlierMap] = []
         self._recent: deque = deque(maxlen=max(1, config.tracking.recent_frames))  # (frame, kf, rel, epoch)
         self._unit_scale = [1.0]  # cumulative unit scale of each epoch of the current map
         self._version = 0  # last MapUpdate applied
@@ -199,6 +215,11 @@ class Tracker:
     @property
     def state(self) -> TrackerState:
         return self._state
+
+    @property
+    def earlier_maps(self) -> tuple[EarlierMap, ...]:
+        """The maps set aside by re-initialisations, oldest first (the current map is ``map``)."""
+        return tuple(self._earlier)
 
     @property
     def mapping_stats(self) -> MappingStats:
@@ -595,7 +616,10 @@ class Tracker:
                         reason=f"re-localised against keyframe {kf.keyframe_id}")
         self._lost_frames += 1
         if 0 < tcfg.reinitialise_after_lost_frames <= self._lost_frames:
-            logger.warning("lost for %d frames: dropping the map and re-initialising", self._lost_frames)
+            logger.warning("lost for %d frames: setting the map aside and re-initialising", self._lost_frames)
+            self._earlier.append(EarlierMap(self.map.generation, self._frame_index - self._lost_frames + 1,
+                                            *self.trajectory(), self.map.points_array()[1],
+                                            len(self.map.keyframe_ids), self.is_metric))
             self.map = TrackerMap(self.map.generation + 1, *self.map.next_ids, keep_images=tcfg.relocalisation_keyframes)
             self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
             self._recent.clear()
