@@ -16,6 +16,7 @@ Two forms of the paper's constraint:
 
 from __future__ import annotations
 
+import enum
 import math
 from typing import Callable, Sequence
 
@@ -59,19 +60,28 @@ def cam_from_world_from_pose3(world_from_cam: gtsam.Pose3) -> np.ndarray:
     return np.asarray(world_from_cam.inverse().matrix(), dtype=np.float64)
 
 
-_KERNELS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy}
+class RobustKernel(enum.Enum):
+    """The m-estimator of a robust factor: Huber bounds an outlier's influence; Cauchy (redescending) also shrinks
+    it."""
+
+    HUBER = "huber"
+    CAUCHY = "cauchy"
+
+
+_KERNELS = {RobustKernel.HUBER: gtsam.noiseModel.mEstimator.Huber,
+            RobustKernel.CAUCHY: gtsam.noiseModel.mEstimator.Cauchy}
 
 
 def robust_noise(sigma: float, dim: int = 1, robust: bool = True, robust_k: float = HUBER_K,
-                 kernel: str = "huber") -> gtsam.noiseModel.Base:
+                 kernel: RobustKernel = RobustKernel.HUBER) -> gtsam.noiseModel.Base:
     """Isotropic Gaussian noise of ``sigma`` (same unit as the error), optionally wrapped in an m-estimator
-    (``kernel`` "huber" or "cauchy", ``robust_k`` in sigmas) so that one wrong reading is down-weighted instead of
-    wrecking the map. Huber bounds an outlier's influence; Cauchy (redescending) also shrinks it."""
+    (``kernel``, ``robust_k`` in sigmas) so that one wrong reading is down-weighted instead of wrecking the map."""
     base = gtsam.noiseModel.Isotropic.Sigma(dim, positive_float("sigma", sigma))
     if not robust:
         return base
     if kernel not in _KERNELS:
-        raise InvalidInputError(f"kernel must be one of {sorted(_KERNELS)}, got {kernel!r}")
+        raise InvalidInputError(f"kernel must be a RobustKernel ({', '.join(k.name for k in RobustKernel)}), "
+                                f"got {kernel!r}")
     return gtsam.noiseModel.Robust.Create(_KERNELS[kernel].Create(positive_float("robust_k", robust_k)), base)
 
 
@@ -88,7 +98,7 @@ def focused_depth_error(world_from_cam: gtsam.Pose3, point_world: np.ndarray, de
 
 
 def focused_depth_factor(pose_key: int, point_key: int, depth_m: float, sigma_m: float, robust: bool = True,
-                         robust_k: float = HUBER_K, kernel: str = "huber") -> gtsam.CustomFactor:
+                         robust_k: float = HUBER_K, kernel: RobustKernel = RobustKernel.HUBER) -> gtsam.CustomFactor:
     """Factor: the depth (camera z) of the Point3 at ``point_key`` seen from the Pose3 (world_from_cam) at
     ``pose_key`` equals ``depth_m`` with 1-sigma ``sigma_m``."""
     depth = positive_float("depth_m", depth_m)
@@ -114,7 +124,8 @@ def two_point_distance_error(point_a: np.ndarray, point_b: np.ndarray, distance_
 
 
 def two_point_distance_factor(point_key_a: int, point_key_b: int, distance_m: float, sigma_m: float,
-                              robust: bool = True, robust_k: float = HUBER_K, kernel: str = "huber") -> gtsam.CustomFactor:
+                              robust: bool = True, robust_k: float = HUBER_K,
+                              kernel: RobustKernel = RobustKernel.HUBER) -> gtsam.CustomFactor:
     """Factor: the distance between two map points (Point3) equals ``distance_m`` with 1-sigma ``sigma_m``."""
     distance = positive_float("distance_m", distance_m)
 
@@ -146,7 +157,8 @@ def metric_distance_between_pixels_m(pixel_a: Sequence[float], pixel_b: Sequence
 
 def factors_for_observation(obs: DffMetricObservation, pose_key_fn: Callable[[int], int],
                             point_key_fn: Callable[[int], int], robust: bool = True,
-                            robust_k: float = HUBER_K, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+                            robust_k: float = HUBER_K,
+                            kernel: RobustKernel = RobustKernel.HUBER) -> list[gtsam.NonlinearFactor]:
     """One ``focused_depth_factor`` per point of ``obs``, each with sigma = ``obs.factor_sigma_mm`` in metres: the DFF
     sigma (shared by the points, hence times sqrt(N)) combined with the point's possible deviation within the depth
     of field."""
@@ -161,7 +173,8 @@ def factors_for_observation(obs: DffMetricObservation, pose_key_fn: Callable[[in
 
 def two_point_factors_for_observation(obs: DffMetricObservation, point_key_fn: Callable[[int], int],
                                       pixel_sigma_px: float = 1.0, robust: bool = True,
-                                      robust_k: float = HUBER_K, kernel: str = "huber") -> list[gtsam.NonlinearFactor]:
+                                      robust_k: float = HUBER_K,
+                            kernel: RobustKernel = RobustKernel.HUBER) -> list[gtsam.NonlinearFactor]:
     """The paper's two-point form: one ``two_point_distance_factor`` per consecutive pair of points of ``obs``.
 
     Needs ``obs.pixels_px`` and ``obs.focal_length_px``. Sigma of each distance d: hypot(d * sigma_u / u,
@@ -185,13 +198,13 @@ def two_point_factors_for_observation(obs: DffMetricObservation, point_key_fn: C
     return out
 
 
-def _sqrt_loss(e: np.ndarray, kernel: str | None, k: float) -> tuple[np.ndarray, np.ndarray]:
+def _sqrt_loss(e: np.ndarray, kernel: RobustKernel | None, k: float) -> tuple[np.ndarray, np.ndarray]:
     """(sign(e) sqrt(2 rho(e)), its derivative) per component of the whitened error e: least squares on this
     vector minimises sum rho(e_i), the m-estimator cost (kernel None: rho = e^2 / 2, plain least squares)."""
     if kernel is None:
         return e, np.ones_like(e)
     a = np.abs(e)
-    if kernel == "huber":
+    if kernel is RobustKernel.HUBER:
         rho = np.where(a <= k, 0.5 * e * e, k * a - 0.5 * k * k)
         drho_abs = np.where(a <= k, a, k)  # sign(e) rho'(e)
     else:  # cauchy
@@ -204,15 +217,18 @@ def _sqrt_loss(e: np.ndarray, kernel: str | None, k: float) -> tuple[np.ndarray,
 
 
 def reading_depth_factor(pose_key: int, point_keys: list[int], depth_m: float, sigma_m: float,
-                         kernel: str | None = "huber", robust_k: float = HUBER_K) -> gtsam.CustomFactor:
+                         kernel: RobustKernel | None = RobustKernel.HUBER,
+                         robust_k: float = HUBER_K) -> gtsam.CustomFactor:
     """One factor for all points of a DFF reading: the depth of each Point3 in the Pose3 (world_from_cam) equals
-    ``depth_m`` with 1-sigma ``sigma_m``, each point with its own m-estimator (``kernel`` "huber"/"cauchy"/None) in
+    ``depth_m`` with 1-sigma ``sigma_m``, each point with its own m-estimator (``kernel``, None for none) in
     square-root-loss form, so the cost is the same as one ``slamscale.factors.focused_depth_factor`` per point.
 
     Why: GTSAM's optimisers hand every Python CustomFactor a copy of the whole Values, so N per-point factors cost
     O(N * variables) per iteration; one factor per reading divides that by the number of points."""
     if not (math.isfinite(depth_m) and depth_m > 0 and math.isfinite(sigma_m) and sigma_m > 0):
         raise InvalidInputError(f"depth_m and sigma_m must be finite and > 0, got {depth_m}, {sigma_m}")
+    if kernel is not None and not isinstance(kernel, RobustKernel):
+        raise InvalidInputError(f"kernel must be a RobustKernel or None, got {kernel!r}")
     keys = [pose_key] + list(point_keys)
     n = len(point_keys)
 

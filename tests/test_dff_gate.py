@@ -9,7 +9,7 @@ import pytest
 from slamscale.factors import focused_depth_factor
 from slamscale.focused_plane import DffMetricObservation
 from slamscale.dff_gate import DffReadingGate, implied_ratio_and_sigma
-from slamscale.factors import reading_depth_factor
+from slamscale.factors import RobustKernel, reading_depth_factor
 from tracker.mapping import rescaled_values
 
 X = gtsam.symbol("x", 0)
@@ -40,11 +40,11 @@ def _numerical_jacobian(factor, values, keys, eps=1e-7):
     return np.column_stack(cols)
 
 
-@pytest.mark.parametrize("kernel", ["huber", "cauchy", None])
+@pytest.mark.parametrize("kernel", [RobustKernel.HUBER, RobustKernel.CAUCHY, None])
 def test_reading_factor_matches_per_point_factors_and_numerical_jacobian(kernel, rng):
     values, keys = _values(rng)
     factor = reading_depth_factor(X, keys, 0.25, 0.01, kernel)
-    per_point = [focused_depth_factor(X, k, 0.25, 0.01, kernel is not None, 1.345, kernel or "huber") for k in keys]
+    per_point = [focused_depth_factor(X, k, 0.25, 0.01, kernel is not None, 1.345, kernel or RobustKernel.HUBER) for k in keys]
     assert factor.error(values) == pytest.approx(sum(f.error(values) for f in per_point), rel=1e-12)
     a, _ = factor.linearize(values).jacobian()
     numeric = _numerical_jacobian(factor, values, [X] + keys)

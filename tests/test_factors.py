@@ -10,6 +10,7 @@ from gtsam.utils.numerical_derivative import numericalDerivative21, numericalDer
 from slamscale.errors import InvalidInputError
 from slamscale.factors import (
     DffMetricObservation,
+    RobustKernel,
     cam_from_world_from_pose3,
     factors_for_observation,
     focused_depth_error,
@@ -142,7 +143,7 @@ def _scale_scene(rng, n_points=30):
     return poses, points
 
 
-def _solve_with_dff(rng, depth_errors_m, robust=True, kernel="huber", map_scale=0.37):
+def _solve_with_dff(rng, depth_errors_m, robust=True, kernel=RobustKernel.HUBER, map_scale=0.37):
     """Projection factors (noise-free) + a first-pose prior + depth factors in camera 0; initial map at map_scale.
     Returns the recovered scale (estimate / truth)."""
     poses, points = _scale_scene(rng)
@@ -176,8 +177,8 @@ def test_depth_factors_recover_known_scale_noise_free(rng):
 def test_one_wrong_autofocus_reading_is_down_weighted():
     errors = [0.0] * 7 + [0.08]  # one reading 8 cm (about 30 %) wrong among eight
     plain = _solve_with_dff(np.random.default_rng(7), errors, robust=False)
-    huber = _solve_with_dff(np.random.default_rng(7), errors, robust=True, kernel="huber")
-    cauchy = _solve_with_dff(np.random.default_rng(7), errors, robust=True, kernel="cauchy")
+    huber = _solve_with_dff(np.random.default_rng(7), errors, robust=True, kernel=RobustKernel.HUBER)
+    cauchy = _solve_with_dff(np.random.default_rng(7), errors, robust=True, kernel=RobustKernel.CAUCHY)
     assert abs(plain - 1) > 0.02  # the outlier does hurt a least-squares fit (measured 2.9 %)
     assert abs(huber - 1) < 0.005  # measured 0.13 %
     assert abs(cauchy - 1) < abs(huber - 1)

@@ -7,6 +7,7 @@ import pytest
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
+from slamscale.factors import RobustKernel
 from slamscale.focused_plane import DffMetricObservation
 from slamscale.focused_plane import select_focused_points
 from slamscale.focus import Roi
@@ -132,7 +133,7 @@ def test_map_is_up_to_scale_until_dff_then_scale_comes_from_dff_only(mapper_cls,
     assert after == pytest.approx(1.10, rel=0.003)  # the gauge factor is gone: DFF alone sets the scale
 
 
-@pytest.mark.parametrize("kernel", ["huber", "cauchy"])
+@pytest.mark.parametrize("kernel", [RobustKernel.HUBER, RobustKernel.CAUCHY])
 def test_wrong_dff_observation_is_down_weighted(kernel, clean_session):
     session, poses0, points0 = clean_session
     kw = dict(dff_at=(0, 2, 4, 7), dff_factor={7: 1.4})  # the last reading is 40 % long
@@ -145,7 +146,7 @@ def test_wrong_dff_observation_is_down_weighted(kernel, clean_session):
     robust_err = abs(_scale_and_errors(session, robust)[0] - 1)
     assert plain_err > 0.025  # measured 3.4 % (the wrong reading's wider DoF already lowers its weight)
     # Huber bounds each point's influence (measured 0.58 x); redescending Cauchy shrinks it (measured 0.26 x)
-    assert robust_err < {"huber": 0.7, "cauchy": 0.4}[kernel] * plain_err
+    assert robust_err < {RobustKernel.HUBER: 0.7, RobustKernel.CAUCHY: 0.4}[kernel] * plain_err
 
 
 def test_single_view_points_wait_and_bad_input_is_rejected(clean_session):

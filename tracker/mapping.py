@@ -55,12 +55,13 @@ from typing import Sequence
 import gtsam
 import numpy as np
 
-from slamscale._validate import positive_float
+from slamscale.validate import positive_float
 from slamscale.camera import PinholeCamera
 from slamscale.dff_gate import DffRejection, DffReadingGate
 from slamscale.errors import InvalidInputError, SlamScaleError
 from slamscale.factors import (
     DffMetricObservation,
+    RobustKernel,
     metres_from_mm,
     pose3_from_cam_from_world,
     reading_depth_factor,
@@ -92,7 +93,7 @@ class MapperConfig:
     pixel_sigma_px: float = 1.0
     projection_huber_k: float = HUBER_K
     dff_robust: bool = True
-    dff_kernel: str = "huber"
+    dff_kernel: RobustKernel = RobustKernel.HUBER
     dff_robust_k: float = HUBER_K
     first_pose_prior_sigma: float = 1e-6
     baseline_gauge_relative_sigma: float = 1e-3
@@ -112,8 +113,8 @@ class MapperConfig:
                      "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma",
                      "recovery_pose_sigma", "fixed_pose_sigma"):
             positive_float(name, getattr(self, name))
-        if self.dff_kernel not in ("huber", "cauchy"):
-            raise InvalidInputError(f"dff_kernel must be 'huber' or 'cauchy', got {self.dff_kernel!r}")
+        if not isinstance(self.dff_kernel, RobustKernel):
+            raise InvalidInputError(f"dff_kernel must be a RobustKernel, got {self.dff_kernel!r}")
         if int(self.min_observations_per_point) < 2:
             raise InvalidInputError(f"min_observations_per_point must be >= 2, got {self.min_observations_per_point}")
         if int(self.active_keyframes) < 0 or int(self.freeze_every) < 1:

@@ -39,6 +39,7 @@ from tracker.local_mapping import BackendKind, DffContext, LocalMappingConfig
 from tracker.mapping_worker import MappingMode, MappingSpec, open_mapping
 from tracker.messages import MapperStatus
 from tracker.tracker import EarlierMap, MappingStats, Tracker, TrackerConfig, TrackerState
+from tracker.two_view import InitStatus
 
 log = logging.getLogger(__name__)
 
@@ -277,7 +278,7 @@ class _TrackingLoop:
             result = self.tracker.process(image, t)
             self.times.append(result.timing_ms)
             self.cpu_times.append(result.cpu_ms)
-            if result.init_status is not None and result.init_status.name != "OK":
+            if result.init_status is not None and result.init_status is not InitStatus.OK:
                 count, _ = self.init_reasons.get(result.init_status.value, (0, ""))
                 self.init_reasons[result.init_status.value] = (count + 1, result.reason)
             if result.cam_from_world is not None:

@@ -11,7 +11,7 @@ from enum import Enum
 import cv2
 import numpy as np
 
-from slamscale._validate import finite_array
+from slamscale.validate import finite_array
 from slamscale.errors import InvalidInputError
 from tracker.triangulation import reprojection_px
 

@@ -31,7 +31,7 @@ import numpy as np
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
-from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation
+from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
@@ -453,7 +453,7 @@ class Tracker:
             return None
         pred = self._tracks.px.copy()
         idx = np.flatnonzero(mapped)
-        pc = self.map.positions(self._tracks.track_id[idx]) @ pose[:3, :3].T + pose[:3, 3]
+        pc = transform_points(pose, self.map.positions(self._tracks.track_id[idx]))
         front = pc[:, 2] > 1e-6
         if front.sum() < 3:
             return None
