@@ -78,7 +78,7 @@ def test_queued_keyframes_are_merged_into_one_optimisation_with_the_same_map():
     one_by_one = LocalMapping(session.camera)
     updates_1 = [u for m in messages for u in one_by_one.process([m])] + [one_by_one.finish()]
     merged = LocalMapping(session.camera)
-    updates_m = merged.process(messages[:2]) + merged.process(messages[2:]) + [merged.finish()]
+    updates_m = [*merged.process(messages[:2]), *merged.process(messages[2:]), merged.finish()]
     # one optimisation for the 8 queued keyframes (before it, an update with the new points when there are any)
     solved = [u for u in updates_m if u.n_keyframes_merged == len(messages) - 2]
     assert len(solved) == 1 and solved[0].keyframes_done == messages[-1].keyframe_id
@@ -90,6 +90,25 @@ def test_queued_keyframes_are_merged_into_one_optimisation_with_the_same_map():
     assert len(common) > 0.9 * max(len(a), len(b))
     diff = np.linalg.norm(np.array([a[i] - b[i] for i in common]), axis=1)
     assert np.median(diff) < 1e-3 * session.plane_depth_m * 0.37  # the same map, to well below a pixel
+
+
+def test_new_points_leave_before_the_solve():
+    """The worker sends each update as ``process`` yields it: the new points of a batch must be yielded before the
+    (possibly long) solve starts, so the tracker can track them while the mapper optimises."""
+    messages, session = _messages()
+    mapping = LocalMapping(session.camera)
+    list(mapping.process(messages[:1]))  # the first keyframe; the second brings the initial map's points
+    yielded: list = []
+    solve = mapping.backend.solve
+
+    def solve_after_the_points():
+        assert yielded and len(yielded[0].point_ids) > 0, "the solve ran before the new points were handed out"
+        solve()
+
+    mapping.backend.solve = solve_after_the_points
+    for update in mapping.process(messages[1:]):
+        yielded.append(update)
+    assert len(yielded) == 2 and yielded[1].n_keyframes_merged == len(messages) - 1
 
 
 def test_parallel_transport_gives_the_deterministic_map():
@@ -151,7 +170,7 @@ def test_a_new_generation_starts_a_new_map():
     messages, session = _messages()
     mapping = LocalMapping(session.camera, LocalMappingConfig(backend=BackendKind.NONE))
     for m in messages[:4]:
-        mapping.process([m])
+        list(mapping.process([m]))
     restart = [KeyframeMessage(1, 100 + m.keyframe_id, m.frame_index, m.timestamp_s,
                                -1 if m.keyframe_id == 0 else 100 + m.reference_keyframe_id, m.cam_from_reference, 0,
                                m.track_ids + 10_000, m.points_px,

@@ -205,3 +205,25 @@ def test_reinitialisation_keeps_the_earlier_map(tum):
     for t, img in frames[20:]:
         tracker.process(img, t + 1.0)
     assert tracker.state is TrackerState.TRACKING and len(tracker.earlier_maps) == 1
+
+
+class LaggingMapping(SynchronousMapping):
+    """A mapper that is always behind: ``poll`` hands out nothing, ``wait`` everything it holds."""
+
+    def poll(self):
+        return []
+
+    def wait(self, timeout_s):
+        return super().poll()
+
+
+def test_playback_waits_for_a_mapper_that_is_behind(tum):
+    folder, cam, frames = tum
+    tracker = Tracker(cam, mapping=LaggingMapping(MappingSpec(cam, LocalMappingConfig(backend=BackendKind.NONE))))
+    for t, img in frames[:20]:
+        tracker.process(img, t)
+    before = tracker.mapping_stats
+    assert before.keyframes_sent >= 2 and before.updates_applied == 0  # nothing came back while tracking
+    assert tracker.wait_for_mapper(0, timeout_s=5.0) > 0
+    after = tracker.mapping_stats
+    assert after.updates_applied > 0 and tracker.wait_for_mapper(0, timeout_s=0.1) == 0

@@ -30,6 +30,7 @@ import enum
 import logging
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -163,10 +164,11 @@ class LocalMapping:
         return self._unit_at_version[self._version] / self._unit_at_version.get(map_version, 1.0)
 
     # ---- one batch --------------------------------------------------------------------------------------------
-    def process(self, messages: list[KeyframeMessage]) -> list[MapUpdate]:
-        """Take in the queued keyframes; returns the updates to send, in order."""
+    def process(self, messages: list[KeyframeMessage]) -> Iterator[MapUpdate]:
+        """Take in the queued keyframes; yields the updates to send, in order: the new points first, before the
+        solve, so that the transport sends them while the solve runs."""
         if not messages:
-            return []
+            return
         if messages[-1].generation != self.generation:
             logger.info("mapper: new map (generation %d)", messages[-1].generation)
             self._reset(messages[-1].generation)
@@ -179,15 +181,13 @@ class LocalMapping:
             new_ids.append(ids)
             new_pos.append(pos)
             rejected.append(bad)
-        updates = []
         ids, pos, bad = np.concatenate(new_ids), np.concatenate(new_pos).reshape(-1, 3), np.concatenate(rejected)
         if len(ids) or len(bad):
-            updates.append(self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad))  # before the solve
             self._sent_points.set(ids, pos)
+            yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad)  # before the solve
         start = time.perf_counter()
         self.backend.solve()
-        updates.append(self._state_update(time.perf_counter() - start, len(messages)))
-        return updates
+        yield self._state_update(time.perf_counter() - start, len(messages))
 
     def finish(self) -> MapUpdate:
         """The final update (batch: after the global solve), with every pose and point."""

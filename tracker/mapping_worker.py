@@ -82,6 +82,10 @@ class SynchronousMapping:
         self._failed = True
         self._updates.append(failure_update(self._core.version + 1, self._core.generation, reason))
 
+    def wait(self, timeout_s: float) -> list[MapUpdate]:
+        """Nothing is ever in flight: the same as ``poll``."""
+        return self.poll()
+
     def poll(self) -> list[MapUpdate]:
         out, self._updates = self._updates, []
         return out
@@ -227,6 +231,10 @@ class ProcessMapping:
 
     def poll(self) -> list[MapUpdate]:
         return self._receive(0.0)
+
+    def wait(self, timeout_s: float) -> list[MapUpdate]:
+        """The updates that arrive within ``timeout_s`` (and any that follow them closely)."""
+        return self._receive(timeout_s)
 
     def finish(self) -> list[MapUpdate]:
         """Every remaining update; waits while the worker is alive and working (its process is checked every half

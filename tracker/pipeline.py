@@ -18,6 +18,7 @@ like any recording; the results then say so (``FocusSetup.synthesized``).
 from __future__ import annotations
 
 import enum
+import gc
 import logging
 import time
 from dataclasses import dataclass, field, replace
@@ -61,7 +62,11 @@ class PipelineConfig:
     parallel (a worker process: real time) or deterministic (in-process, reproducible); history_interval_s: the
     map's state is sampled for the scale-over-time evaluation at most this often (and after each DFF reading);
     opencv_threads: OpenCV's thread count in the tracking loop during the run (1: the mapping worker has the other
-    core; 0: OpenCV's default); dff_readings: every DFF reading, or only until the map is metric; synthetic_focus:
+    core; 0: OpenCV's default); dff_readings: every DFF reading, or only until the map is metric;
+    playback_max_keyframes_in_flight: a recording is read as fast as the tracker goes, faster than its camera ran, so
+    before each frame the loop waits while more keyframes than this are with the mapper (a live camera gives the
+    mapper that time between frames; the frame's tracking latency does not include the wait, the wall time does;
+    None: never wait, and the map may fall behind the camera); synthetic_focus:
     for the code that opens the sequence (module docstring), run_pipeline refuses it enabled on a sequence that it
     was not applied to."""
 
@@ -75,6 +80,7 @@ class PipelineConfig:
     history_interval_s: float = 1.0
     opencv_threads: int = 1
     dff_readings: DffReadingPolicy = DffReadingPolicy.EVERY
+    playback_max_keyframes_in_flight: int | None = 3
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, MappingMode):
@@ -85,6 +91,9 @@ class PipelineConfig:
             raise InvalidInputError(f"mapping must be a LocalMappingConfig with a BackendKind, got {self.mapping!r}")
         if isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or self.max_frames < 0:
             raise InvalidInputError(f"max_frames must be an integer >= 0 (0: all), got {self.max_frames!r}")
+        lag = self.playback_max_keyframes_in_flight
+        if lag is not None and (isinstance(lag, bool) or not isinstance(lag, int) or lag < 0):
+            raise InvalidInputError(f"playback_max_keyframes_in_flight must be an integer >= 0 or None, got {lag!r}")
 
     def with_backend(self, backend: BackendKind) -> "PipelineConfig":
         return replace(self, mapping=replace(self.mapping, backend=backend))
@@ -127,6 +136,7 @@ class PipelineResult:
     skipped_frames: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
     earlier_maps: tuple[EarlierMap, ...] = ()  # maps set aside by re-initialisations (trajectory is the last map's)
+    mapper_waits_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each wait of the playback for the mapper
 
 
 def _af_roi(roi: Roi | None, camera: PinholeCamera) -> Roi:
@@ -157,50 +167,32 @@ class _Readings:
 
 def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibration=None, lens: ThinLens | None = None,
                  coc_mm: float | None = None, progress: Callable[[int, int], None] | None = None) -> PipelineResult:
-    """Track, map and scale ``sequence`` (a slamscale.sequences.Sequence).
+    """Track, map and scale ``sequence`` (a slamscale.sequences.Sequence): the tracking loop here, the mapping
+    worker beside it (``config.mode``), the focus readings fed to both through ``slamscale.online_dff``.
 
     calibration: the lens-position model for the sequence's focus readings (default: the one the sequence's
     ``focus_setup`` records); lens: the thin lens (default: the sequence's LensInfo); coc_mm: circle of confusion
-    for the depth of field (default: the focus setup's, else two pixels of the recorded image's pitch). A frame that cannot be read is
-    skipped (listed in ``skipped_frames``); the run always finishes.
+    for the depth of field (default: the focus setup's, else two pixels of the recorded image's pitch). A frame that
+    cannot be read is skipped (listed in ``skipped_frames``); the run always finishes.
     """
     t_start = time.perf_counter()
     camera = sequence.camera.without_distortion()
     n = len(sequence) if config.max_frames <= 0 else min(len(sequence), config.max_frames)
     if n == 0:
         raise InvalidInputError(f"the sequence {getattr(sequence, 'name', '')!r} has no frames")
-    info = sequence.lens
-    if lens is None and info is not None:
-        lens = ThinLens(info.focal_length_mm, info.f_number)
     setup = sequence.focus_setup
-    if coc_mm is None:
-        coc_mm = setup.coc_mm
-    if coc_mm is None and info is not None:
-        coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
     if config.synthetic_focus.enabled and not setup.synthesized:
         raise InvalidInputError("synthetic_focus is enabled but the sequence has no synthesized focus: open it with "
                                 "slamscale.sim.synthetic_focus.with_synthetic_focus(sequence, config.synthetic_focus)")
-    notes: list[str] = [setup.synthesized] if setup.synthesized else []
-    locks = None
-    if calibration is None:
-        calibration = setup.calibration
-        if calibration is not None and setup.calibration_level is not None:
-            # a camera API's own distances (Camera2 dioptres): their sigma is the API level's, per reading, and
-            # the hill-climb step sigma (lens-driver units) does not apply
-            locks = LockReadings(calibration, replace(config.dff, lock_position_sigma=0.0),
-                                 calibration_sigma=setup.position_sigma_for, compensation=setup.compensation)
-        elif calibration is not None:
-            locks = LockReadings(calibration, config.dff, calibration_sigma=setup.calibration_sigma,
-                                 compensation=setup.compensation, synthesized=bool(setup.synthesized))
-        else:
-            notes.append(f"no DFF: {setup.no_calibration_reason}; the map stays up to scale")
-    else:
-        locks = LockReadings(calibration, config.dff, synthesized=bool(setup.synthesized))
-    dff = DffContext(camera, _af_roi(setup.af_roi, camera), lens, coc_mm or 0.005, config.min_focused_points)
+    locks, notes = _lock_readings(setup, calibration, config)
+    dff = _dff_context(sequence, camera, lens, coc_mm, config)
     tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
     readings = _Readings()
-    loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings)
+    loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings,
+                         config.playback_max_keyframes_in_flight)
     threads = cv2.getNumThreads()
+    gc.freeze()  # what is alive now (modules, the libraries' objects) stays out of the collector's full passes: one
+    # over them cost 50-60 ms, inside a frame
     try:
         if config.opencv_threads > 0:
             cv2.setNumThreads(config.opencv_threads)
@@ -210,6 +202,56 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     finally:
         tracker.close()
         cv2.setNumThreads(threads)
+        gc.unfreeze()
+    notes += _run_notes(loop, tracker)
+    ts, cam_from_world = tracker.trajectory()
+    trajectory = None if len(ts) == 0 else Trajectory.from_matrices(ts, invert_rigid(cam_from_world))
+    _, points = tracker.map.points_array()
+    return PipelineResult(
+        camera=camera, trajectory=trajectory, keyframes=_keyframe_trajectory(tracker), points_world=points,
+        is_metric=tracker.is_metric, dff=readings.final(tracker), scale_history=tuple(loop.history), n_frames=n,
+        n_tracked=loop.n_tracked, init_frame=loop.init_frame, frame_times_ms=np.asarray(loop.times),
+        mapping=config.mapping.backend, mode=config.mode, elapsed_s=time.perf_counter() - t_start,
+        mapping_stats=tracker.mapping_stats, io_times_ms=np.asarray(loop.io_times),
+        frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes),
+        earlier_maps=tracker.earlier_maps, mapper_waits_s=np.asarray(loop.waits_s))
+
+
+def _lock_readings(setup, calibration, config: PipelineConfig) -> tuple[LockReadings | None, list[str]]:
+    """The reader that turns the sequence's AF locks into DFF readings (None without a calibration) and the notes
+    that say where the readings come from."""
+    notes: list[str] = [setup.synthesized] if setup.synthesized else []
+    if calibration is not None:
+        return LockReadings(calibration, config.dff, synthesized=bool(setup.synthesized)), notes
+    calibration = setup.calibration
+    if calibration is None:
+        return None, notes + [f"no DFF: {setup.no_calibration_reason}; the map stays up to scale"]
+    if setup.calibration_level is not None:
+        # a camera API's own distances (Camera2 dioptres): their sigma is the API level's, per reading, and the
+        # hill-climb step sigma (lens-driver units) does not apply
+        return LockReadings(calibration, replace(config.dff, lock_position_sigma=0.0),
+                            calibration_sigma=setup.position_sigma_for, compensation=setup.compensation), notes
+    return LockReadings(calibration, config.dff, calibration_sigma=setup.calibration_sigma,
+                        compensation=setup.compensation, synthesized=bool(setup.synthesized)), notes
+
+
+def _dff_context(sequence, camera: PinholeCamera, lens: ThinLens | None, coc_mm: float | None,
+                 config: PipelineConfig) -> DffContext:
+    """What the mapper needs to place a reading's focused plane: AF window, thin lens, circle of confusion."""
+    info, setup = sequence.lens, sequence.focus_setup
+    if lens is None and info is not None:
+        lens = ThinLens(info.focal_length_mm, info.f_number)
+    if coc_mm is None:
+        coc_mm = setup.coc_mm
+    if coc_mm is None and info is not None:
+        coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
+    return DffContext(camera, _af_roi(setup.af_roi, camera), lens, coc_mm or 0.005, config.min_focused_points)
+
+
+def _run_notes(loop: "_TrackingLoop", tracker: Tracker) -> list[str]:
+    """What the results must say about the run beside its numbers: no map, a failed mapper, unreadable frames, maps
+    set aside by re-initialisations."""
+    notes = []
     if loop.init_frame is None:
         notes.append(f"the tracker never initialised a map ({loop.why_not_initialised()})")
     stats = tracker.mapping_stats
@@ -223,17 +265,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                      f"earlier map ({len(m.timestamps_s)} tracked frames, {m.n_keyframes} keyframes, "
                      f"{len(m.points_world)} points, {'metric' if m.is_metric else 'up to scale'}) is kept in the "
                      f"report (earlier_maps/map_{m.generation}); trajectory and evaluation are the last map's")
-    ts, cam_from_world = tracker.trajectory()
-    trajectory = None if len(ts) == 0 else Trajectory.from_matrices(ts, invert_rigid(cam_from_world))
-    keyframes = _keyframe_trajectory(tracker)
-    _, points = tracker.map.points_array()
-    return PipelineResult(
-        camera=camera, trajectory=trajectory, keyframes=keyframes, points_world=points, is_metric=tracker.is_metric,
-        dff=readings.final(tracker), scale_history=tuple(loop.history), n_frames=n, n_tracked=loop.n_tracked,
-        init_frame=loop.init_frame, frame_times_ms=np.asarray(loop.times), mapping=config.mapping.backend,
-        mode=config.mode, elapsed_s=time.perf_counter() - t_start, mapping_stats=stats,
-        io_times_ms=np.asarray(loop.io_times), frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes),
-        earlier_maps=tracker.earlier_maps)
+    return notes
 
 
 def _keyframe_trajectory(tracker: Tracker) -> Trajectory | None:
@@ -249,9 +281,11 @@ class _TrackingLoop:
     """The per-frame loop of run_pipeline: frame in, focus reading to online DFF, frame to the tracker."""
 
     def __init__(self, sequence, tracker: Tracker, readings: _Readings, locks: LockReadings | None,
-                 history_interval_s: float, policy: DffReadingPolicy = DffReadingPolicy.EVERY) -> None:
+                 history_interval_s: float, policy: DffReadingPolicy = DffReadingPolicy.EVERY,
+                 max_in_flight: int | None = None) -> None:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
-        self.policy, self.history_interval_s = policy, history_interval_s
+        self.policy, self.history_interval_s, self.max_in_flight = policy, history_interval_s, max_in_flight
+        self.waits_s: list[float] = []
         self.times: list[float] = []
         self.cpu_times: list[float] = []
         self.io_times: list[float] = []
@@ -275,6 +309,7 @@ class _TrackingLoop:
             self.io_times.append((time.perf_counter() - t_io) * 1e3)
             self._t = t = float(self.sequence.timestamps_s[i])
             self._feed_focus(i, t)
+            self._pace()
             result = self.tracker.process(image, t)
             self.times.append(result.timing_ms)
             self.cpu_times.append(result.cpu_ms)
@@ -289,6 +324,14 @@ class _TrackingLoop:
                 self.sample()
             if progress is not None:
                 progress(i + 1, n)
+
+    def _pace(self) -> None:
+        if self.max_in_flight is None:
+            return
+        start = time.perf_counter()
+        if self.tracker.wait_for_mapper(self.max_in_flight):
+            self.waits_s.append(time.perf_counter() - start)
+            self.sample()
 
     def _feed_focus(self, i: int, t: float) -> None:
         if self.locks is None:

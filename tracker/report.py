@@ -164,6 +164,8 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             "tracking_max_ms": float(np.max(times)),
             **_percentiles("tracking_cpu", result.frame_cpu_ms),
             **_percentiles("frame_read", result.io_times_ms),
+            "playback_waits_for_mapper": int(len(result.mapper_waits_s)),
+            "playback_wait_for_mapper_s": float(np.sum(result.mapper_waits_s)),
         },
         "mapper": _mapper_summary(result),
         "earlier_maps": [

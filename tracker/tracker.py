@@ -245,6 +245,20 @@ class Tracker:
         self._prev_img, self._prev_ts = img, ts
         return self._result(ts, (t0, c0), map_updates=self._updates_this_frame, **out)
 
+    def wait_for_mapper(self, max_in_flight: int, timeout_s: float = 10.0) -> int:
+        """Offline playback's pacing: apply the mapper's updates as they come until at most ``max_in_flight``
+        keyframes are with it (or ``timeout_s`` passes, or it failed). A live camera gives the mapper this time
+        between frames; a recording read as fast as the tracker goes would otherwise run ahead of its map. Returns
+        how many updates were applied. ``process`` itself never waits."""
+        applied = 0
+        deadline = time.perf_counter() + timeout_s
+        while (len(self._sent_keyframes) > max_in_flight and self._mapper_status is MapperStatus.OK
+               and time.perf_counter() < deadline):
+            updates = self._mapping.wait(0.005)
+            self._apply_updates(updates)
+            applied += len(updates)
+        return applied
+
     def finish(self) -> None:
         """End of the sequence: every remaining mapper update (the batch mapper's final solve among them) applied."""
         self._apply_updates(self._mapping.finish())
