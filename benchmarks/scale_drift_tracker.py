@@ -1,7 +1,7 @@
 """The headline comparison through the real tracker: how the metric scale drifts under incremental (iSAM2) and batch
 mapping, with one DFF reading at initialisation or a reading at every refocus, on a long rendered AR session.
 
-    python -m benchmarks.scale_drift_tracker [--duration 300] [--mode deterministic]
+    python -m benchmarks.scale_drift_tracker [--duration 300] [--mode deterministic] [--reuse RESULTS.json]
 
 Each run is ``slamscale run SESSION --mapping M --dff-readings P --mapping-mode X`` (benchmarks.long_session's
 harness). Drift is measured two ways: on the final trajectory (``slamscale.evaluation.scale_drift``: the Sim(3) scale
@@ -9,12 +9,15 @@ over 1 m windows of ground-truth path, fitted linearly against the distance trav
 (the scale of the last 10 s of keyframes at each moment of the run against ground truth, ``local_scale_error``, whose
 slope against the distance travelled is the online drift). The geometric benchmark (``benchmarks.scale_drift``) makes
 the same comparison on simulated tracks without images. Writes benchmarks/results/scale_drift_tracker.json and
-scale_drift_tracker.png.
+scale_drift_tracker.png. A run that ``benchmarks.long_session`` already made (same session, mapper, mode and DFF
+policy, in its results file ``--reuse``, by default benchmarks/results/long_session.json) is taken from there and
+marked so, not run again.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 from pathlib import Path
 
@@ -45,12 +48,17 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=int, default=300)
     ap.add_argument("--mode", choices=("deterministic", "parallel"), default="deterministic")
     ap.add_argument("--sessions-dir", type=Path, default=DEFAULT_SESSIONS)
+    ap.add_argument("--reuse", type=Path, default=RESULTS / "long_session.json")
     args = ap.parse_args(argv)
     session = ensure_session(args.sessions_dir, args.duration)
+    done = json.loads(args.reuse.read_text())["runs"] if args.reuse and args.reuse.exists() else []
     rows = []
     for mapper in ("incremental", "batch"):
         for policy in ("until-metric", "every"):
-            row = run_once(session, mapper, args.mode, policy, float(args.duration))
+            same = [dict(r, reused_from=args.reuse.name) for r in done
+                    if (r["duration_s"], r["mapper"], r["mode"], r["dff_readings"])
+                    == (float(args.duration), mapper, args.mode, policy) and r["exit_code"] == 0]
+            row = same[0] if same else run_once(session, mapper, args.mode, policy, float(args.duration))
             row.update(_online_drift(row, session))
             row.pop("rss_timeline_mb", None)
             rows.append(row)

@@ -66,7 +66,9 @@ class PipelineConfig:
     playback_max_keyframes_in_flight: a recording is read as fast as the tracker goes, faster than its camera ran, so
     before each frame the loop waits while more keyframes than this are with the mapper (a live camera gives the
     mapper that time between frames; the frame's tracking latency does not include the wait, the wall time does;
-    None: never wait, and the map may fall behind the camera); synthetic_focus:
+    None: never wait, and the map may fall behind the camera); playback_catch_up_below_inliers: while the last
+    frame kept fewer PnP inliers than this, the playback waits until the mapper has taken in every keyframe (the new
+    points are what keeps a thinning track alive; 0: no catch-up); synthetic_focus:
     for the code that opens the sequence (module docstring), run_pipeline refuses it enabled on a sequence that it
     was not applied to."""
 
@@ -81,6 +83,7 @@ class PipelineConfig:
     opencv_threads: int = 1
     dff_readings: DffReadingPolicy = DffReadingPolicy.EVERY
     playback_max_keyframes_in_flight: int | None = 3
+    playback_catch_up_below_inliers: int = 120
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, MappingMode):
@@ -91,6 +94,10 @@ class PipelineConfig:
             raise InvalidInputError(f"mapping must be a LocalMappingConfig with a BackendKind, got {self.mapping!r}")
         if isinstance(self.max_frames, bool) or not isinstance(self.max_frames, int) or self.max_frames < 0:
             raise InvalidInputError(f"max_frames must be an integer >= 0 (0: all), got {self.max_frames!r}")
+        if isinstance(self.playback_catch_up_below_inliers, bool) or not isinstance(
+                self.playback_catch_up_below_inliers, int) or self.playback_catch_up_below_inliers < 0:
+            raise InvalidInputError(f"playback_catch_up_below_inliers must be an integer >= 0, got "
+                                    f"{self.playback_catch_up_below_inliers!r}")
         lag = self.playback_max_keyframes_in_flight
         if lag is not None and (isinstance(lag, bool) or not isinstance(lag, int) or lag < 0):
             raise InvalidInputError(f"playback_max_keyframes_in_flight must be an integer >= 0 or None, got {lag!r}")
@@ -189,7 +196,9 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
     readings = _Readings()
     loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings,
-                         config.playback_max_keyframes_in_flight)
+                         # in process the mapper is never behind: nothing to wait for
+                         None if config.mode is MappingMode.DETERMINISTIC else config.playback_max_keyframes_in_flight,
+                         config.playback_catch_up_below_inliers)
     threads = cv2.getNumThreads()
     gc.freeze()  # what is alive now (modules, the libraries' objects) stays out of the collector's full passes: one
     # over them cost 50-60 ms, inside a frame
@@ -282,9 +291,11 @@ class _TrackingLoop:
 
     def __init__(self, sequence, tracker: Tracker, readings: _Readings, locks: LockReadings | None,
                  history_interval_s: float, policy: DffReadingPolicy = DffReadingPolicy.EVERY,
-                 max_in_flight: int | None = None) -> None:
+                 max_in_flight: int | None = None, catch_up_below_inliers: int = 0) -> None:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
         self.policy, self.history_interval_s, self.max_in_flight = policy, history_interval_s, max_in_flight
+        self.catch_up_below_inliers = catch_up_below_inliers
+        self._weak = False  # the last frame was tracked on few inliers
         self.waits_s: list[float] = []
         self.times: list[float] = []
         self.cpu_times: list[float] = []
@@ -311,6 +322,7 @@ class _TrackingLoop:
             self._feed_focus(i, t)
             self._pace()
             result = self.tracker.process(image, t)
+            self._weak = result.state is TrackerState.TRACKING and result.n_inliers < self.catch_up_below_inliers
             self.times.append(result.timing_ms)
             self.cpu_times.append(result.cpu_ms)
             if result.init_status is not None and result.init_status is not InitStatus.OK:
@@ -329,7 +341,7 @@ class _TrackingLoop:
         if self.max_in_flight is None:
             return
         start = time.perf_counter()
-        if self.tracker.wait_for_mapper(self.max_in_flight):
+        if self.tracker.wait_for_mapper(0 if self._weak else self.max_in_flight):
             self.waits_s.append(time.perf_counter() - start)
             self.sample()
 
