@@ -270,7 +270,7 @@ class _MapperBase:
         self._removed_points: list[int] = []  # dropped by a recovery, not yet reported
         self._n_recoveries = 0
         self._recoveries_this_solve = 0
-        self._scanned_this_solve = False
+        self._scan_parallax_deg = 0.1
         self._constrained_this_solve: set[int] = set()
         self._point_kfs: dict[int, list[int]] = {}  # point -> keyframes with a factor on it
         self._frozen = gtsam.Values()  # frozen variables that left the optimiser (their last estimate)
@@ -639,8 +639,9 @@ class _MapperBase:
     # ---- recovery ---------------------------------------------------------------------------------------------
     def _recover(self, exc: BaseException, values: gtsam.Values) -> gtsam.Values:
         """Remove (point) or constrain (pose) the variable ``exc`` names; returns ``values`` without the removed
-        points. The first point removed in an update also removes every other point the graph cannot determine
-        (``_weak_points``), so that one rebuild mends what would otherwise take one failed update each. A pose named
+        points. A point removed also removes every other point the graph cannot determine (``_weak_points``, with a
+        parallax limit that doubles each time within an update), so that one rebuild mends what would otherwise
+        take one failed update each. A pose named
         again after its weak prior is held by a tight one. Raises MappingError when the error is not a degenerate
         system or recoveries are exhausted."""
         bad = degenerate_variable(exc)
@@ -653,10 +654,10 @@ class _MapperBase:
                                f"update: {str(exc).splitlines()[0]} {bad[0]}{bad[1]}") from None
         kind, ident = bad
         if kind == "l" and ident in self._points_in_graph:
-            doomed = {ident}
-            if not self._scanned_this_solve:
-                self._scanned_this_solve = True
-                doomed.update(self._weak_points(values))
+            # every point named also removes the points the graph cannot determine; a point named after a scan
+            # means the scan was too lenient: the next one asks for twice the parallax (at most 2 degrees)
+            doomed = {ident} | set(self._weak_points(values, self._scan_parallax_deg))
+            self._scan_parallax_deg = min(2.0, 2.0 * self._scan_parallax_deg)
             logger.warning("indeterminate system near point %d: removing it%s from the graph", ident,
                            f" and {len(doomed) - 1} other undetermined points" if len(doomed) > 1 else "")
             for pid in doomed:
@@ -680,7 +681,7 @@ class _MapperBase:
 
     def _new_solve(self) -> None:
         self._recoveries_this_solve = 0
-        self._scanned_this_solve = False
+        self._scan_parallax_deg = 0.1
         self._constrained_this_solve = set()
 
     def _weak_points(self, values: gtsam.Values, min_parallax_deg: float = 0.1) -> list[int]:
