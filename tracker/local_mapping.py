@@ -19,7 +19,8 @@ A graph that stays small: a keyframe is *redundant* (ORB-SLAM's local-mapping cr
 arrives) when at least ``redundant_fraction`` of the map points it sees are already seen by
 ``redundant_observed_by`` keyframes of the graph, it makes no new point, carries no DFF reading and adds no
 viewpoint (its camera centre is within ``redundant_baseline`` x the scene depth of a keyframe of the graph, PTAM's
-distance test: a keyframe that widens the baseline is never redundant): it then stays out of the graph (its pose follows its reference keyframe's; its candidates' pixels still count for triangulation).
+distance test: a keyframe that widens the baseline is never redundant): it then stays out of the graph (its pose
+follows its reference keyframe's; its candidates' pixels still count for triangulation).
 The observations a keyframe puts into the graph are capped (``max_observations_per_keyframe``), and a point enters
 the graph only once triangulated with parallax from two keyframes.
 """

@@ -120,8 +120,10 @@ class ScaleSample:
 @dataclass(frozen=True, eq=False)
 class PipelineResult:
     """frame_times_ms: tracking latency per frame (map updates applied, tracking, keyframe sent); frame_cpu_ms: the
-    tracking thread's CPU time for it (the latency without the waits for a core); io_times_ms: reading each frame; mapping_stats: what the tracker saw of the mapper (status FAILED with the reason when the
-    mapper failed: the trajectory is then tracked without optimisation from there on)."""
+    tracking thread's CPU time for it (the latency without the waits for a core); io_times_ms: reading each frame;
+    mapping_stats: what the tracker saw of the mapper (status FAILED with the reason when the mapper failed: the
+    trajectory is then tracked without optimisation from there on); mapper_waits_s: each wait of the playback for
+    the mapper (``PipelineConfig.playback_max_keyframes_in_flight``)."""
 
     camera: PinholeCamera
     trajectory: Trajectory | None  # every tracked frame, world_from_cam; metric when ``is_metric``
@@ -143,7 +145,7 @@ class PipelineResult:
     skipped_frames: tuple[tuple[int, str], ...] = ()
     notes: tuple[str, ...] = ()
     earlier_maps: tuple[EarlierMap, ...] = ()  # maps set aside by re-initialisations (trajectory is the last map's)
-    mapper_waits_s: np.ndarray = field(default_factory=lambda: np.zeros(0))  # each wait of the playback for the mapper
+    mapper_waits_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def _af_roi(roi: Roi | None, camera: PinholeCamera) -> Roi:
@@ -193,7 +195,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                                 "slamscale.sim.synthetic_focus.with_synthetic_focus(sequence, config.synthetic_focus)")
     locks, notes = _lock_readings(setup, calibration, config)
     dff = _dff_context(sequence, camera, lens, coc_mm, config)
-    tracker = Tracker(camera, config.tracker, mapping=open_mapping(config.mode, MappingSpec(camera, config.mapping, dff)))
+    mapping = open_mapping(config.mode, MappingSpec(camera, config.mapping, dff))
+    tracker = Tracker(camera, config.tracker, mapping=mapping)
     readings = _Readings()
     loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings,
                          # in process the mapper is never behind: nothing to wait for

@@ -2,7 +2,8 @@
 
 State machine: WAITING (no reference frame) -> INITIALISING (tracking from a reference frame until the two-view
 initialisation accepts) -> TRACKING <-> LOST (re-localisation against recent keyframes; after
-``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an :class:`EarlierMap`) and initialisation restarts).
+``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an
+:class:`EarlierMap`) and initialisation restarts).
 
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
