@@ -203,6 +203,7 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
                          None if config.mode is MappingMode.DETERMINISTIC else config.playback_max_keyframes_in_flight,
                          config.playback_catch_up_below_inliers)
     threads = cv2.getNumThreads()
+    host_froze = gc.get_freeze_count() > 0  # a host's own gc.freeze is left as it was
     gc.freeze()  # what is alive now (modules, the libraries' objects) stays out of the collector's full passes: one
     # over them cost 50-60 ms, inside a frame
     try:
@@ -214,7 +215,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     finally:
         tracker.close()
         cv2.setNumThreads(threads)
-        gc.unfreeze()
+        if not host_froze:
+            gc.unfreeze()
     notes += _run_notes(loop, tracker)
     ts, cam_from_world = tracker.trajectory()
     trajectory = None if len(ts) == 0 else Trajectory.from_matrices(ts, invert_rigid(cam_from_world))
