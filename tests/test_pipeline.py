@@ -167,3 +167,25 @@ def test_static_euroc_invents_no_map_and_no_scale(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "never initialised" in out and "up to scale" in out
     assert not (tmp_path / "rep" / "trajectory.txt").exists()
+
+
+def test_playback_stops_waiting_for_a_mapper_that_sends_nothing(monkeypatch):
+    """A worker alive but silent must not stall every frame: after one full timeout the playback stops pacing."""
+    import time
+
+    import tracker.pipeline as pipeline
+
+    class SilentTracker:
+        calls = 0
+
+        def wait_for_mapper(self, max_in_flight, timeout_s):
+            SilentTracker.calls += 1
+            time.sleep(timeout_s)
+            return 0
+
+    monkeypatch.setattr(pipeline, "PACING_TIMEOUT_S", 0.05)
+    loop = pipeline._TrackingLoop(None, SilentTracker(), pipeline._Readings(), None, 1.0, max_in_flight=3)
+    loop._pace()
+    loop._pace()
+    assert SilentTracker.calls == 1 and loop.max_in_flight is None
+    assert "stopped waiting" in loop.pacing_stopped and loop.waits_s == []

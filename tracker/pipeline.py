@@ -265,7 +265,7 @@ def _dff_context(sequence, camera: PinholeCamera, lens: ThinLens | None, coc_mm:
 def _run_notes(loop: "_TrackingLoop", tracker: Tracker) -> list[str]:
     """What the results must say about the run beside its numbers: no map, a failed mapper, unreadable frames, maps
     set aside by re-initialisations."""
-    notes = []
+    notes = [loop.pacing_stopped] if loop.pacing_stopped else []
     if loop.init_frame is None:
         notes.append(f"the tracker never initialised a map ({loop.why_not_initialised()})")
     stats = tracker.mapping_stats
@@ -291,6 +291,9 @@ def _keyframe_trajectory(tracker: Tracker) -> Trajectory | None:
     return Trajectory.from_matrices(times[order], invert_rigid(tracker.map.poses(np.asarray(ids)[order])))
 
 
+PACING_TIMEOUT_S = 30.0  # the longest the playback waits for the mapper at one frame
+
+
 class _TrackingLoop:
     """The per-frame loop of run_pipeline: frame in, focus reading to online DFF, frame to the tracker."""
 
@@ -301,6 +304,7 @@ class _TrackingLoop:
         self.policy, self.history_interval_s, self.max_in_flight = policy, history_interval_s, max_in_flight
         self.catch_up_below_inliers = catch_up_below_inliers
         self._weak = False  # the last frame was tracked on few inliers
+        self.pacing_stopped = ""
         self.waits_s: list[float] = []
         self.times: list[float] = []
         self.cpu_times: list[float] = []
@@ -346,9 +350,16 @@ class _TrackingLoop:
         if self.max_in_flight is None:
             return
         start = time.perf_counter()
-        if self.tracker.wait_for_mapper(0 if self._weak else self.max_in_flight):
-            self.waits_s.append(time.perf_counter() - start)
+        applied = self.tracker.wait_for_mapper(0 if self._weak else self.max_in_flight, timeout_s=PACING_TIMEOUT_S)
+        waited = time.perf_counter() - start
+        if applied:
+            self.waits_s.append(waited)
             self.sample()
+        elif waited >= PACING_TIMEOUT_S:  # a mapper that gives nothing for that long: stop waiting for it
+            self.max_in_flight = None
+            self.pacing_stopped = (f"the mapper sent nothing for {PACING_TIMEOUT_S:g} s; the playback stopped waiting "
+                                   f"for it at frame {len(self.times)}")
+            log.warning("%s", self.pacing_stopped)
 
     def _feed_focus(self, i: int, t: float) -> None:
         if self.locks is None:
