@@ -16,13 +16,18 @@ def _not_bool(name: str, value: Any) -> None:
         raise InvalidInputError(f"{name} must be a number, got the boolean {value!r}")
 
 
-def positive_float(name: str, value: Any) -> float:
-    """Return ``value`` as a finite float > 0, or raise naming ``name`` (a boolean is not a number)."""
+def _as_float(name: str, value: Any) -> float:
+    """``value`` as a float, or raise naming ``name`` (a boolean is not a number)."""
     _not_bool(name, value)
     try:
-        out = float(value)
+        return float(value)
     except (TypeError, ValueError):
         raise InvalidInputError(f"{name} must be a number, got {value!r}") from None
+
+
+def positive_float(name: str, value: Any) -> float:
+    """Return ``value`` as a finite float > 0, or raise naming ``name`` (a boolean is not a number)."""
+    out = _as_float(name, value)
     if not math.isfinite(out) or out <= 0.0:
         raise InvalidInputError(f"{name} must be a finite number > 0, got {value!r}")
     return out
@@ -30,11 +35,7 @@ def positive_float(name: str, value: Any) -> float:
 
 def finite_float(name: str, value: Any) -> float:
     """Return ``value`` as a finite float, or raise naming ``name`` (a boolean is not a number)."""
-    _not_bool(name, value)
-    try:
-        out = float(value)
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"{name} must be a number, got {value!r}") from None
+    out = _as_float(name, value)
     if not math.isfinite(out):
         raise InvalidInputError(f"{name} must be finite, got {value!r}")
     return out
