@@ -47,9 +47,14 @@ def _exclusion_mask(shape: tuple[int, int], existing_px: np.ndarray, radius_px: 
     if h > 2 * border_px and w > 2 * border_px:
         mask[border_px : h - border_px, border_px : w - border_px] = 255
     r = max(1, int(round(radius_px)))
-    for x, y in np.asarray(existing_px, dtype=np.float64).reshape(-1, 2):
-        cv2.circle(mask, (int(round(x)), int(round(y))), r, 0, -1)
+    _blank_discs(mask, np.asarray(existing_px, dtype=np.float64).reshape(-1, 2), r)
     return mask
+
+
+def _blank_discs(mask: np.ndarray, centres_px: np.ndarray, radius_px: int) -> None:
+    """Zero a filled disc of ``radius_px`` around each (rounded, half to even) centre, in place."""
+    for x, y in np.rint(centres_px).astype(np.int64).tolist():
+        cv2.circle(mask, (x, y), radius_px, 0, -1)
 
 
 def detect_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),
@@ -85,7 +90,7 @@ def detect_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),
                 continue
             x0, x1, y0, y1 = xs[c], xs[c + 1], ys[r], ys[r + 1]
             cell_mask = mask[y0:y1, x0:x1].copy()
-            if float(image[y0:y1, x0:x1].std()) < config.min_cell_std:
+            if float(cv2.meanStdDev(image[y0:y1, x0:x1])[1][0, 0]) < config.min_cell_std:
                 continue
             for level, img in enumerate(levels):
                 if want <= 0:
@@ -103,9 +108,8 @@ def detect_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),
                 pts = corners.reshape(-1, 2).astype(np.float64) * s + (s - 1) * 0.5 + np.array([x0, y0])
                 found.append(pts)
                 want -= len(pts)
-                for x, y in pts:  # keep coarser levels away from corners found on finer ones
-                    cv2.circle(cell_mask, (int(round(x - x0)), int(round(y - y0))),
-                               max(1, int(round(config.min_distance_px))), 0, -1)
+                # keep coarser levels away from corners found on finer ones
+                _blank_discs(cell_mask, pts - (x0, y0), max(1, int(round(config.min_distance_px))))
     if not found:
         return np.zeros((0, 2))
     pts = np.vstack(found)

@@ -148,6 +148,41 @@ class EarlierMap:
     is_metric: bool
 
 
+class _InitialisationFrames:
+    """The tracks of the frames between a map's initialisation reference and its initialisation frame, placed by
+    PnP against the two-view points on demand (each frame once). A placed pose is cam_from_world in the map's first
+    unit, relative to its first keyframe ``kf0`` (the identity when placed)."""
+
+    def __init__(self, kf0: int, point_ids: np.ndarray, points: np.ndarray,
+                 frames: dict[int, tuple[float, np.ndarray, np.ndarray]]) -> None:
+        self.kf0 = kf0
+        self._ids, self._points = point_ids, points
+        self._frames = frames  # frame -> (t, track ids, px)
+        self._placed: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray] | None] = {}
+        self.first_tracked_frame = max(frames, default=-1) + 1
+
+    def place(self, frame: int, K: np.ndarray, pnp: PnpConfig, min_points: int):
+        """(t, cam_from_world, inlier track ids, their px) of ``frame``, or None (not stored, too few map points
+        or the PnP failed)."""
+        if frame not in self._placed:
+            self._placed[frame] = self._solve(frame, K, pnp, min_points)
+        return self._placed[frame]
+
+    def _solve(self, frame, K, pnp, min_points):
+        if frame not in self._frames:
+            return None
+        t, tids, px = self._frames[frame]
+        order = np.argsort(self._ids)
+        pos = np.searchsorted(self._ids[order], tids).clip(0, len(order) - 1)
+        keep = self._ids[order][pos] == tids
+        if keep.sum() < min_points:
+            return None
+        est = estimate_pose(self._points[order[pos[keep]]], px[keep], K, pnp, np.eye(4))
+        if est.status is not PoseStatus.OK or est.n_inliers < min_points:
+            return None
+        return t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers]
+
+
 def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
     return SynchronousMapping(MappingSpec(camera.without_distortion(), LocalMappingConfig(backend=BackendKind.NONE)))
 
@@ -181,6 +216,7 @@ class Tracker:
         self._requested: list[DffReading] = []
         self._init_readings: list[DffReading] = []
         self._init_frames: list[tuple[int, float, np.ndarray, np.ndarray]] = []  # (frame, t, track ids, px)
+        self._unplaced: _InitialisationFrames | None = None  # the current map's initialisation frames
         self._keyframe_requested = False
         self._culled: list[np.ndarray] = []
         # trajectory of the current map: per tracked frame (t, reference keyframe, cam_from_reference, unit epoch)
@@ -426,29 +462,21 @@ class Tracker:
                     n_tracked=len(ids), n_inliers=len(ids), keyframe=True)
 
     def _place_initialisation_frames(self, kf0: int, kf1: int, point_ids: np.ndarray, points: np.ndarray) -> None:
-        """The frames between the reference and the initialisation frame, placed by PnP against the new points: each
-        DFF reading taken meanwhile gets a keyframe at its lock frame (sent after kf1), with its hunt frames' poses."""
-        row = {pid: k for k, pid in enumerate(point_ids.tolist())}
-        placed: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray]] = {}
-        for frame, t, tids, px in self._init_frames[:-1]:  # the last one is the initialisation frame (kf1)
-            keep = np.array([i in row for i in tids.tolist()], dtype=bool)
-            if keep.sum() < self.config.tracking.min_map_points:
-                continue
-            X = points[[row[i] for i in tids[keep].tolist()]]
-            est = estimate_pose(X, px[keep], self._K, self.config.pnp, np.eye(4))
-            if est.status is PoseStatus.OK and est.n_inliers >= self.config.tracking.min_map_points:
-                placed[frame] = (t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers])
-        # (the placed frames serve the readings' hunt poses; they stay out of the trajectory: a PnP against the
-        # two-view points alone is less accurate than the tracking that follows, 5.6 mm against 4.6 mm ATE on TUM)
-        self._recent.extend((f, kf0, T, 0) for f, (_, T, _, _) in sorted(placed.items()))
+        """The frames between the reference and the initialisation frame are placed by PnP against the new points
+        when a pose of one is asked for (``_pose_of_frame``: a DFF hunt that began during the initialisation), not
+        all at once: 26 PnPs cost ~30 ms on the initialisation frame. Each DFF reading taken meanwhile gets a
+        keyframe at its lock frame (sent after kf1), with its hunt frames' poses."""
+        self._unplaced = _InitialisationFrames(kf0, point_ids, points, {f: (t, tids, px) for f, t, tids, px in
+                                                                        self._init_frames[:-1]})
         self._recent.append((self._frame_index, kf1, np.eye(4), 0))
         readings, self._init_readings, self._init_frames = self._init_readings, [], []
         for reading in readings:
             f = reading.frame_index
+            placed = self._unplaced.place(f, self._K, self.config.pnp, self.config.tracking.min_map_points)
             if f == self._frame_index:  # locked at the initialisation frame: the next keyframe carries it
                 self.request_keyframe(reading)
-            elif f in placed:
-                t, T, tids, px = placed[f]
+            elif placed is not None:
+                t, T, tids, px = placed
                 kf = self.map.add_keyframe(f, t, T)
                 self._send(kf, f, t, kf0, T, tids, px, dff=reading, hunt_from_keyframe=self._hunt_from_keyframe(
                     reading, T))
@@ -535,6 +563,12 @@ class Tracker:
 
     def _pose_of_frame(self, frame_index: int) -> np.ndarray | None:
         """cam_from_world of a recent tracked frame in the current unit (None when not tracked or too old)."""
+        if self._unplaced is not None and frame_index < self._unplaced.first_tracked_frame:
+            placed = self._unplaced.place(frame_index, self._K, self.config.pnp, self.config.tracking.min_map_points)
+            if placed is None:
+                return None
+            kf0 = self._unplaced.kf0
+            return scale_translation(placed[1], self._unit_scale[-1] / self._unit_scale[0]) @ self.map.pose(kf0)
         for f, kf, rel, epoch in reversed(self._recent):
             if f == frame_index:
                 return scale_translation(rel, self._unit_scale[-1] / self._unit_scale[epoch]) @ self.map.pose(kf)
@@ -638,6 +672,7 @@ class Tracker:
             self.map = TrackerMap(self.map.generation + 1, *self.map.next_ids, keep_images=tcfg.relocalisation_keyframes)
             self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
             self._recent.clear()
+            self._unplaced = None
             self._sent_keyframes.clear()
             self.is_metric = False
             self._state = TrackerState.WAITING
