@@ -159,20 +159,23 @@ def motion_corrected(reading: DffReading, cam_from_world: np.ndarray, points_wor
 
     points_world: (N, 3) the map points the keyframe sees; hunt_cam_from_world: the poses of
     ``reading.measured_frames`` (first, reference, last) in the same map unit, or None when they are not known (the
-    reading is then returned unchanged)."""
-    if hunt_cam_from_world is None or reading.measured_frames is None or len(points_world) == 0:
-        return reading
-    pc = transform_points(cam_from_world, points_world)
+    reading then comes back uncorrected, ``how`` saying why)."""
+    def uncorrected(why: str) -> DffReading:
+        return replace(reading, how=f"{reading.how}; not motion-corrected: {why}")
+
+    if reading.measured_frames is None:
+        return uncorrected("the hunt frames are unknown")
+    if hunt_cam_from_world is None:
+        return uncorrected("the hunt frames have no poses (not tracked, or too old)")
+    pc = transform_points(cam_from_world, points_world) if len(points_world) else np.zeros((0, 3))
     front = pc[:, 2] > 1e-9
-    if not np.any(front):
-        return reading
-    inside = check_roi("roi_px", roi_px).contains(camera.project(pc[front]))
+    inside = check_roi("roi_px", roi_px).contains(camera.project(pc[front])) if np.any(front) else np.zeros(0, bool)
     X, z_key = points_world[front][inside], pc[front][inside, 2]
     if len(z_key) < min_points:
-        return reading
+        return uncorrected(f"{len(z_key)} map points in the AF window, need {min_points}")
     z = [transform_points(T, X)[:, 2] for T in hunt_cam_from_world]
     if any(np.any(zi <= 1e-9) for zi in z):
-        return reading
+        return uncorrected("an AF-window point is behind a hunt frame's camera")
     factor = float(np.median(z_key / z[1]))
     spread = abs(float(np.median(z[2] / z[0])) - 1.0) * _UNIFORM_STD
     obs = reading.observation

@@ -45,11 +45,15 @@ def test_reading_follows_the_camera_from_the_hunt_to_the_keyframe():
     assert out.observation.sigma_mm == pytest.approx(math.hypot(2.0 * 0.95, 190.0 * spread), rel=1e-6)
 
 
-def test_no_correction_without_hunt_poses_or_points_in_the_window():
+def test_no_correction_without_hunt_poses_or_points_in_the_window_says_why():
     reading, pose, points, hunt = _setup((1.0, 1.0, 1.0), 0.9)
-    assert motion_corrected(reading, pose, points, None, CAM, ROI, 3) is reading
-    assert motion_corrected(reading, pose, points[:2], hunt, CAM, ROI, 3) is reading  # fewer than min_points
-    assert motion_corrected(reading, pose, np.zeros((0, 3)), hunt, CAM, ROI, 3) is reading
+    cases = {"no poses": (points, None), "fewer than min_points": (points[:2], hunt),
+             "no points": (np.zeros((0, 3)), hunt)}
+    for case, (pts, poses) in cases.items():
+        out = motion_corrected(reading, pose, pts, poses, CAM, ROI, 3)
+        assert out.observation == reading.observation and out.motion_correction == 1.0, case
+        assert "not motion-corrected" in out.how and out.how.startswith(reading.how), case
+    assert "have no poses" in motion_corrected(reading, pose, points, None, CAM, ROI, 3).how
 
 
 def test_attach_uses_the_focused_points_and_rejects_instead_of_raising():

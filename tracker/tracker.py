@@ -598,7 +598,8 @@ class Tracker:
     def _hunt_from_keyframe(self, reading: DffReading, cam_from_world: np.ndarray) -> np.ndarray | None:
         if reading.measured_frames is None:
             return None
-        poses = [self._pose_of_frame(f) for f in reading.measured_frames]
+        # the keyframe's own frame (a hunt often ends at the lock frame) is not among the recorded frames yet
+        poses = [cam_from_world if f == self._frame_index else self._pose_of_frame(f) for f in reading.measured_frames]
         if any(p is None for p in poses):
             return None
         return np.stack([p @ invert_rigid(cam_from_world) for p in poses])
