@@ -144,7 +144,8 @@ class BatchMapperConfig:
     max_iterations: int = 100  # the whole-graph solves on finish and when the map first turns metric
     periodic_max_iterations: int = 20  # the periodic whole-graph solves (warm-started: a few iterations suffice)
     local_max_iterations: int = 15
-    relative_error_tol: float = 1e-9
+    relative_error_tol: float = 1e-9  # the whole-graph solves
+    local_relative_error_tol: float = 1e-5  # local windows and periodic solves (warm-started: GTSAM's default)
     absolute_error_tol: float = 1e-12
     lambda_upper_bound: float = 1e12  # gtsam's default 1e5 can give up on the large move when DFF rescales the map
     local_window: int = 10
@@ -735,6 +736,7 @@ class BatchMapper(_MapperBase):
         self._since_global = 0
         self._need_global = False
         self.last_error: float = math.nan
+        self.last_iterations = 0
 
     def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
         self._estimate.insert(values)
@@ -755,7 +757,7 @@ class BatchMapper(_MapperBase):
             if self._need_global or int(cfg.local_window) == 0 or len(self._keyframe_order) <= int(cfg.local_window) + 2:
                 self._solve_global()
             elif every and self._since_global >= every:
-                self._solve_global(cfg.periodic_max_iterations)
+                self._solve_global(cfg.periodic_max_iterations, cfg.local_relative_error_tol)
             else:
                 self._solve_local()
         self._update_time_s = time.perf_counter() - start
@@ -771,21 +773,24 @@ class BatchMapper(_MapperBase):
 
     finish = optimize
 
-    def _params(self, iterations: int) -> gtsam.LevenbergMarquardtParams:
+    def _params(self, iterations: int, relative_error_tol: float) -> gtsam.LevenbergMarquardtParams:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(int(iterations))
-        params.setRelativeErrorTol(self._batch_cfg.relative_error_tol)
+        params.setRelativeErrorTol(relative_error_tol)
         params.setAbsoluteErrorTol(self._batch_cfg.absolute_error_tol)
         params.setlambdaUpperBound(self._batch_cfg.lambda_upper_bound)
         return params
 
-    def _optimise(self, build, iterations: int) -> None:
+    def _optimise(self, build, iterations: int, relative_error_tol: float | None = None) -> None:
         """Run LM on the graph ``build()`` gives over ``self._estimate`` (sub)values, recovering from degenerate
         variables; writes the result into ``self._estimate``."""
         while True:
             graph, values = build()
             try:
-                result = gtsam.LevenbergMarquardtOptimizer(graph, values, self._params(iterations)).optimize()
+                tol = self._batch_cfg.relative_error_tol if relative_error_tol is None else relative_error_tol
+                optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, self._params(iterations, tol))
+                result = optimizer.optimize()
+                self.last_iterations = optimizer.iterations()
             except RuntimeError as exc:
                 self._estimate = self._recover(exc, self._estimate)
                 continue
@@ -793,13 +798,14 @@ class BatchMapper(_MapperBase):
             self._estimate.update(result)
             return
 
-    def _solve_global(self, max_iterations: int | None = None) -> None:
+    def _solve_global(self, max_iterations: int | None = None, relative_error_tol: float | None = None) -> None:
         def build():
             graph = gtsam.NonlinearFactorGraph()
             for f in self._gauge_factors() + self._live_factors():
                 graph.add(f)
             return graph, self._estimate
-        self._optimise(build, self._batch_cfg.max_iterations if max_iterations is None else max_iterations)
+        self._optimise(build, self._batch_cfg.max_iterations if max_iterations is None else max_iterations,
+                       relative_error_tol)
         self._solved_metric = self.is_metric
         self._need_global = False
         self._since_global = 0
@@ -834,7 +840,7 @@ class BatchMapper(_MapperBase):
             for p in local_points:
                 values.insert(point_key(p), self._estimate.atPoint3(point_key(p)))
             return graph, values
-        self._optimise(build, self._batch_cfg.local_max_iterations)
+        self._optimise(build, self._batch_cfg.local_max_iterations, self._batch_cfg.local_relative_error_tol)
 
 
 class IncrementalMapper(_MapperBase):
