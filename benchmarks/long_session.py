@@ -15,7 +15,8 @@ the metric scale error (Sim(3) of the whole trajectory); the scale over time (``
 ``local_scale_error``, the Sim(3) scale of the keyframes of the last 10 s, i.e. the map where the camera is), its
 median |.|; scale drift of the final trajectory (``slamscale.evaluation.scale_drift`` over 1 m windows of
 ground-truth path: the slope in %/m); the DFF readings used / rejected / skipped; the mapper's statistics.
-Writes benchmarks/results/long_session.json and long_session_{memory,latency,scale}.png.
+Writes benchmarks/results/long_session.json (``--out``) and the plots beside it, named after it
+(long_session_{memory,latency,scale}.png).
 """
 
 from __future__ import annotations
@@ -134,7 +135,8 @@ def _drift(session: Path, report: Path) -> dict:
             "drift_percent_per_m": None if math.isnan(drift.drift_percent_per_m) else drift.drift_percent_per_m}
 
 
-def _plots(rows: list[dict]) -> None:
+def _plots(rows: list[dict], out: Path) -> None:
+    """The memory, latency and scale plots beside the results file ``out`` (``{out.stem}_memory.png`` ...)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -151,7 +153,7 @@ def _plots(rows: list[dict]) -> None:
     ax.legend(fontsize=6)
     ax.set_title("memory over a run")
     fig.tight_layout()
-    fig.savefig(RESULTS / "long_session_memory.png", dpi=110)
+    fig.savefig(out.with_name(f"{out.stem}_memory.png"), dpi=110)
     plt.close(fig)
 
     ok = [r for r in rows if "timing" in r]
@@ -168,7 +170,7 @@ def _plots(rows: list[dict]) -> None:
     ax.set_yscale("log")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(RESULTS / "long_session_latency.png", dpi=110)
+    fig.savefig(out.with_name(f"{out.stem}_latency.png"), dpi=110)
     plt.close(fig)
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
@@ -186,7 +188,7 @@ def _plots(rows: list[dict]) -> None:
     ax.set_title(f"metric scale over the {longest:g} s session")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(RESULTS / "long_session_scale.png", dpi=110)
+    fig.savefig(out.with_name(f"{out.stem}_scale.png"), dpi=110)
     plt.close(fig)
 
 
@@ -217,7 +219,7 @@ def main(argv=None) -> dict:
                     write_json_atomic(args.out, {"machine": _machine(), "runs": rows})
     result = {"machine": _machine(), "runs": rows}
     write_json_atomic(args.out, result)
-    _plots(rows)
+    _plots(rows, args.out)
     return result
 
 
