@@ -35,6 +35,7 @@ from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
+from tracker.keyframe_index import KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
@@ -94,6 +95,7 @@ class TrackerConfig:
     pnp: PnpConfig = PnpConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
     tracking: TrackingConfig = TrackingConfig()
+    relocalisation: KeyframeIndexConfig = KeyframeIndexConfig()
 
 
 @dataclass(frozen=True)
@@ -202,6 +204,7 @@ class Tracker:
         self._mapping = mapping if mapping is not None else _no_optimisation(camera)
         self._K = camera.K
         self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
+        self._index = KeyframeIndex(config.relocalisation)  # every keyframe of the current map
         self._state = TrackerState.WAITING
         self._frame_index = -1
         self._last_input_ts: float | None = None
@@ -448,6 +451,8 @@ class Tracker:
         self.map.set_keyframe_points(kf0, ids, self._tracks.origin_px)
         self._traj = [(ref_ts, kf0, np.eye(4), 0), (ts, kf1, np.eye(4), 0)]
         self.map.set_keyframe_points(kf1, ids, self._tracks.px)
+        self._index.add(kf0, ref_img, ids, self._tracks.origin_px)
+        self._index.add(kf1, img, ids, self._tracks.px)
         self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, self._tracks.origin_px)
         self._add_candidates(img)
         self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._tracks.px,
@@ -581,6 +586,7 @@ class Tracker:
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
         mapped = self.map.is_point(self._tracks.track_id)
         self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
+        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped])
         self._add_candidates(img)
         reading, hunt = None, None
         if self._requested:
@@ -642,6 +648,8 @@ class Tracker:
         return out if out.get("pose") is not None else dict(out, reason=reason)
 
     def _relocalise(self, img, ts) -> dict:
+        """Against the recent keyframes first (KLT from their images: precise near them), then against every
+        keyframe of the map (the index's closest thumbnails, ORB matches, PnP RANSAC)."""
         tcfg = self.config.tracking
         for kf in self.map.recent_keyframes():
             alive = self.map.is_point(kf.point_ids)
@@ -651,19 +659,14 @@ class Tracker:
             r = track(kf.image, img, obs, self.config.klt)
             if r.ok.sum() < tcfg.min_map_points:
                 continue
-            kf_pose = self.map.pose(kf.keyframe_id)
-            est = estimate_pose(self.map.positions(ids[r.ok]), r.points_px[r.ok], self._K, self.config.pnp, kf_pose)
-            if est.status is not PoseStatus.OK or est.n_inliers < tcfg.min_map_points:
-                continue
-            self._tracks = Tracks.new(r.points_px[r.ok][est.inliers], ids[r.ok][est.inliers])
-            self._last_pose, self._velocity = est.cam_from_world, None
-            self._kf_id, self._kf_frame, self._kf_ts = kf.keyframe_id, self._frame_index, ts
-            self._n_at_kf = est.n_inliers
-            self._record_pose(ts, self._last_pose)
-            self._state = TrackerState.TRACKING
-            logger.info("frame %d re-localised against keyframe %d", self._frame_index, kf.keyframe_id)
-            return dict(pose=self._last_pose, n_tracked=int(r.ok.sum()), n_inliers=est.n_inliers,
-                        reason=f"re-localised against keyframe {kf.keyframe_id}")
+            est = self._relocalisation_pose(ids[r.ok], r.points_px[r.ok], kf.keyframe_id, self.config.pnp)
+            if est is not None:
+                return self._relocalised(ts, kf.keyframe_id, ids[r.ok], r.points_px[r.ok], est, "a recent keyframe")
+        if len(self._index):
+            found = self._relocalise_by_index(img)
+            if found is not None:
+                kf_id, ids, px, est = found
+                return self._relocalised(ts, kf_id, ids, px, est, "the keyframe index")
         self._lost_frames += 1
         if 0 < tcfg.reinitialise_after_lost_frames <= self._lost_frames:
             logger.warning("lost for %d frames: setting the map aside and re-initialising", self._lost_frames)
@@ -674,8 +677,61 @@ class Tracker:
             self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
             self._recent.clear()
             self._unplaced = None
+            self._index = KeyframeIndex(self.config.relocalisation)
             self._sent_keyframes.clear()
             self.is_metric = False
             self._state = TrackerState.WAITING
             return dict(self._wait(img, ts), reason="re-initialising after being lost")
         return dict(reason=f"lost for {self._lost_frames} frames; re-localisation failed")
+
+    def _relocalise_by_index(self, img):
+        """(keyframe id, point ids, pixels, pose) from the keyframe index, or None: the matches of the keyframes
+        whose thumbnails are closest to the frame, pooled, give a first PnP pose (RANSAC, ``pnp.min_inliers``);
+        the points of those keyframes projected with it are then searched for around their projections, and the
+        pose of the matches found must keep ``min_map_points`` inliers."""
+        index = self._index
+        frame = index.frame_features(img, detect_features(img, self.config.features))
+        candidates = index.candidates(img)
+        pooled = [index.match(k, frame) for k in candidates]
+        ids = np.concatenate([p[0] for p in pooled])
+        px = np.concatenate([p[1] for p in pooled])
+        ids, first = np.unique(ids, return_index=True)
+        px = px[first]
+        alive = self.map.is_point(ids)
+        ids, px = ids[alive], px[alive]
+        pnp = replace(self.config.pnp, ransac_iterations=max(300, self.config.pnp.ransac_iterations))
+        if len(ids) < pnp.min_points:
+            return None
+        first_est = estimate_pose(self.map.positions(ids), px, self._K, pnp, self.map.pose(candidates[0]))
+        if first_est.status is not PoseStatus.OK:
+            return None
+        obs_ids, desc = index.observations(candidates)
+        alive = self.map.is_point(obs_ids)
+        obs_ids, desc = obs_ids[alive], desc[alive]
+        pc = transform_points(first_est.cam_from_world, self.map.positions(obs_ids))
+        front = pc[:, 2] > 1e-9
+        projected = self.camera.project(pc[front])
+        ids, px = index.match_projected(obs_ids[front], desc[front], projected, frame)
+        est = self._relocalisation_pose(ids, px, candidates[0], replace(pnp, ransac_iterations=pnp.ransac_iterations))
+        if est is None:
+            return None
+        return candidates[0], ids, px, est
+
+    def _relocalisation_pose(self, ids: np.ndarray, px: np.ndarray, kf_id: int, pnp: PnpConfig):
+        """The PnP pose of the frame from matches with map points (the keyframe's pose seeds it), or None."""
+        min_points = self.config.tracking.min_map_points
+        if len(ids) < min_points:
+            return None
+        est = estimate_pose(self.map.positions(ids), px, self._K, pnp, self.map.pose(kf_id))
+        return est if est.status is PoseStatus.OK and est.n_inliers >= min_points else None
+
+    def _relocalised(self, ts: float, kf_id: int, ids: np.ndarray, px: np.ndarray, est, how: str) -> dict:
+        self._tracks = Tracks.new(px[est.inliers], ids[est.inliers])
+        self._last_pose, self._velocity = est.cam_from_world, None
+        self._kf_id, self._kf_frame, self._kf_ts = kf_id, self._frame_index, ts
+        self._n_at_kf = est.n_inliers
+        self._record_pose(ts, self._last_pose)
+        self._state = TrackerState.TRACKING
+        logger.info("frame %d re-localised against keyframe %d (%s)", self._frame_index, kf_id, how)
+        return dict(pose=self._last_pose, n_tracked=len(ids), n_inliers=est.n_inliers,
+                    reason=f"re-localised against keyframe {kf_id} ({how})")

@@ -1,0 +1,177 @@
+"""Every keyframe of a map, indexed for re-localisation (and, later, loop closure): PTAM 2's small blurry images to
+pick the keyframes that look like a frame, and ORB descriptors of each keyframe's map-point observations to match it.
+
+A keyframe is added once, when the tracker makes it: its thumbnail (the image shrunk to ``thumbnail_px``, Gaussian
+blurred, zero mean, as float32) and the ORB descriptors (opencv-contrib's ORB, computed at the tracked pixels of its
+map points, upright: a hand-held AR camera rolls little, and the tracked corners have no ORB orientation; points
+within ORB's patch of the border are left out) with their point ids. Memory is about
+thumbnail (4.8 kB) + 40 bytes per observation per keyframe: ~15 MB for a 300 s session's ~1300 keyframes.
+
+``candidates(image)`` ranks keyframes by the sum of squared differences of the zero-mean thumbnails (PTAM 2);
+``match(keyframe_id, frame)`` pairs its descriptors with a frame's (``frame_features``: ORB descriptors at the frame's
+corners from the tracker's own detector; Lowe's ratio test, a Hamming limit), giving map-point ids and frame pixels
+for a PnP. Nothing here knows poses: the caller checks the geometry.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from slamscale.errors import InvalidInputError
+
+
+@dataclass(frozen=True)
+class KeyframeIndexConfig:
+    thumbnail_px: tuple[int, int] = (40, 30)  # (width, height), PTAM 2's size
+    thumbnail_blur_sigma: float = 2.5  # pixels of the thumbnail
+    orb_patch_px: int = 31
+    max_hamming: int = 64  # of 256 bits
+    ratio: float = 0.8  # best / second-best Hamming distance
+    candidates: int = 3  # keyframes whose matches are pooled per frame while lost
+    search_radius_px: float = 10.0  # the guided search around the points projected with a first pose
+
+    def __post_init__(self) -> None:
+        w, h = self.thumbnail_px
+        if int(w) < 4 or int(h) < 4:
+            raise InvalidInputError(f"KeyframeIndexConfig.thumbnail_px must be at least (4, 4), got {self.thumbnail_px}")
+        if not 0.0 < float(self.ratio) <= 1.0:
+            raise InvalidInputError(f"KeyframeIndexConfig.ratio must be in (0, 1], got {self.ratio!r}")
+        if not float(self.search_radius_px) > 0:
+            raise InvalidInputError(f"KeyframeIndexConfig.search_radius_px must be > 0, got {self.search_radius_px!r}")
+        for name in ("candidates", "max_hamming", "orb_patch_px"):
+            if int(getattr(self, name)) < 1:
+                raise InvalidInputError(f"KeyframeIndexConfig.{name} must be >= 1, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameFeatures:
+    """ORB features of a frame: pixels (N, 2) float64 and descriptors (N, 32) uint8."""
+
+    px: np.ndarray
+    descriptors: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class _Entry:
+    thumbnail: np.ndarray  # (h, w) float32, zero mean
+    point_ids: np.ndarray  # (M,) int64
+    descriptors: np.ndarray  # (M, 32) uint8
+
+
+def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> np.ndarray:
+    """PTAM 2's small blurry image of a (H, W) uint8 frame: (h, w) float32, zero mean."""
+    small = cv2.resize(image, tuple(int(v) for v in config.thumbnail_px), interpolation=cv2.INTER_AREA)
+    blurred = cv2.GaussianBlur(small.astype(np.float32), (0, 0), float(config.thumbnail_blur_sigma))
+    return blurred - np.float32(blurred.mean())
+
+
+class KeyframeIndex:
+    """The keyframes of one map (ids as the tracker's map gives them)."""
+
+    def __init__(self, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> None:
+        self.config = config
+        self._orb = cv2.ORB_create(patchSize=int(config.orb_patch_px), edgeThreshold=int(config.orb_patch_px))
+        self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+        self._entries: dict[int, _Entry] = {}
+        self._ids: list[int] = []
+        self._stacked: np.ndarray | None = None  # the thumbnails as one (K, h, w) array, rebuilt after adds
+
+    def __len__(self) -> int:
+        return len(self._entries)
+
+    def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray) -> None:
+        """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels."""
+        ids = np.asarray(point_ids, np.int64).reshape(-1)
+        rows, desc = self._describe(image, points_px)
+        self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc)
+        self._ids.append(int(keyframe_id))
+        self._stacked = None
+
+    def _describe(self, image: np.ndarray, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of ``points_px`` that ORB could describe, their (K, 32) uint8 descriptors), upright."""
+        px = np.asarray(points_px, np.float64).reshape(-1, 2)
+        size = float(self.config.orb_patch_px)
+        keypoints = [cv2.KeyPoint(x, y, size, 0.0, 0, 0, k) for k, (x, y) in enumerate(px.tolist())]
+        kept, desc = self._orb.compute(image, keypoints) if keypoints else ((), None)
+        if desc is None or not kept:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        return np.array([k.class_id for k in kept], dtype=np.int64), desc
+
+    def candidates(self, image: np.ndarray, n: int | None = None) -> list[int]:
+        """The ``n`` (default ``config.candidates``) keyframe ids whose thumbnails are closest to the frame's."""
+        if not self._ids:
+            return []
+        n = int(self.config.candidates if n is None else n)
+        if self._stacked is None:
+            self._stacked = np.stack([self._entries[k].thumbnail for k in self._ids])
+        ssd = np.sum((self._stacked - thumbnail(image, self.config)) ** 2, axis=(1, 2))
+        best = np.argsort(ssd, kind="stable")[:n]
+        return [self._ids[i] for i in best]
+
+    def frame_features(self, image: np.ndarray, corners_px: np.ndarray) -> FrameFeatures:
+        """ORB descriptors of a frame at its (N, 2) corners (the tracker's own detector, as at the keyframes: the
+        same corners come back, which ORB's FAST keypoints often miss)."""
+        rows, desc = self._describe(image, corners_px)
+        return FrameFeatures(np.asarray(corners_px, np.float64).reshape(-1, 2)[rows], desc)
+
+    def match(self, keyframe_id: int, frame: FrameFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """(point ids (K,), frame pixels (K, 2)) of the keyframe's observations matched in ``frame``: each
+        observation's best frame feature within ``max_hamming`` and clearly better than its second best; a frame
+        feature claimed by two observations is dropped for both."""
+        entry = self._entries[int(keyframe_id)]
+        if len(entry.descriptors) == 0 or len(frame.descriptors) < 2:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        pairs = self._matcher.knnMatch(entry.descriptors, frame.descriptors, k=2)
+        rows, cols = [], []
+        for m in pairs:
+            if len(m) == 2 and m[0].distance <= self.config.max_hamming and \
+                    m[0].distance < self.config.ratio * m[1].distance:
+                rows.append(m[0].queryIdx)
+                cols.append(m[0].trainIdx)
+        rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
+        if len(cols):
+            unique, counts = np.unique(cols, return_counts=True)
+            single = np.isin(cols, unique[counts == 1])
+            rows, cols = rows[single], cols[single]
+        return entry.point_ids[rows], frame.px[cols]
+
+    def observations(self, keyframe_ids) -> tuple[np.ndarray, np.ndarray]:
+        """(point ids (K,), descriptors (K, 32)) of these keyframes' observations, one per point (the first)."""
+        entries = [self._entries[int(k)] for k in keyframe_ids]
+        if not entries:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        ids = np.concatenate([e.point_ids for e in entries])
+        desc = np.concatenate([e.descriptors for e in entries])
+        ids, first = np.unique(ids, return_index=True)
+        return ids, desc[first]
+
+    def match_projected(self, point_ids: np.ndarray, descriptors: np.ndarray, projected_px: np.ndarray,
+                        frame: FrameFeatures) -> tuple[np.ndarray, np.ndarray]:
+        """Guided matching: each point (projected at ``projected_px`` (K, 2) by a pose estimate) takes the frame
+        corner within ``search_radius_px`` with the smallest Hamming distance (at most ``max_hamming``); a corner
+        claimed by two points goes to neither. Returns (point ids, frame pixels)."""
+        if len(point_ids) == 0 or len(frame.px) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 2))
+        from scipy.spatial import cKDTree
+
+        near = cKDTree(frame.px).query_ball_point(np.asarray(projected_px, np.float64),
+                                                  r=float(self.config.search_radius_px))
+        rows, cols = [], []
+        for k, cand in enumerate(near):
+            if not cand:
+                continue
+            cand = np.asarray(cand)
+            dist = np.unpackbits(frame.descriptors[cand] ^ descriptors[k], axis=1).sum(axis=1)
+            best = int(np.argmin(dist))
+            if dist[best] <= self.config.max_hamming:
+                rows.append(k)
+                cols.append(int(cand[best]))
+        rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
+        if len(cols):
+            unique, counts = np.unique(cols, return_counts=True)
+            single = np.isin(cols, unique[counts == 1])
+            rows, cols = rows[single], cols[single]
+        return np.asarray(point_ids)[rows], frame.px[cols]
