@@ -659,7 +659,8 @@ class Tracker:
             r = track(kf.image, img, obs, self.config.klt)
             if r.ok.sum() < tcfg.min_map_points:
                 continue
-            est = self._relocalisation_pose(ids[r.ok], r.points_px[r.ok], kf.keyframe_id, self.config.pnp)
+            kf_pose = self.map.pose(kf.keyframe_id)
+            est = self._relocalisation_pose(ids[r.ok], r.points_px[r.ok], kf_pose, self.config.pnp)
             if est is not None:
                 return self._relocalised(ts, kf.keyframe_id, ids[r.ok], r.points_px[r.ok], est, "a recent keyframe")
         if len(self._index):
@@ -712,17 +713,18 @@ class Tracker:
         front = pc[:, 2] > 1e-9
         projected = self.camera.project(pc[front])
         ids, px = index.match_projected(obs_ids[front], desc[front], projected, frame)
-        est = self._relocalisation_pose(ids, px, candidates[0], replace(pnp, ransac_iterations=pnp.ransac_iterations))
+        est = self._relocalisation_pose(ids, px, first_est.cam_from_world, pnp)
         if est is None:
             return None
         return candidates[0], ids, px, est
 
-    def _relocalisation_pose(self, ids: np.ndarray, px: np.ndarray, kf_id: int, pnp: PnpConfig):
-        """The PnP pose of the frame from matches with map points (the keyframe's pose seeds it), or None."""
+    def _relocalisation_pose(self, ids: np.ndarray, px: np.ndarray, seed_cam_from_world: np.ndarray, pnp: PnpConfig):
+        """The PnP pose of the frame from matches with map points (seeded by a keyframe's or a first estimate's
+        pose), or None when it keeps fewer than ``min_map_points`` inliers."""
         min_points = self.config.tracking.min_map_points
         if len(ids) < min_points:
             return None
-        est = estimate_pose(self.map.positions(ids), px, self._K, pnp, self.map.pose(kf_id))
+        est = estimate_pose(self.map.positions(ids), px, self._K, pnp, seed_cam_from_world)
         return est if est.status is PoseStatus.OK and est.n_inliers >= min_points else None
 
     def _relocalised(self, ts: float, kf_id: int, ids: np.ndarray, px: np.ndarray, est, how: str) -> dict:

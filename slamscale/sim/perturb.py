@@ -10,6 +10,10 @@ duration_s)`` replaced:
 - ``blur``: the rendered view smeared by a horizontal motion blur of ``blur_px`` pixels (the motion blur of a whip
   pan; the camera's path, and so the ground truth, is the rendered one).
 
+``whip_pan_trajectory`` makes the camera itself whip away and back (a yaw about its own vertical axis, out and back
+within the interval): render it with ``slamscale.session_sim.simulate_session(trajectory=...)``, then blur the
+interval's frames with ``perturb_session(..., "blur", ...)``.
+
 Everything else (session.json, frames.csv with the focus readings, ground truth, focus truth, depth) is the
 source's, so the perturbed session is evaluated against the same ground truth. The perturbation is recorded in
 ``perturbation.json`` beside them.
@@ -28,6 +32,7 @@ import numpy as np
 from slamscale.errors import InvalidInputError
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
+from slamscale.trajectory import Trajectory
 
 KINDS = ("blackout", "covered", "blur")
 
@@ -102,6 +107,24 @@ def perturb_session(src: str | Path, dst: str | Path, kind: str, start_s: float,
         "first_frame": int(hit[0]), "last_frame": int(hit[-1]), "blur_px": int(blur_px) if kind == "blur" else None})
     tmp.rename(dst)
     return dst
+
+
+def whip_pan_trajectory(trajectory: Trajectory, start_s: float, duration_s: float,
+                        amplitude_deg: float = 60.0) -> Trajectory:
+    """``trajectory`` with a whip pan in ``[start_s, start_s + duration_s)``: the camera turns about its own y axis
+    by ``amplitude_deg * sin(pi * (t - start_s) / duration_s)`` (away and back), on top of its own motion."""
+    T = trajectory.world_from_cam()
+    t = np.asarray(trajectory.timestamps_s)
+    inside = (t >= start_s) & (t < start_s + duration_s)
+    if not np.any(inside):
+        raise InvalidInputError(f"no pose of the trajectory lies in [{start_s}, {start_s + duration_s}) s")
+    out = T.copy()
+    for i in np.flatnonzero(inside):
+        a = np.radians(amplitude_deg) * np.sin(np.pi * (t[i] - start_s) / duration_s)
+        yaw = np.eye(4)
+        yaw[:3, :3] = [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]]
+        out[i] = T[i] @ yaw
+    return Trajectory.from_matrices(t, out)
 
 
 def _frame_rows(session: Path):
