@@ -109,3 +109,42 @@ def test_readings_taken_during_the_initialisation_get_poses_in_the_new_map(tmp_p
     assert late.hunt_from_keyframe is not None and late.hunt_from_keyframe.shape == (3, 4, 4)
     for hunt_frame, hunt_from_kf in zip(late.dff.measured_frames, late.hunt_from_keyframe):
         check(hunt_from_kf, hunt_frame, late.frame_index)
+
+
+def test_a_reading_whose_hunt_ran_while_tracking_was_lost_is_rejected(tmp_path):
+    """An AF hunt over frames the tracker did not track (here: black frames) measured something other than the
+    view of its keyframe: the reading is rejected with the reason, the keyframe is still made; a hunt over tracked
+    frames goes to the mapper with its poses."""
+    import numpy as np
+
+    from slamscale.dff import DffObservation, DffSource, DffStatus
+    from slamscale.online_dff import DffReading, DffReadingStatus
+    from tracker.local_mapping import BackendKind, LocalMappingConfig
+    from tracker.mapping_worker import MappingSpec, SynchronousMapping
+
+    out = tmp_path / "orbit"
+    simulate_session(out, trajectory="orbit", duration_s=4.0, seed=1)
+    seq = read_session(out)
+    camera = seq.camera.without_distortion()
+    sent = []
+
+    class Recording(SynchronousMapping):
+        def submit(self, message):
+            sent.append(message)
+            super().submit(message)
+
+    tracker = Tracker(camera, mapping=Recording(MappingSpec(camera, LocalMappingConfig(backend=BackendKind.NONE))))
+    obs = DffObservation(DffStatus.OK, "", 300.0, 3.0, 400.0, 0.5, DffSource.SWEEP)
+    black = np.zeros_like(seq.image(0))
+    for i in range(len(seq)):
+        if i == 90:
+            tracker.request_keyframe(DffReading(90, obs, "sweep", measured_frames=(82, 85, 90)))
+        if i == 110:
+            tracker.request_keyframe(DffReading(110, obs, "sweep", measured_frames=(104, 107, 110)))
+        tracker.process(black if 82 <= i <= 86 else seq.image(i), float(seq.timestamps_s[i]))
+    assert tracker.state.value == "tracking"
+    lost = tracker.dff_records[90]
+    assert lost.status is DffReadingStatus.REJECTED and "tracking was lost during the AF hunt" in lost.reason
+    with_reading = {m.frame_index: m for m in sent if m.dff is not None}
+    assert 90 not in with_reading and any(m.frame_index == 90 for m in sent)  # the keyframe itself was made
+    assert with_reading[110].hunt_from_keyframe is not None

@@ -595,6 +595,12 @@ class Tracker:
                 self._skip(older, f"a newer reading (frame {reading.frame_index}) took the keyframe")
             self._requested = []
             hunt = self._hunt_from_keyframe(reading, pose)
+            if hunt is None and self._hunt_was_lost(reading):
+                first, _, last = reading.measured_frames
+                self.dff_records[reading.frame_index] = reading.rejected(
+                    f"tracking was lost during the AF hunt (frames {first}-{last}): the focus may have measured "
+                    "another view")
+                reading = None
         rel = pose @ invert_rigid(self.map.pose(ref))
         self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._tracks.px, dff=reading,
                    hunt_from_keyframe=hunt)
@@ -609,6 +615,15 @@ class Tracker:
         if any(p is None for p in poses):
             return None
         return np.stack([p @ invert_rigid(cam_from_world) for p in poses])
+
+    def _hunt_was_lost(self, reading: DffReading) -> bool:
+        """Whether a frame of the reading's hunt, since this map began, has no tracked pose (frames before the
+        map's first keyframe have none either, but the map did not exist then: such a reading stays, uncorrected)."""
+        if reading.measured_frames is None or not self.map.keyframe_ids:
+            return False
+        start = self.map.keyframe_time(self.map.keyframe_ids[0])[0]
+        return any(f >= start and f != self._frame_index and self._pose_of_frame(f) is None
+                   for f in reading.measured_frames)
 
     def _set_reference(self, keyframe_id: int, ts: float) -> None:
         self._kf_id, self._kf_frame, self._kf_ts = keyframe_id, self._frame_index, ts
