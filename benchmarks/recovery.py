@@ -11,7 +11,9 @@ looks at what the first second saw, 8 cm and 2 degrees from the map's first keyf
 Per run (iSAM2, ``run_pipeline`` in process): frames from the last perturbed frame to the first tracked one;
 whether that frame is on the existing map (no map set aside); the map's metric scale error (all its keyframes so far
 against ground truth, ``tracker.report.scale_over_time``) just before the perturbation and 1 s after the view
-returned, and their ratio - 1 (the scale change); final scale error and Sim(3) ATE.
+returned, and their ratio - 1 (the scale change), beside the same change over the same interval of the unperturbed
+session in the same mode (the map's own scale moves too: a reading, the mapper catching up); final scale error and
+Sim(3) ATE.
 Targets (issue 14): on the existing map within 10 frames, |scale change| <= 1 %.
 Writes benchmarks/results/recovery.json.
 """
@@ -58,7 +60,16 @@ def _scale_at(history: list[dict], t: float, before: bool) -> float | None:
     return float((samples[-1] if before else samples[0])["scale_error"])
 
 
-def run_case(session: Path, name: str, mode: MappingMode) -> dict:
+def _change(history: list[dict], t_start: float, t_after: float) -> tuple[float | None, float | None, float | None]:
+    """(scale error before t_start, at t_after, their ratio - 1)."""
+    before = _scale_at(history, t_start, before=True)
+    later = _scale_at(history, t_after, before=False)
+    return before, later, None if before is None or later is None else (1 + later) / (1 + before) - 1
+
+
+def run_case(session: Path, name: str, mode: MappingMode, unperturbed_history: list[dict]) -> dict:
+    """One perturbed session; ``unperturbed_history``: the scale over time of the same session without the
+    perturbation in the same mode (its scale change over the same interval is the run's own drift)."""
     info = perturbation(session)
     seq = read_session(session)
     t0 = time.perf_counter()
@@ -71,15 +82,13 @@ def run_case(session: Path, name: str, mode: MappingMode) -> dict:
     first = int(np.argmin(np.abs(ts - after[0]))) if len(after) else None
     same_map = not res.earlier_maps
     t_start, t_back = ts[int(info["first_frame"])], ts[last] + 1e-9
-    history = scale_over_time(res, seq.groundtruth)
-    before = _scale_at(history, t_start, before=True)
-    later = _scale_at(history, t_back + 1.0, before=False)
-    change = None if before is None or later is None else (1 + later) / (1 + before) - 1
+    before, later, change = _change(scale_over_time(res, seq.groundtruth), t_start, t_back + 1.0)
+    *_, change_unperturbed = _change(unperturbed_history, t_start, t_back + 1.0)
     ev = evaluate_result(res, seq.groundtruth) or {}
     return {"perturbation": name, "mode": mode.value, **info,
             "frames_to_recover": None if first is None else first - last, "on_the_existing_map": same_map,
             "earlier_maps": len(res.earlier_maps), "scale_error_before": before, "scale_error_after_1s": later,
-            "scale_change": change, "final_scale_error": ev.get("scale_error"), "ate_sim3_mm": ev.get("ate_sim3_mm"),
+            "scale_change": change, "scale_change_unperturbed": change_unperturbed, "final_scale_error": ev.get("scale_error"), "ate_sim3_mm": ev.get("ate_sim3_mm"),
             "tracked_frames": int(res.n_tracked), "frames": int(res.n_frames), "wall_s": wall,
             "tracking_p95_ms": float(np.percentile(res.frame_times_ms, 95)),
             "tracking_max_ms": float(np.max(res.frame_times_ms)), "notes": list(res.notes)}
@@ -94,6 +103,11 @@ def main(argv=None) -> list[dict]:
     args = parser.parse_args(argv)
     source = ensure_session(args.sessions_dir, 30)
     rows = []
+    unperturbed = {}
+    for mode in args.modes:
+        seq = read_session(source)
+        res = run_pipeline(seq, replace(PipelineConfig(), mode=MappingMode(mode)))
+        unperturbed[mode] = scale_over_time(res, seq.groundtruth)
     for name in args.cases:
         kind, start, duration = PERTURBATIONS[name]
         session = args.sessions_dir / f"long30_{name}"
@@ -102,12 +116,13 @@ def main(argv=None) -> list[dict]:
         elif not session.exists():
             perturb_session(source, session, kind, start, duration)
         for mode in args.modes:
-            row = run_case(session, name, MappingMode(mode))
+            row = run_case(session, name, MappingMode(mode), unperturbed[mode])
             rows.append(row)
             pct = (lambda x: "n/a" if x is None else f"{100 * x:+.2f} %")
             print(f"{name:9s} {mode:13s} recovered after {row['frames_to_recover']} frames, existing map "
                   f"{row['on_the_existing_map']}, scale {pct(row['scale_error_before'])} -> "
-                  f"{pct(row['scale_error_after_1s'])} (change {pct(row['scale_change'])}), final "
+                  f"{pct(row['scale_error_after_1s'])} (change {pct(row['scale_change'])}, unperturbed "
+                  f"{pct(row['scale_change_unperturbed'])}), final "
                   f"{pct(row['final_scale_error'])}, ATE {row['ate_sim3_mm']:.1f} mm", flush=True)
             write_json_atomic(args.out, {"benchmark": "recovery", "runs": rows})
     return rows

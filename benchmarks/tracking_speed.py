@@ -1,5 +1,5 @@
-"""Tracker speed and accuracy on the 37 real TUM fr1/xyz frames, with its mapping (iSAM2) in a worker process and
-in the deterministic mode, next to pycolmap's incremental SfM as a batch peer.
+"""Tracker speed and accuracy on the 37 real TUM fr1/xyz frames, with its mapping (iSAM2) in a worker process,
+in the deterministic mode and without optimisation, next to pycolmap's incremental SfM as a batch peer.
 
 Run from the repository root: ``python -m benchmarks.tracking_speed [--repeats 3] [--no-colmap]``.
 Writes benchmarks/results/tracking_speed.json. Single-threaded OpenCV (cv2.setNumThreads(1)); pycolmap is run with
@@ -23,7 +23,7 @@ from slamscale.focus import Roi
 from slamscale.geometry import invert_rigid
 from slamscale.sequences import read_tum_rgbd
 from slamscale.trajectory import Trajectory
-from tracker.local_mapping import DffContext, LocalMappingConfig
+from tracker.local_mapping import BackendKind, DffContext, LocalMappingConfig
 from tracker.mapping_worker import MappingMode, MappingSpec, open_mapping
 from tracker.tracker import Tracker, TrackerState
 from tracker.two_view import InitStatus
@@ -49,14 +49,16 @@ def ate_sim3(gt: Trajectory, timestamps_s, cam_from_world) -> tuple[float, float
     return float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), float(a.scale), len(gt_m)
 
 
-def run_tracker(folder: Path, repeats: int, mode: MappingMode) -> dict:
-    """The tracker with its mapping (iSAM2 on the LocalMapping defaults) in ``mode``: per-frame latency of
-    ``Tracker.process`` (deterministic: each keyframe mapped inside it; parallel: mapping in the worker process)."""
+def run_tracker(folder: Path, repeats: int, mode: MappingMode, backend: BackendKind = BackendKind.INCREMENTAL) -> dict:
+    """The tracker with its mapping (``backend`` on the LocalMapping defaults) in ``mode``: per-frame latency of
+    ``Tracker.process`` (deterministic: each keyframe mapped inside it; parallel: mapping in the worker process).
+    ``BackendKind.NONE``: no optimisation (the tracker's own poses and the mapper's triangulations, as the first
+    round measured it)."""
     cam, frames, gt = load_frames(folder)
     times, cpu, out = [], [], {}
     for rep in range(repeats):
         cv2.setRNGSeed(0)
-        spec = MappingSpec(cam, LocalMappingConfig(), DffContext(cam, Roi(240, 180, 160, 120)))
+        spec = MappingSpec(cam, LocalMappingConfig(backend=backend), DffContext(cam, Roi(240, 180, 160, 120)))
         tracker = Tracker(cam, mapping=open_mapping(mode, spec))
         results = []
         try:
@@ -84,7 +86,7 @@ def run_tracker(folder: Path, repeats: int, mode: MappingMode) -> dict:
                 keyframe_frames_run0=[r.frame_index for r in results if r.keyframe_created],
             )
     a, c = np.array(times), np.array(cpu)
-    out.update(mapping_mode=mode.value, repeats=repeats, median_ms=float(np.median(a)),
+    out.update(mapping_mode=mode.value, backend=backend.value, repeats=repeats, median_ms=float(np.median(a)),
                p95_ms=float(np.percentile(a, 95)), max_ms=float(a.max()), mean_ms=float(a.mean()),
                cpu_median_ms=float(np.median(c)), cpu_p95_ms=float(np.percentile(c, 95)), target_median_ms=15.0)
     return out
@@ -159,7 +161,9 @@ def main() -> None:
     cv2.setNumThreads(1)
     result = dict(dataset=str(DATA.relative_to(REPO.parent)), image_size="640x480", opencv=cv2.__version__,
                   cv2_threads=1, tracker=run_tracker(DATA, args.repeats, MappingMode.PARALLEL),
-                  tracker_deterministic=run_tracker(DATA, args.repeats, MappingMode.DETERMINISTIC))
+                  tracker_deterministic=run_tracker(DATA, args.repeats, MappingMode.DETERMINISTIC),
+                  tracker_without_optimisation=run_tracker(DATA, args.repeats, MappingMode.DETERMINISTIC,
+                                                           BackendKind.NONE))
     if not args.no_colmap:
         result["pycolmap"] = run_pycolmap(DATA)
     out = REPO / "benchmarks" / "results" / "tracking_speed.json"
@@ -168,7 +172,8 @@ def main() -> None:
     d = result["tracker_deterministic"]
     summary = (f"tracker with parallel mapping: median {t['median_ms']:.1f} ms, p95 {t['p95_ms']:.1f} ms, ATE "
                f"{t['ate_rmse_m'] * 1e3:.1f} mm, init at frame {t['init_frame']}; with deterministic mapping: median "
-               f"{d['median_ms']:.1f} ms, p95 {d['p95_ms']:.1f} ms, ATE {d['ate_rmse_m'] * 1e3:.1f} mm")
+               f"{d['median_ms']:.1f} ms, p95 {d['p95_ms']:.1f} ms, ATE {d['ate_rmse_m'] * 1e3:.1f} mm; without "
+               f"optimisation: ATE {result['tracker_without_optimisation']['ate_rmse_m'] * 1e3:.1f} mm")
     if "pycolmap" in result:
         c = result["pycolmap"]
         summary += f"; pycolmap: {c.get('total_s', 0):.1f} s total, ATE {c.get('ate_rmse_m', float('nan')) * 1e3:.1f} mm"

@@ -1,14 +1,20 @@
 """The tracker on rendered sessions of the scene simulator: pure rotation is refused, a planar scene chooses the
-homography, a general 3D scene the essential matrix."""
+homography, a general 3D scene the essential matrix; DFF readings get the poses of their hunts (or are rejected
+when tracking was lost during the hunt)."""
 
 from __future__ import annotations
 
 from collections import Counter
 
+import numpy as np
 import pytest
 
+from slamscale.dff import DffObservation, DffSource, DffStatus
+from slamscale.online_dff import DffReading, DffReadingStatus
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
+from tracker.local_mapping import BackendKind, LocalMappingConfig
+from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.tracker import Tracker
 from tracker.two_view import InitStatus, TwoViewModel
 
@@ -45,25 +51,17 @@ def test_general_scene_chooses_the_essential_matrix(tmp_path):
     assert sum(r.cam_from_world is not None for r in later) >= 0.9 * len(later)
 
 
-
 def _angle_deg(a, b) -> float:
-    import numpy as np
     return float(np.degrees(np.arccos(np.clip((np.trace(a[:3, :3].T @ b[:3, :3]) - 1) / 2, -1, 1))))
 
 
-def test_readings_taken_during_the_initialisation_get_poses_in_the_new_map(tmp_path):
-    """A reading locked while the tracker initialises gets a keyframe at its lock frame, placed by PnP against the
-    two-view points; a hunt that began before the map existed gets its early frames' poses the same way. Both must
-    agree with the ground truth's relative motion (rotation, and translation once the map's unit is removed)."""
-    import numpy as np
+_READING = DffObservation(DffStatus.OK, "", 300.0, 3.0, 400.0, 0.5, DffSource.SWEEP)
 
-    from slamscale.dff import DffObservation, DffSource, DffStatus
-    from slamscale.online_dff import DffReading
-    from tracker.local_mapping import BackendKind, LocalMappingConfig
-    from tracker.mapping_worker import MappingSpec, SynchronousMapping
 
+def _recording_tracker(tmp_path, duration_s: float, seed: int):
+    """(session, tracker, the keyframe messages it sends): an orbit session, a tracker mapping without optimisation."""
     out = tmp_path / "orbit"
-    simulate_session(out, trajectory="orbit", duration_s=3.0, seed=0)
+    simulate_session(out, trajectory="orbit", duration_s=duration_s, seed=seed)
     seq = read_session(out)
     camera = seq.camera.without_distortion()
     sent = []
@@ -74,7 +72,15 @@ def test_readings_taken_during_the_initialisation_get_poses_in_the_new_map(tmp_p
             super().submit(message)
 
     tracker = Tracker(camera, mapping=Recording(MappingSpec(camera, LocalMappingConfig(backend=BackendKind.NONE))))
-    obs = DffObservation(DffStatus.OK, "", 300.0, 3.0, 400.0, 0.5, DffSource.SWEEP)
+    return seq, tracker, sent
+
+
+def test_readings_taken_during_the_initialisation_get_poses_in_the_new_map(tmp_path):
+    """A reading locked while the tracker initialises gets a keyframe at its lock frame, placed by PnP against the
+    two-view points; a hunt that began before the map existed gets its early frames' poses the same way. Both must
+    agree with the ground truth's relative motion (rotation, and translation once the map's unit is removed)."""
+    seq, tracker, sent = _recording_tracker(tmp_path, 3.0, 0)
+    obs = _READING
     init_frame = None
     for i in range(len(seq)):
         if i == 6:
@@ -115,26 +121,8 @@ def test_a_reading_whose_hunt_ran_while_tracking_was_lost_is_rejected(tmp_path):
     """An AF hunt over frames the tracker did not track (here: black frames) measured something other than the
     view of its keyframe: the reading is rejected with the reason, the keyframe is still made; a hunt over tracked
     frames goes to the mapper with its poses."""
-    import numpy as np
-
-    from slamscale.dff import DffObservation, DffSource, DffStatus
-    from slamscale.online_dff import DffReading, DffReadingStatus
-    from tracker.local_mapping import BackendKind, LocalMappingConfig
-    from tracker.mapping_worker import MappingSpec, SynchronousMapping
-
-    out = tmp_path / "orbit"
-    simulate_session(out, trajectory="orbit", duration_s=4.0, seed=1)
-    seq = read_session(out)
-    camera = seq.camera.without_distortion()
-    sent = []
-
-    class Recording(SynchronousMapping):
-        def submit(self, message):
-            sent.append(message)
-            super().submit(message)
-
-    tracker = Tracker(camera, mapping=Recording(MappingSpec(camera, LocalMappingConfig(backend=BackendKind.NONE))))
-    obs = DffObservation(DffStatus.OK, "", 300.0, 3.0, 400.0, 0.5, DffSource.SWEEP)
+    seq, tracker, sent = _recording_tracker(tmp_path, 4.0, 1)
+    obs = _READING
     black = np.zeros_like(seq.image(0))
     for i in range(len(seq)):
         if i == 90:
