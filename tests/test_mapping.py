@@ -280,3 +280,26 @@ def test_old_keyframes_freeze_and_the_map_keeps_them(mapper_cls, config_cls):
     windowed_err, full_err = _centre_errors(state, truth), _centre_errors(full_state, truth)
     assert np.median(windowed_err) < 1.5 * np.median(full_err) + 1e-4
     assert np.max(windowed_err) < 1.5 * np.max(full_err) + 1e-3
+
+
+def test_batch_local_windows_stop_when_converged_not_at_their_cap(noisy_session):
+    """The local windows stop once an LM iteration lowers the error by less than ``local_relative_error_tol`` of it
+    (GTSAM's 1e-5), instead of always running ``local_max_iterations``; the map stays as accurate."""
+    session, poses0, points0 = noisy_session
+    runs = {}
+    for tol in (1e-5, 1e-15):
+        mapper = BatchMapper(session.camera, BatchMapperConfig(local_window=3, local_relative_error_tol=tol,
+                                                               global_every_n_keyframes=0))
+        iterations, seen = [], set()
+        for k in range(session.n_keyframes):
+            new = [MapPointData(i, points0[i]) for i in session.observations[k] if i not in seen]
+            seen |= set(session.observations[k])
+            obs = [_dff(session, 0, poses0, points0, _focus_distance_mm(session, 0), 1.0)] if k == 0 else []
+            state = mapper.add_keyframe(KeyframeData(k, k, 0.1 * k, poses0[k], session.observations[k]), new, obs)
+            if k >= 6:  # local windows from here on (3 + 2 keyframes, and the first metric solve is global)
+                iterations.append(mapper.last_iterations)
+        runs[tol] = (iterations, _scale_and_errors(session, state))
+    fast, full = runs[1e-5], runs[1e-15]
+    assert max(fast[0]) < BatchMapperConfig().local_max_iterations <= max(full[0])
+    assert sum(fast[0]) < 0.6 * sum(full[0])
+    assert abs(fast[1][0] - full[1][0]) < 0.01 and fast[1][1] < 0.01

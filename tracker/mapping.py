@@ -736,7 +736,7 @@ class BatchMapper(_MapperBase):
         self._since_global = 0
         self._need_global = False
         self.last_error: float = math.nan
-        self.last_iterations = 0
+        self.last_iterations = 0  # LM iterations of the last solve (local window or whole graph)
 
     def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
         self._estimate.insert(values)
