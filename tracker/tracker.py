@@ -1,7 +1,8 @@
 """A PTAM-style monocular tracker: two-view initialisation, KLT tracking, PnP, keyframes; mapping runs elsewhere.
 
 State machine: WAITING (no reference frame) -> INITIALISING (tracking from a reference frame until the two-view
-initialisation accepts) -> TRACKING <-> LOST (re-localisation against recent keyframes; after
+initialisation accepts) -> TRACKING <-> LOST (re-localisation against the recent keyframes' images, then against
+every keyframe of the map through :mod:`tracker.keyframe_index`; after
 ``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an
 :class:`EarlierMap`) and initialisation restarts).
 
@@ -158,7 +159,8 @@ class _InitialisationFrames:
     def __init__(self, kf0: int, point_ids: np.ndarray, points: np.ndarray,
                  frames: dict[int, tuple[float, np.ndarray, np.ndarray]]) -> None:
         self.kf0 = kf0
-        self._ids, self._points = point_ids, points
+        order = np.argsort(point_ids)
+        self._sorted_ids, self._sorted_points = point_ids[order], points[order]
         self._frames = frames  # frame -> (t, track ids, px)
         self._placed: dict[int, tuple[float, np.ndarray, np.ndarray, np.ndarray] | None] = {}
         self.first_tracked_frame = max(frames, default=-1) + 1
@@ -171,15 +173,14 @@ class _InitialisationFrames:
         return self._placed[frame]
 
     def _solve(self, frame, K, pnp, min_points):
-        if frame not in self._frames:
+        if frame not in self._frames or len(self._sorted_ids) == 0:
             return None
         t, tids, px = self._frames[frame]
-        order = np.argsort(self._ids)
-        pos = np.searchsorted(self._ids[order], tids).clip(0, len(order) - 1)
-        keep = self._ids[order][pos] == tids
+        pos = np.searchsorted(self._sorted_ids, tids).clip(0, len(self._sorted_ids) - 1)
+        keep = self._sorted_ids[pos] == tids
         if keep.sum() < min_points:
             return None
-        est = estimate_pose(self._points[order[pos[keep]]], px[keep], K, pnp, np.eye(4))
+        est = estimate_pose(self._sorted_points[pos[keep]], px[keep], K, pnp, np.eye(4))
         if est.status is not PoseStatus.OK or est.n_inliers < min_points:
             return None
         return t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers]
