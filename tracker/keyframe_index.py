@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from slamscale.errors import InvalidInputError
 
@@ -59,6 +60,16 @@ class _Entry:
     thumbnail: np.ndarray  # (h, w) float32, zero mean
     point_ids: np.ndarray  # (M,) int64
     descriptors: np.ndarray  # (M, 32) uint8
+
+
+def _one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """The (row, col) match pairs whose col no other pair claims (a frame corner matched twice goes to neither)."""
+    rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
+    if len(cols):
+        unique, counts = np.unique(cols, return_counts=True)
+        single = np.isin(cols, unique[counts == 1])
+        rows, cols = rows[single], cols[single]
+    return rows, cols
 
 
 def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> np.ndarray:
@@ -131,11 +142,7 @@ class KeyframeIndex:
                     m[0].distance < self.config.ratio * m[1].distance:
                 rows.append(m[0].queryIdx)
                 cols.append(m[0].trainIdx)
-        rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
-        if len(cols):
-            unique, counts = np.unique(cols, return_counts=True)
-            single = np.isin(cols, unique[counts == 1])
-            rows, cols = rows[single], cols[single]
+        rows, cols = _one_to_one(rows, cols)
         return entry.point_ids[rows], frame.px[cols]
 
     def observations(self, keyframe_ids) -> tuple[np.ndarray, np.ndarray]:
@@ -155,8 +162,6 @@ class KeyframeIndex:
         claimed by two points goes to neither. Returns (point ids, frame pixels)."""
         if len(point_ids) == 0 or len(frame.px) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 2))
-        from scipy.spatial import cKDTree
-
         near = cKDTree(frame.px).query_ball_point(np.asarray(projected_px, np.float64),
                                                   r=float(self.config.search_radius_px))
         rows, cols = [], []
@@ -169,9 +174,5 @@ class KeyframeIndex:
             if dist[best] <= self.config.max_hamming:
                 rows.append(k)
                 cols.append(int(cand[best]))
-        rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
-        if len(cols):
-            unique, counts = np.unique(cols, return_counts=True)
-            single = np.isin(cols, unique[counts == 1])
-            rows, cols = rows[single], cols[single]
+        rows, cols = _one_to_one(rows, cols)
         return np.asarray(point_ids)[rows], frame.px[cols]
