@@ -42,7 +42,7 @@ def test_index_ranks_the_same_view_first_and_matches_its_corners(orbit):
 
 
 def test_a_view_seen_long_ago_is_found_again_on_the_existing_map(orbit):
-    """Track the first 4 s, black out, then show frames from the first 1.3 s again (later timestamps): the
+    """Track the first 4 s, lose the view, then show frames from the first 1.3 s again (later timestamps): the
     tracker re-localises at the first of them against an early keyframe of the same map, and each pose matches the
     one tracked for that frame the first time. The re-localisation by KLT from the recent keyframes' images is
     switched off (no keyframe images kept), so only the index can find it."""
@@ -58,10 +58,13 @@ def test_a_view_seen_long_ago_is_found_again_on_the_existing_map(orbit):
     generation = tracker.map.generation
     assert not tracker.map.recent_keyframes()
     t = float(orbit.timestamps_s[n - 1])
-    black = np.zeros_like(orbit.image(0))
+    # the lens sees something else for a moment (noise: nothing to track), so that tracking is lost: a blackout
+    # alone is skipped frame by frame, and KLT from the last frame may then follow the jump back by itself
+    rng = np.random.default_rng(0)
     for _ in range(5):
         t += 1 / 30
-        tracker.process(black, t)
+        lost = tracker.process(rng.integers(0, 256, orbit.image(0).shape, dtype=np.uint8), t)
+    assert lost.state is TrackerState.LOST
     revisit = [r for r in range(30, 40) if r in poses]
     results = []
     for f in revisit:

@@ -41,7 +41,7 @@ class FeatureConfig:
             raise InvalidInputError(f"FeatureConfig.quality_level must be in (0, 1), got {self.quality_level!r}")
 
 
-def _exclusion_mask(shape: tuple[int, int], existing_px: np.ndarray, radius_px: float, border_px: int) -> np.ndarray:
+def exclusion_mask(shape: tuple[int, int], existing_px: np.ndarray, radius_px: float, border_px: int) -> np.ndarray:
     mask = np.zeros(shape, dtype=np.uint8)
     h, w = shape
     if h > 2 * border_px and w > 2 * border_px:
@@ -68,7 +68,7 @@ def detect_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(),
         raise InvalidInputError("image must be a (H, W) uint8 grey array; convert with cv2.cvtColor first")
     existing = np.zeros((0, 2)) if existing_px is None else np.asarray(existing_px, dtype=np.float64).reshape(-1, 2)
     h, w = image.shape
-    mask = _exclusion_mask((h, w), existing, config.min_distance_px, config.border_px)
+    mask = exclusion_mask((h, w), existing, config.min_distance_px, config.border_px)
     n_cells = config.grid_cols * config.grid_rows
     quota = max(1, int(np.ceil(config.max_features / n_cells)))
     xs = np.linspace(0, w, config.grid_cols + 1).astype(int)

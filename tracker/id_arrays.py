@@ -7,7 +7,7 @@ import numpy as np
 
 
 class IdArray:
-    """values[id] for ids >= 0; unknown ids read as ``fill``. ``tail``: the shape of one value, e.g. (3,)."""
+    """values[id] for ids >= 0; unknown (and negative) ids read as ``fill``. ``tail``: the shape of one value, e.g. (3,)."""
 
     def __init__(self, tail: tuple[int, ...] = (), fill=np.nan, dtype=np.float64, capacity: int = 1024) -> None:
         self._tail, self._fill, self._dtype = tuple(tail), fill, dtype
@@ -26,7 +26,7 @@ class IdArray:
     def get(self, ids) -> np.ndarray:
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         out = np.full((len(ids), *self._tail), self._fill, dtype=self._dtype)
-        known = ids < len(self._data)
+        known = (ids >= 0) & (ids < len(self._data))
         out[known] = self._data[ids[known]]
         return out
 

@@ -23,6 +23,8 @@ class KeyframeData:
     timestamp_s: float
     cam_from_world: np.ndarray  # (4, 4) float64
     observations: Mapping[int, tuple[float, float]] = field(default_factory=dict)  # point_id -> (x_px, y_px)
+    # duplicate point_id -> the point it is the same as (found by the tracker's search of the map): tied together
+    merged_points: Mapping[int, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)

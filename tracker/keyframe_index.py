@@ -10,7 +10,9 @@ thumbnail (4.8 kB) + 40 bytes per observation per keyframe: ~15 MB for a 300 s s
 ``candidates(image)`` ranks keyframes by the sum of squared differences of the zero-mean thumbnails (PTAM 2);
 ``match(keyframe_id, frame)`` pairs its descriptors with a frame's (``frame_features``: ORB descriptors at the frame's
 corners from the tracker's own detector; Lowe's ratio test, a Hamming limit), giving map-point ids and frame pixels
-for a PnP. Nothing here knows poses: the caller checks the geometry.
+for a PnP. Each map point also keeps the descriptor of its latest keyframe observation and that keyframe
+(``point_descriptors``), for the search of the map's points by projection (``tracker.map_search``). Nothing here
+knows poses: the caller checks the geometry.
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slamscale.errors import InvalidInputError
+from tracker.id_arrays import IdArray
 
 
 @dataclass(frozen=True)
@@ -72,6 +75,28 @@ def _one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarra
     return rows, cols
 
 
+def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame_px: np.ndarray,
+                        frame_descriptors: np.ndarray, radius_px: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+    """Guided matching: each of K points projected at ``projected_px`` (K, 2) with ``descriptors`` (K, 32) takes the
+    frame feature within ``radius_px`` whose descriptor is nearest in Hamming distance (at most ``max_hamming``); a
+    feature claimed by two points goes to neither. Returns (rows into the points, rows into the frame features)."""
+    if len(projected_px) == 0 or len(frame_px) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    near = cKDTree(np.asarray(frame_px, np.float64)).query_ball_point(np.asarray(projected_px, np.float64),
+                                                                      r=float(radius_px))
+    counts = np.fromiter((len(c) for c in near), dtype=np.int64, count=len(near))
+    if counts.sum() == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    point = np.repeat(np.arange(len(near)), counts)
+    feature = np.fromiter((j for c in near for j in c), dtype=np.int64, count=int(counts.sum()))
+    dist = np.unpackbits(frame_descriptors[feature] ^ descriptors[point], axis=1).sum(axis=1)
+    order = np.lexsort((dist, point))  # per point, nearest descriptor first
+    point, feature, dist = point[order], feature[order], dist[order]
+    first = np.r_[True, point[1:] != point[:-1]]
+    best = first & (dist <= max_hamming)
+    return _one_to_one(point[best].tolist(), feature[best].tolist())
+
+
 def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> np.ndarray:
     """PTAM 2's small blurry image of a (H, W) uint8 frame: (h, w) float32, zero mean."""
     small = cv2.resize(image, tuple(int(v) for v in config.thumbnail_px), interpolation=cv2.INTER_AREA)
@@ -89,21 +114,47 @@ class KeyframeIndex:
         self._entries: dict[int, _Entry] = {}
         self._ids: list[int] = []
         self._stacked: np.ndarray | None = None  # the thumbnails as one (K, h, w) array, rebuilt after adds
+        self._point_descriptor = IdArray((32,), fill=0, dtype=np.uint8)  # of the latest keyframe observation
+        self._point_keyframe = IdArray((), fill=-1, dtype=np.int64)  # that keyframe (-1: never described)
 
     def __len__(self) -> int:
         return len(self._entries)
 
-    def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray) -> None:
-        """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels."""
+    def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray,
+            described: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels;
+        ``described``: ``describe(image, points_px)`` when the caller has it already."""
         ids = np.asarray(point_ids, np.int64).reshape(-1)
-        rows, desc = self._describe(image, points_px)
+        rows, desc = self.describe(image, points_px) if described is None else described
         self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc)
         self._ids.append(int(keyframe_id))
         self._stacked = None
+        self._point_descriptor.set(ids[rows], desc)
+        self._point_keyframe.set(ids[rows], int(keyframe_id))
 
-    def _describe(self, image: np.ndarray, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(rows of ``points_px`` that ORB could describe, their (K, 32) uint8 descriptors), upright."""
+    def point_descriptors(self, point_ids) -> tuple[np.ndarray, np.ndarray]:
+        """(descriptors (N, 32) uint8, keyframe ids (N,)) of the points' latest keyframe observations; keyframe -1
+        (and a zero descriptor) for a point no keyframe has described."""
+        return self._point_descriptor.get(point_ids), self._point_keyframe.get(point_ids)
+
+    def describe(self, image: np.ndarray, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, 32) uint8 descriptors), upright."""
         px = np.asarray(points_px, np.float64).reshape(-1, 2)
+        size = float(self.config.orb_patch_px)
+        # ORB drops keypoints within its edge threshold of the border: leave them out first, so that the rows of
+        # the descriptors are known without a class id per keypoint
+        h, w = image.shape[:2]
+        edge = float(self.config.orb_patch_px)
+        rows = np.flatnonzero((px[:, 0] >= edge) & (px[:, 0] < w - edge) & (px[:, 1] >= edge) & (px[:, 1] < h - edge))
+        if len(rows) == 0:
+            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+        keypoints = cv2.KeyPoint.convert(px[rows].astype(np.float32), size)
+        kept, desc = self._orb.compute(image, keypoints)
+        if desc is None or len(kept) != len(rows):
+            return self._describe_each(image, px)
+        return rows.astype(np.int64), desc
+
+    def _describe_each(self, image: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         size = float(self.config.orb_patch_px)
         keypoints = [cv2.KeyPoint(x, y, size, 0.0, 0, 0, k) for k, (x, y) in enumerate(px.tolist())]
         kept, desc = self._orb.compute(image, keypoints) if keypoints else ((), None)
@@ -125,7 +176,7 @@ class KeyframeIndex:
     def frame_features(self, image: np.ndarray, corners_px: np.ndarray) -> FrameFeatures:
         """ORB descriptors of a frame at its (N, 2) corners (the tracker's own detector, as at the keyframes: the
         same corners come back, which ORB's FAST keypoints often miss)."""
-        rows, desc = self._describe(image, corners_px)
+        rows, desc = self.describe(image, corners_px)
         return FrameFeatures(np.asarray(corners_px, np.float64).reshape(-1, 2)[rows], desc)
 
     def match(self, keyframe_id: int, frame: FrameFeatures) -> tuple[np.ndarray, np.ndarray]:
@@ -160,19 +211,6 @@ class KeyframeIndex:
         """Guided matching: each point (projected at ``projected_px`` (K, 2) by a pose estimate) takes the frame
         corner within ``search_radius_px`` with the smallest Hamming distance (at most ``max_hamming``); a corner
         claimed by two points goes to neither. Returns (point ids, frame pixels)."""
-        if len(point_ids) == 0 or len(frame.px) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 2))
-        near = cKDTree(frame.px).query_ball_point(np.asarray(projected_px, np.float64),
-                                                  r=float(self.config.search_radius_px))
-        rows, cols = [], []
-        for k, cand in enumerate(near):
-            if not cand:
-                continue
-            cand = np.asarray(cand)
-            dist = np.unpackbits(frame.descriptors[cand] ^ descriptors[k], axis=1).sum(axis=1)
-            best = int(np.argmin(dist))
-            if dist[best] <= self.config.max_hamming:
-                rows.append(k)
-                cols.append(int(cand[best]))
-        rows, cols = _one_to_one(rows, cols)
-        return np.asarray(point_ids)[rows], frame.px[cols]
+        rows, cols = match_by_projection(projected_px, descriptors, frame.px, frame.descriptors,
+                                         self.config.search_radius_px, self.config.max_hamming)
+        return np.asarray(point_ids, np.int64)[rows], frame.px[cols]

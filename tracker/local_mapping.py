@@ -19,7 +19,9 @@ A graph that stays small: a keyframe is *redundant* (ORB-SLAM's local-mapping cr
 arrives) when at least ``redundant_fraction`` of the map points it sees are already seen by
 ``redundant_observed_by`` keyframes of the graph, it makes no new point, carries no DFF reading and adds no
 viewpoint (its camera centre is within ``redundant_baseline`` x the scene depth of a keyframe of the graph, PTAM's
-distance test: a keyframe that widens the baseline is never redundant): it then stays out of the graph (its pose
+distance test: a keyframe that widens the baseline is never redundant) and sees fewer than
+``MIN_ANCHORS_NOT_REDUNDANT`` frozen points again (a revisit ties the active map to the frozen one): it then stays
+out of the graph (its pose
 follows its reference keyframe's; its candidates' pixels still count for triangulation).
 The observations a keyframe puts into the graph are capped (``max_observations_per_keyframe``), and a point enters
 the graph only once triangulated with parallax from two keyframes.
@@ -52,6 +54,7 @@ logger = logging.getLogger(__name__)
 
 
 ACTIVE_KEYFRAMES = 120  # about 30 s of a hand-held session at 4 keyframes a second
+MIN_ANCHORS_NOT_REDUNDANT = 10  # frozen points a keyframe sees again that make it a revisit, never redundant
 
 
 class BackendKind(enum.Enum):
@@ -67,7 +70,9 @@ class LocalMappingConfig:
     observations of one keyframe put into the graph (spread over an image grid; the tracker keeps tracking all of
     them); max_observations_per_point: keyframes whose observation of a point goes into the graph (the point's
     clique in the Bayes tree grows with their square), except to give a keyframe at least
-    min_observations_per_keyframe; motion_tolerance: a pose or point moved by less than this
+    min_observations_per_keyframe; max_frozen_observations_per_keyframe: frozen points (``tracker.mapping``) the
+    keyframe sees again that go into the graph, held where the frozen map put them (0: a frozen point takes no new
+    observation), before the other points; motion_tolerance: a pose or point moved by less than this
     fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
     this is not a change of unit."""
 
@@ -79,6 +84,7 @@ class LocalMappingConfig:
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     max_observations_per_keyframe: int = 250
     max_observations_per_point: int = 5  # 0: no limit
+    max_frozen_observations_per_keyframe: int = 50  # frozen points seen again that re-enter the graph, anchored
     min_observations_per_keyframe: int = 80
     grid_cols: int = 8
     grid_rows: int = 6
@@ -242,7 +248,9 @@ class LocalMapping:
             self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
             return np.zeros(0, np.int64), np.zeros((0, 3)), bad
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
-        self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations),
+        merged = {int(b): int(a) for b, a in np.asarray(msg.merged_point_ids, np.int64).reshape(-1, 2).tolist()
+                  if b in self._points and a in self._points}
+        self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations, merged),
                             list(new_points.values()), metric)
         self._refresh_dff_statuses()
         if len(new_points):
@@ -254,19 +262,24 @@ class LocalMapping:
 
     def _graph_observations(self, ids: np.ndarray, px: np.ndarray, old: np.ndarray, n_new: int) -> np.ndarray:
         """Which existing points this keyframe observes in the graph (indices into ids / px): the points seen by
-        fewer than ``max_observations_per_point`` keyframes so far, spread over the image, up to
+        fewer than ``max_observations_per_point`` keyframes so far (frozen points seen again first, up to
+        ``max_frozen_observations_per_keyframe``), spread over the image, up to
         ``max_observations_per_keyframe`` with the new points; points seen enough only to reach
         ``min_observations_per_keyframe``. (A point's clique in the Bayes tree grows with the square of the number
         of keyframes that see it: this bounds the graph's memory and update time.)"""
         cfg = self.config
         w, h, cols, rows = self.camera.width_px, self.camera.height_px, cfg.grid_cols, cfg.grid_rows
         n_keep = max(0, int(cfg.max_observations_per_keyframe) - n_new)
+        frozen = self.backend.is_frozen(ids[old])
+        anchors = old[frozen][_grid_pick(px[old[frozen]], min(n_keep, int(cfg.max_frozen_observations_per_keyframe)),
+                                         w, h, cols, rows)]
+        old, n_keep = old[~frozen], n_keep - len(anchors)
         if cfg.max_observations_per_point <= 0:
-            return old[_grid_pick(px[old], n_keep, w, h, cols, rows)]
+            return np.concatenate([anchors, old[_grid_pick(px[old], n_keep, w, h, cols, rows)]])
         seen = self.backend.observation_counts(ids[old])
         fresh, full = old[seen < cfg.max_observations_per_point], old[seen >= cfg.max_observations_per_point]
-        take = fresh[_grid_pick(px[fresh], n_keep, w, h, cols, rows)]
-        missing = min(n_keep, int(cfg.min_observations_per_keyframe)) - len(take) - n_new
+        take = np.concatenate([anchors, fresh[_grid_pick(px[fresh], n_keep, w, h, cols, rows)]])
+        missing = min(n_keep + len(anchors), int(cfg.min_observations_per_keyframe)) - len(take) - n_new
         if missing > 0 and len(full):
             take = np.concatenate([take, full[_grid_pick(px[full], missing, w, h, cols, rows)]])
         return take
@@ -277,6 +290,8 @@ class LocalMapping:
                 or self.backend.n_keyframes < 3 or len(point_ids) == 0
                 or msg.reference_keyframe_id not in self._poses):
             return False
+        if int(np.sum(self.backend.is_frozen(point_ids))) >= MIN_ANCHORS_NOT_REDUNDANT:
+            return False  # it ties the active map to the frozen one (a revisit): a constraint, not a repetition
         seen_by = self.backend.observation_counts(point_ids)
         if float(np.mean(seen_by >= cfg.redundant_observed_by)) < cfg.redundant_fraction:
             return False

@@ -37,6 +37,10 @@ class TrackerMap:
         self._state = IdArray((), fill=0, dtype=np.int8)  # 0 unknown / candidate, 1 point, -1 dead
         self._visible = IdArray((), fill=0, dtype=np.int32)
         self._inlier = IdArray((), fill=0, dtype=np.int32)
+        self._keyframes_seen = IdArray((), fill=0, dtype=np.int32)  # keyframes whose tracks carried the id
+        self._was_point = IdArray((), fill=False, dtype=bool)
+        self._searched = IdArray((), fill=0, dtype=np.int32)  # keyframes that searched for the point (map search)
+        self._found = IdArray((), fill=0, dtype=np.int32)  # ... and found it
         self._poses = IdArray((4, 4))
         self._keyframe_ids: list[int] = []
         self._keyframe_frames: dict[int, tuple[int, float]] = {}  # keyframe -> (frame_index, timestamp_s)
@@ -73,6 +77,7 @@ class TrackerMap:
         live = ~self.is_dead(ids)
         ids = ids[live]
         self.n_points += int(np.sum(~self.is_point(ids)))
+        self._was_point.set(ids, True)
         self._positions.set(ids, np.asarray(positions, dtype=np.float64).reshape(-1, 3)[live])
         self._state.set(ids, 1)
 
@@ -96,6 +101,28 @@ class TrackerMap:
         bad = ids[(visible >= min_visible) & (inlier < min_inlier_ratio * visible)]
         self.kill(bad)
         return bad
+
+    def record_search(self, searched_ids: np.ndarray, found: np.ndarray, after: int, min_found_ratio: float) -> np.ndarray:
+        """Count a search of the points ``searched_ids`` (``found`` (N,) bool); returns the ids culled now (searched
+        at least ``after`` times and found less than ``min_found_ratio`` of them)."""
+        ids = np.asarray(searched_ids, dtype=np.int64)
+        searched = self._searched.get(ids) + 1
+        hits = self._found.get(ids) + np.asarray(found, dtype=np.int32)
+        self._searched.set(ids, searched)
+        self._found.set(ids, hits)
+        bad = ids[(searched >= after) & (hits < min_found_ratio * searched)]
+        self.kill(bad)
+        return bad
+
+    def count_keyframe_observations(self, track_ids) -> None:
+        """A keyframe tracks these ids (map points and candidates: a candidate's views count once it is a point)."""
+        ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
+        self._keyframes_seen.set(ids, self._keyframes_seen.get(ids) + 1)
+
+    def observation_stats(self) -> tuple[int, float]:
+        """(map points this map has had, live or not; the mean number of keyframes that observed each)."""
+        ids = np.flatnonzero(self._was_point.get(np.arange(self._next_id)))
+        return len(ids), float(np.mean(self._keyframes_seen.get(ids))) if len(ids) else 0.0
 
     # ---- keyframes ---------------------------------------------------------------------------------------------
     def add_keyframe(self, frame_index: int, timestamp_s: float, cam_from_world: np.ndarray,
@@ -148,5 +175,6 @@ class TrackerMap:
 
     @property
     def nbytes(self) -> int:
-        arrays = (self._positions, self._state, self._visible, self._inlier, self._poses)
+        arrays = (self._positions, self._state, self._visible, self._inlier, self._poses, self._keyframes_seen,
+                  self._was_point, self._searched, self._found)
         return sum(a.nbytes for a in arrays) + sum(k.image.nbytes for k in self._recent.values())

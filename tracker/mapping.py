@@ -106,12 +106,13 @@ class MapperConfig:
     recovery_pose_sigma: float = 0.05  # weak prior (rad and map units) on a pose found unconstrained
     active_keyframes: int = 0  # 0: every keyframe stays in the optimisation; N: the newest N (module docstring)
     freeze_every: int = 20  # keyframes frozen at once when the active window is full
-    fixed_pose_sigma: float = 1e-6  # the prior that holds a frozen keyframe still where active points see it
+    fixed_pose_sigma: float = 1e-6  # the prior that holds a frozen keyframe (or point) still where it is seen
+    merge_sigma: float = 1e-4  # map units: the tie of two points found to be one
 
     def __post_init__(self) -> None:
         for name in ("pixel_sigma_px", "projection_huber_k", "dff_robust_k", "first_pose_prior_sigma",
                      "baseline_gauge_relative_sigma", "dff_consistency_k", "dff_map_scale_rel_sigma",
-                     "recovery_pose_sigma", "fixed_pose_sigma"):
+                     "recovery_pose_sigma", "fixed_pose_sigma", "merge_sigma"):
             positive_float(name, getattr(self, name))
         if not isinstance(self.dff_kernel, RobustKernel):
             raise InvalidInputError(f"dff_kernel must be a RobustKernel, got {self.dff_kernel!r}")
@@ -280,6 +281,8 @@ class _MapperBase:
         self._boundary: set[int] = set()  # frozen keyframes still in the graph, held by a tight prior
         self._frozen_arrays: tuple | None = None  # values_state(self._frozen), cached
         self._needs_rebuild = False
+        self._anchored: set[int] = set()  # thawed points, held by a prior (one view determines them)
+        self._n_merged = 0
 
     # ---- properties -------------------------------------------------------------------------------------------
     @property
@@ -332,6 +335,10 @@ class _MapperBase:
         big = np.iinfo(np.int64).max // 2
         return np.array([big if int(p) in self._frozen_points else len(self._point_kfs.get(int(p), ()))
                          for p in np.asarray(point_ids).reshape(-1)], dtype=np.int64)
+
+    def is_frozen(self, point_ids) -> np.ndarray:
+        """(N,) bool: the points are frozen (out of the optimisation, their last estimate kept)."""
+        return np.array([int(p) in self._frozen_points for p in np.asarray(point_ids).reshape(-1)], dtype=bool)
 
     def has_keyframe(self, keyframe_id: int) -> bool:
         return int(keyframe_id) in self._keyframe_set
@@ -439,7 +446,7 @@ class _MapperBase:
             pid = int(pid)
             xy = (float(px[0]), float(px[1]))
             if pid in self._frozen_points:
-                continue  # a frozen point takes no new observation (it left the optimisation)
+                self._thaw(pid, values)  # seen again: back in the graph, held where the frozen map has it
             if pid in self._points_in_graph:
                 self._keep(self._projection(kf, pid, xy), kf, (pid,))
                 seen.append(pid)
@@ -457,6 +464,8 @@ class _MapperBase:
                     self._keep(self._projection(okf, pid, xy), okf, (pid,))
                     self._kf_points.setdefault(okf, []).append(pid)
         self._kf_points.setdefault(kf, []).extend(seen)
+        for dup, kept in keyframe.merged_points.items():
+            self._merge(int(dup), int(kept), values)
         accepted = [a for o in metric_observations for a in self._check_reading(o, values)]
         for o in accepted:
             self._n_accepted_readings += 1
@@ -465,6 +474,46 @@ class _MapperBase:
                                       sigma_m) for pid in o.point_ids)
         self._flush_dff()
         self._new_values_from_ingest(values, n_before)
+
+    def _thaw(self, pid: int, values: gtsam.Values) -> None:
+        """A frozen point seen again re-enters the optimisation at its frozen estimate, held there by a tight prior
+        (``fixed_pose_sigma``): the frozen map anchors the keyframes that see it again (it freezes again with
+        them)."""
+        key = point_key(pid)
+        X = self._frozen.atPoint3(key)
+        self._frozen.erase(key)
+        self._frozen_arrays = None
+        self._frozen_points.discard(pid)
+        self._points_in_graph.add(pid)
+        self._anchored.add(pid)
+        values.insert(key, X)
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, self._cfg.fixed_pose_sigma)
+        self._keep(gtsam.PriorFactorPoint3(key, X, noise), None, (pid,))
+
+    def _merge(self, dup: int, kept: int, values: gtsam.Values) -> None:
+        """Two points the tracker found to be one: tied by a zero-length BetweenFactorPoint3 (``merge_sigma``, in
+        map units) when both are in the graph (a frozen one is thawed first); a duplicate whose observations still
+        wait gives them to the point it duplicates; a frozen duplicate is left frozen."""
+        if dup in self._frozen_points:
+            return  # it keeps its frozen estimate and takes no new observation (the tracker follows ``kept``)
+        if kept in self._frozen_points:
+            self._thaw(kept, values)
+        if kept not in self._points_in_graph:
+            return
+        if dup in self._points_in_graph:
+            noise = gtsam.noiseModel.Isotropic.Sigma(3, self._cfg.merge_sigma)
+            self._keep(gtsam.BetweenFactorPoint3(point_key(dup), point_key(kept), np.zeros(3), noise), None,
+                       (dup, kept))
+            self._n_merged += 1
+            return
+        waiting = self._waiting_obs.pop(dup, {})
+        self._point_init.pop(dup, None)
+        seen_by = set(self._point_kfs.get(kept, ()))
+        for okf, xy in waiting.items():
+            if okf not in seen_by and okf not in self._frozen_kfs and okf in self._keyframe_set:
+                self._keep(self._projection(okf, kept, xy), okf, (kept,))
+                self._kf_points.setdefault(okf, []).append(kept)
+        self._n_merged += 1
 
     def _flush_dff(self) -> None:
         """DFF items whose pose and point are in the graph become one factor per reading."""
@@ -575,6 +624,7 @@ class _MapperBase:
         for p in points:
             self._frozen.insert(point_key(p), values.atPoint3(point_key(p)))
             self._frozen_points.add(p)
+            self._anchored.discard(p)
             self._points_in_graph.discard(p)
             self._point_kfs.pop(p, None)
         self._compact()
@@ -691,6 +741,8 @@ class _MapperBase:
         out = []
         cos_limit = math.cos(math.radians(min_parallax_deg))
         for pid in self._points_in_graph:
+            if pid in self._anchored:
+                continue  # held by its prior
             kfs = sorted(set(self._point_kfs.get(pid, ())))
             if len(kfs) < 2:
                 out.append(pid)
@@ -710,6 +762,7 @@ class _MapperBase:
     def _remove_point(self, pid: int) -> None:
         """Drop a point and its factors; a DFF factor over it is rebuilt over its other points."""
         self._points_in_graph.discard(pid)
+        self._anchored.discard(pid)
         self._removed_points.append(pid)
         self._point_kfs.pop(pid, None)
         for index in self._point_factors.pop(pid, []):

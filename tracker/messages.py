@@ -40,7 +40,8 @@ class KeyframeMessage:
     itself (the two-view initialisation), in the unit of ``map_version``; culled_point_ids: points the tracker
     dropped since its last keyframe (PnP outliers too often); dff: a DFF reading to tie to this keyframe, with
     hunt_from_keyframe: (3, 4, 4) the hunt frames' cameras (first, reference, last) from this keyframe's camera
-    (None when unknown).
+    (None when unknown); merged_point_ids (M, 2): (duplicate, kept) map points the tracker found to be one point
+    (``tracker.map_search``): it follows the kept id from this keyframe on.
     """
 
     generation: int
@@ -56,6 +57,7 @@ class KeyframeMessage:
     culled_point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     dff: DffReading | None = None
     hunt_from_keyframe: np.ndarray | None = None
+    merged_point_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
 
 
 @dataclass(frozen=True, eq=False)

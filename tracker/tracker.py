@@ -36,8 +36,9 @@ from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
-from tracker.keyframe_index import KeyframeIndex, KeyframeIndexConfig
+from tracker.keyframe_index import KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
+from tracker.map_search import MapSearchConfig, SearchMatches, classify_matches, search_corners, visible_points
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -97,6 +98,7 @@ class TrackerConfig:
     keyframes: KeyframeConfig = KeyframeConfig()
     tracking: TrackingConfig = TrackingConfig()
     relocalisation: KeyframeIndexConfig = KeyframeIndexConfig()
+    map_search: MapSearchConfig = MapSearchConfig()
 
 
 @dataclass(frozen=True)
@@ -134,6 +136,10 @@ class MappingStats:
     solve_times_s: tuple[float, ...]
     graph_keyframes: int = 0  # in the GTSAM graph at the last update (redundant keyframes stay out)
     graph_points: int = 0
+    points_made: int = 0  # map points the current map has had (live or not)
+    observations_per_point: float = 0.0  # keyframes that observed each of them, mean (tracker.map.TrackerMap)
+    points_found_again: int = 0  # by the search of the map at keyframes (tracker.map_search)
+    points_merged: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -186,6 +192,15 @@ class _InitialisationFrames:
         return t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers]
 
 
+def _described_rows(described: tuple[np.ndarray, np.ndarray], track_rows: np.ndarray):
+    """The ORB description (rows into ``track_rows``, descriptors) of the tracks ``track_rows`` from the description
+    (track rows, descriptors) of every track."""
+    rows, desc = described
+    pos = np.searchsorted(track_rows, rows)
+    hit = (pos < len(track_rows)) & (track_rows[np.minimum(pos, len(track_rows) - 1)] == rows)
+    return pos[hit], desc[hit]
+
+
 def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
     return SynchronousMapping(MappingSpec(camera.without_distortion(), LocalMappingConfig(backend=BackendKind.NONE)))
 
@@ -234,6 +249,7 @@ class Tracker:
         self.is_metric = False
         self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
         self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
+        self._n_found = self._n_merged = 0
         self._updates_this_frame = 0
         self._graph_size = (0, 0)
         self._solve_times: list[float] = []
@@ -264,8 +280,10 @@ class Tracker:
 
     @property
     def mapping_stats(self) -> MappingStats:
+        made, per_point = self.map.observation_stats()
         return MappingStats(self._n_sent, self._n_applied, self._max_merged, self._n_deferred, self._mapper_status,
-                            self._mapper_reason, tuple(self._solve_times), self._graph_size[0], self._graph_size[1])
+                            self._mapper_reason, tuple(self._solve_times), self._graph_size[0], self._graph_size[1],
+                            made, per_point, self._n_found, self._n_merged)
 
     # ---- public -----------------------------------------------------------------------------------------------
     def process(self, image_grey: np.ndarray, timestamp_s: float) -> FrameResult:
@@ -456,6 +474,8 @@ class Tracker:
         self._index.add(kf1, img, ids, self._tracks.px)
         self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, self._tracks.origin_px)
         self._add_candidates(img)
+        self.map.count_keyframe_observations(ids)  # kf0
+        self.map.count_keyframe_observations(self._tracks.track_id)
         self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._tracks.px,
                    new_points=(ids.copy(), points.copy()))
         self._set_reference(kf1, ts)
@@ -484,6 +504,7 @@ class Tracker:
             elif placed is not None:
                 t, T, tids, px = placed
                 kf = self.map.add_keyframe(f, t, T)
+                self.map.count_keyframe_observations(tids)
                 self._send(kf, f, t, kf0, T, tids, px, dff=reading, hunt_from_keyframe=self._hunt_from_keyframe(
                     reading, T))
             else:
@@ -585,10 +606,13 @@ class Tracker:
     def _create_keyframe(self, img, ts, pose) -> None:
         ref = self._kf_id
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
+        described, merged = self._add_candidates(img, pose)
         mapped = self.map.is_point(self._tracks.track_id)
+        rows = np.flatnonzero(mapped)
         self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
-        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped])
-        self._add_candidates(img)
+        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped],
+                        None if described is None else _described_rows(described, rows))
+        self.map.count_keyframe_observations(self._tracks.track_id)
         reading, hunt = None, None
         if self._requested:
             reading = self._requested.pop()
@@ -604,7 +628,7 @@ class Tracker:
                 reading = None
         rel = pose @ invert_rigid(self.map.pose(ref))
         self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._tracks.px, dff=reading,
-                   hunt_from_keyframe=hunt)
+                   hunt_from_keyframe=hunt, merged=merged)
         self._set_reference(kf, ts)
         self._last_pose = self.map.pose(kf)  # this frame is the keyframe (its pose may just have been optimised)
 
@@ -632,20 +656,66 @@ class Tracker:
 
     def _send(self, kf: int, frame_index: int, ts: float, ref: int, cam_from_reference: np.ndarray,
               track_ids: np.ndarray, points_px: np.ndarray, new_points=None, dff: DffReading | None = None,
-              hunt_from_keyframe: np.ndarray | None = None) -> None:
+              hunt_from_keyframe: np.ndarray | None = None, merged: np.ndarray | None = None) -> None:
         culled = np.concatenate(self._culled) if self._culled else np.zeros(0, np.int64)
         self._culled = []
         msg = KeyframeMessage(self.map.generation, kf, frame_index, ts, ref, np.asarray(cam_from_reference).copy(),
                               self._version, np.asarray(track_ids, np.int64).copy(),
-                              np.asarray(points_px, np.float64).copy(), new_points, culled, dff, hunt_from_keyframe)
+                              np.asarray(points_px, np.float64).copy(), new_points, culled, dff, hunt_from_keyframe,
+                              np.zeros((0, 2), np.int64) if merged is None else np.asarray(merged, np.int64))
         self._sent_keyframes.append(kf)
         self._n_sent += 1
         self._mapping.submit(msg)
         self._apply_updates(self._mapping.poll())
 
-    def _add_candidates(self, img) -> None:
-        new = detect_features(img, self.config.features, existing_px=self._tracks.px)
+    def _add_candidates(self, img, pose: np.ndarray | None = None):
+        """New corners of a keyframe become candidate tracks; with ``pose`` (and the search enabled) the map's points
+        that are not tracked are first searched for among the keyframe's tracks and new corners
+        (``tracker.map_search``). Returns (the ORB description (rows, descriptors) of the tracks' pixels after it,
+        for the keyframe index, or None; the (duplicate, kept) point ids merged)."""
+        described, merged, reserved = None, np.zeros((0, 2), np.int64), np.zeros((0, 2))
+        if pose is not None and self.config.map_search.enabled and self.map.n_points:
+            described, merged, reserved = self._search_map(img, pose)
+        new = detect_features(img, self.config.features, existing_px=np.vstack([self._tracks.px, reserved]))
         self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
+        return described, merged
+
+    def _search_map(self, img, pose: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+        """The map's untracked points searched for among this keyframe's tracks and search corners (module
+        ``tracker.map_search``); the points found become tracks, points too often not found are culled. Returns
+        (the ORB description (rows, descriptors) of the tracks, for the keyframe index; the (duplicate, kept) point
+        ids merged; the pixels (N, 2) of the visible points not found, where no new candidate should start)."""
+        cfg = self.config.map_search
+        n_tracks = len(self._tracks)
+        point_ids, X = self.map.points_array()
+        untracked = ~np.isin(point_ids, self._tracks.track_id)
+        point_ids, X = point_ids[untracked], X[untracked]
+        point_desc, desc_kf = self._index.point_descriptors(point_ids)
+        visible, uv = visible_points(pose, X, self.map.poses(desc_kf), self._K, self.camera.size, cfg)
+        dense = search_corners(img, self._tracks.px, uv, cfg)
+        px = np.vstack([self._tracks.px, dense])
+        rows, desc = self._index.describe(img, px)
+        r, c = match_by_projection(uv, point_desc[visible], px[rows], desc, cfg.radius_px, cfg.max_hamming)
+        found = classify_matches(point_ids[visible], uv, r, rows[c], self._tracks.track_id,
+                                 self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px)
+        self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
+            Tracks.new(dense[found.search_rows], found.search_ids))
+        self.map.kill(found.merged[:, 0])
+        hit = np.zeros(len(uv), dtype=bool)
+        hit[r] = True
+        culled = self.map.record_search(point_ids[visible], hit, cfg.cull_after_searches, cfg.cull_min_found_ratio)
+        if len(culled):
+            self._culled.append(culled)
+        reserved = uv[~hit & self.map.is_point(point_ids[visible])] if cfg.reserve_unfound else np.zeros((0, 2))
+        self._n_found += found.n_found
+        self._n_merged += len(found.merged)
+        # the tracks' description: the search corners found follow the tracks in the order of search_rows
+        row_of = np.full(len(px), -1, np.int64)
+        row_of[:n_tracks] = np.arange(n_tracks)
+        row_of[n_tracks + found.search_rows] = n_tracks + np.arange(len(found.search_rows))
+        keep = row_of[rows] >= 0
+        order = np.argsort(row_of[rows][keep], kind="stable")
+        return (row_of[rows][keep][order], desc[keep][order]), found.merged, reserved
 
     def _skip(self, reading: DffReading, reason: str) -> None:
         self.dff_records[reading.frame_index] = skipped(reading, reason)

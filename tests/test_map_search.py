@@ -1,0 +1,235 @@
+"""The search of the map's points by projection at keyframes (tracker.map_search): which points are looked for,
+how matches are classified, the tracker finding old points again (fewer points made, more views per point), and the
+back ends taking a re-observed frozen point (anchored) and a merge (tied)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from slamscale.camera import PinholeCamera
+from slamscale.errors import InvalidInputError
+from slamscale.focused_plane import DffMetricObservation
+from slamscale.sequences import read_session
+from slamscale.session_sim import simulate_session
+from tracker.interfaces import KeyframeData, MapPointData
+from tracker.keyframe_index import KeyframeIndex, match_by_projection
+from tracker.map import TrackerMap
+from tracker.map_search import MapSearchConfig, classify_matches, search_corners, visible_points
+from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
+from tracker.tracker import Tracker, TrackerConfig
+
+K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
+SIZE = (640, 480)
+
+
+def _look_from(centre) -> np.ndarray:
+    """cam_from_world of a camera at ``centre`` looking along +z (no rotation)."""
+    T = np.eye(4)
+    T[:3, 3] = -np.asarray(centre, float)
+    return T
+
+
+def test_visible_points_keeps_what_the_camera_sees_as_it_was_described():
+    cam = _look_from([0, 0, 0])
+    X = np.array([[0.0, 0.0, 1.0],     # straight ahead, described from the same place: kept
+                  [0.0, 0.0, -1.0],    # behind
+                  [5.0, 0.0, 1.0],     # outside the image
+                  [0.0, 0.0, 1.0],     # described from twice as far: depth ratio 2 > 1.4
+                  [0.0, 0.0, 1.0],     # described from 45 degrees aside: view angle > 30
+                  [0.1, 0.05, 1.0]])   # never described (NaN pose)
+    described = np.stack([_look_from([0, 0, 0]), _look_from([0, 0, 0]), _look_from([0, 0, 0]),
+                          _look_from([0, 0, -1.0]), _look_from([1.0, 0, 0]), np.full((4, 4), np.nan)])
+    keep, uv = visible_points(cam, X, described, K, SIZE, MapSearchConfig())
+    assert keep.tolist() == [True, False, False, False, False, False]
+    np.testing.assert_allclose(uv, [[320.0, 240.0]])
+    keep, _ = visible_points(cam, X, described, K, SIZE, MapSearchConfig(max_depth_ratio=2.5, max_view_angle_deg=50))
+    assert keep.tolist() == [True, False, False, True, True, False]
+
+
+def test_match_by_projection_takes_the_nearest_descriptor_within_the_radius_one_to_one():
+    rng = np.random.default_rng(0)
+    desc = rng.integers(0, 256, (3, 32), dtype=np.uint8)
+    frame_desc = np.stack([desc[0], desc[1] ^ 1, desc[2], desc[2]])  # point 2's descriptor twice (ambiguous)
+    frame_px = np.array([[100.0, 100.0], [200.0, 200.0], [300.0, 300.0], [303.0, 300.0]])
+    projected = np.array([[102.0, 101.0], [200.0, 230.0], [301.0, 300.0]])
+    rows, cols = match_by_projection(projected, desc, frame_px, frame_desc, 6.0, 50)
+    # point 0 found; point 1 projects 30 px away; point 2 takes the nearer descriptor tie by index (feature 2)
+    assert dict(zip(rows.tolist(), cols.tolist())) == {0: 0, 2: 2}
+    # two points claiming one feature: neither keeps it
+    rows, cols = match_by_projection(np.array([[100.0, 100.0], [101.0, 100.0]]), np.stack([desc[0], desc[0]]),
+                                     frame_px[:1], frame_desc[:1], 6.0, 50)
+    assert len(rows) == 0
+    # too far in Hamming distance
+    rows, _ = match_by_projection(projected[:1], desc[:1], frame_px[:1], ~frame_desc[:1], 6.0, 50)
+    assert len(rows) == 0
+
+
+def test_classify_matches_finds_relabels_and_merges():
+    track_ids = np.array([10, 11, 12])
+    is_point = np.array([True, False, True])
+    track_px = np.array([[50.0, 50.0], [60.0, 60.0], [70.0, 70.0]])
+    point_ids = np.array([1, 2, 3, 4])
+    projected = np.array([[50.5, 50.0], [60.0, 61.0], [75.0, 70.0], [90.0, 90.0]])
+    # point 1 -> track 0 (a map point 0.5 px away: a duplicate), point 2 -> candidate track 1, point 3 -> map
+    # point track 2 but 5 px away (another point: left alone), point 4 -> search corner 0
+    found = classify_matches(point_ids, projected, np.array([0, 1, 2, 3]), np.array([0, 1, 2, 3]), track_ids,
+                             is_point, track_px, 2.0)
+    assert found.track_ids.tolist() == [1, 2, 12]
+    assert found.merged.tolist() == [[10, 1]]
+    assert found.search_rows.tolist() == [0] and found.search_ids.tolist() == [4]
+    assert found.n_found == 2
+
+
+@pytest.mark.parametrize("bad", [dict(radius_px=0), dict(merge_radius_px=8.0), dict(max_depth_ratio=0.9),
+                                 dict(max_view_angle_deg=0), dict(max_hamming=0), dict(cull_after_searches=0),
+                                 dict(search_quality=1.0)])
+def test_bad_search_config_is_refused(bad):
+    with pytest.raises(InvalidInputError):
+        MapSearchConfig(**bad)
+
+
+def test_points_searched_and_seldom_found_are_culled():
+    m = TrackerMap()
+    ids = m.new_ids(3)
+    m.set_points(ids, np.ones((3, 3)))
+    for found in ([True, False, False], [True, False, True], [True, False, False]):
+        assert len(m.record_search(ids, np.array(found), 4, 0.3)) == 0
+    culled = m.record_search(ids, np.array([True, False, False]), 4, 0.3)
+    assert culled.tolist() == [ids[1], ids[2]]  # 0 of 4 and 1 of 4 found
+    assert m.is_point(ids).tolist() == [True, False, False]
+
+
+def test_orb_description_keeps_the_rows_it_describes():
+    rng = np.random.default_rng(1)
+    image = rng.integers(0, 256, (480, 640), dtype=np.uint8)
+    px = np.vstack([rng.uniform([0, 0], [640, 480], (500, 2)), [[31.0, 100.0], [30.99, 100.0], [608.99, 50.0]]])
+    index = KeyframeIndex()
+    rows, desc = index.describe(image, px)
+    each_rows, each_desc = index._describe_each(image, px)
+    np.testing.assert_array_equal(rows, each_rows)
+    np.testing.assert_array_equal(desc, each_desc)
+
+
+def test_search_corners_stay_near_the_projections_and_away_from_the_tracks():
+    rng = np.random.default_rng(2)
+    image = (rng.random((480, 640)) * 255).astype(np.uint8)
+    near = np.array([[200.0, 200.0], [400.0, 300.0]])
+    tracks = np.array([[200.0, 200.0]])
+    corners = search_corners(image, tracks, near, MapSearchConfig())
+    assert len(corners) > 0
+    d_near = np.min(np.linalg.norm(corners[:, None] - near[None], axis=2), axis=1)
+    assert np.all(d_near <= MapSearchConfig().radius_px + 4.0)
+    assert np.all(np.linalg.norm(corners - tracks, axis=1) >= 1.0)
+    assert len(search_corners(image, tracks, np.zeros((0, 2)), MapSearchConfig())) == 0
+
+
+# ---- the tracker ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def orbit(tmp_path_factory):
+    out = tmp_path_factory.mktemp("search") / "orbit"
+    simulate_session(out, trajectory="orbit", duration_s=6.0, seed=3)
+    return read_session(out)
+
+
+def _track(orbit, enabled: bool):
+    config = TrackerConfig()
+    tracker = Tracker(orbit.camera.without_distortion(), replace(config, map_search=replace(config.map_search,
+                                                                                             enabled=enabled)))
+    for i in range(len(orbit)):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    tracker.finish()
+    return tracker
+
+
+def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
+    """On a 6 s rendered orbit the camera comes back over what it saw: with the search, old points are found
+    again at the keyframes (their ids come back into the tracks), fewer points are made and each is seen by more
+    keyframes; without it, none is found."""
+    on, off = _track(orbit, True).mapping_stats, _track(orbit, False).mapping_stats
+    assert off.points_found_again == 0 and off.points_merged == 0
+    assert on.points_found_again > 100
+    assert on.points_made < 0.95 * off.points_made
+    assert on.observations_per_point > 1.05 * off.observations_per_point
+
+
+# ---- the back ends ----------------------------------------------------------------------------------------------
+CAMERA = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
+
+
+def _exploring(mapper, rng):
+    """A 30-keyframe exploring session into ``mapper`` (exact poses, points perturbed by 0.1 mm), metric from
+    keyframe 0. Returns the simulated session."""
+    from slamscale.sim.geometric import ExploringSceneConfig, simulate_exploring_session
+    from slamscale.sim.trajectories import orbit_trajectory
+
+    cam_from_world = np.linalg.inv(orbit_trajectory(6.0, 5.0, 0).world_from_cam())
+    session = simulate_exploring_session(rng, cam_from_world, CAMERA, ExploringSceneConfig())
+    seen = set()
+    for k in range(session.n_keyframes):
+        obs = session.observations[k]
+        new = [MapPointData(i, session.landmarks_world[i] + rng.normal(0, 1e-4, 3)) for i in obs if i not in seen]
+        seen |= set(obs)
+        metric = []
+        if k == 0:
+            z = session.depths_in(0, list(obs))
+            metric = [DffMetricObservation(0, tuple(obs), 1000.0 * float(np.median(z)), 0.5)]
+        mapper.add_keyframe(KeyframeData(k, k, 0.2 * k, cam_from_world[k], obs), new, metric)
+    return session, cam_from_world
+
+
+@pytest.mark.parametrize("mapper_cls,config_cls", [(BatchMapper, BatchMapperConfig),
+                                                    (IncrementalMapper, IncrementalMapperConfig)])
+def test_a_frozen_point_seen_again_anchors_the_keyframe_that_sees_it(mapper_cls, config_cls):
+    """Keyframe 0's points froze with it; a new keyframe back at keyframe 0's place, started 2 cm off, that sees
+    only frozen points: they re-enter the graph held where they were frozen, and pull the keyframe to its true pose
+    (without them it would see nothing the optimiser could use)."""
+    mapper = mapper_cls(CAMERA, config_cls(mapper=MapperConfig(active_keyframes=10, freeze_every=5)))
+    session, truth = _exploring(mapper, np.random.default_rng(4))
+    ids = np.array(sorted(session.observations[0]))
+    ids = ids[mapper.is_frozen(ids)]  # (a few are still seen by active keyframes)
+    assert len(ids) >= 30
+    obs0 = {int(i): session.observations[0][int(i)] for i in ids}
+    before = {int(i): mapper.point_position(int(i)) for i in ids}
+    start = truth[0].copy()
+    start[:3, 3] += [0.02, 0.0, 0.0]
+    k = session.n_keyframes
+    state = mapper.add_keyframe(KeyframeData(k, k, 0.2 * k, start, obs0))
+    assert not mapper.is_frozen(ids).any()
+    centre = lambda T: -T[:3, :3].T @ T[:3, 3]  # noqa: E731
+    assert np.linalg.norm(centre(state.cam_from_world[k]) - centre(truth[0])) < 1e-3
+    moved = max(np.linalg.norm(state.points_world[int(i)] - before[int(i)]) for i in ids)
+    assert moved < 1e-5
+
+
+def _duplicate_run(mapper, merge: bool) -> float:
+    """Point 100 duplicates point 0: seen by keyframes 1 and 2 with pixels 1 px off (a track of the same corner made
+    again), then keyframe 3 merges it into 0 (or not). Returns the distance between the two estimates."""
+    rng = np.random.default_rng(3)
+    points = {i: np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(1.5, 2.5)]) for i in range(60)}
+    poses = [_look_from([0.1 * k, 0.0, 0.0]) for k in range(4)]
+
+    def observe(k, ids):
+        out = {}
+        for i in ids:
+            p = K @ (poses[k][:3, :3] @ points[i] + poses[k][:3, 3])
+            out[i] = (float(p[0] / p[2]), float(p[1] / p[2]))
+        return out
+
+    for k in range(3):
+        obs = observe(k, range(60))
+        new = [MapPointData(i, points[i]) for i in obs] if k == 0 else []
+        if k >= 1:
+            obs[100] = (obs[0][0] + 1.0, obs[0][1] - 1.0)
+            new += [MapPointData(100, points[0] + 0.005)] if k == 1 else []
+        mapper.add_keyframe(KeyframeData(k, k, 0.1 * k, poses[k], obs), new)
+    state = mapper.add_keyframe(KeyframeData(3, 3, 0.3, poses[3], observe(3, range(60)), {100: 0} if merge else {}))
+    return float(np.linalg.norm(state.points_world[100] - state.points_world[0]))
+
+
+@pytest.mark.parametrize("mapper_cls", [BatchMapper, IncrementalMapper])
+def test_a_merged_duplicate_is_tied_to_the_point_it_duplicates(mapper_cls):
+    assert _duplicate_run(mapper_cls(CAMERA), merge=False) > 1e-3
+    assert _duplicate_run(mapper_cls(CAMERA), merge=True) < 2e-4

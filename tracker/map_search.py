@@ -1,0 +1,188 @@
+"""The search of the map's points in a keyframe by projection (PTAM's tracking against the map, ORB-SLAM's search by
+projection): map points the tracker no longer follows are projected with the keyframe's pose and matched to the
+keyframe's features around their projections, so that a point seen again gains an observation instead of being
+made again as a new point, and a new point found where an old one projects is merged into it.
+
+The search runs where the mapper takes observations: at each keyframe, after its pose is tracked and before its new
+corners are detected (so that no new candidate is started where an old point is found; the KLT tracks then carry a
+found point to the next frames, and on to the next keyframe). Its features are the keyframe's live tracks and
+*search corners* (``search_corners``: Shi-Tomasi corners near the projections, dense and without the detector's
+per-cell quota, away from the tracks: a point lost long ago is rarely where the quota-limited detector would put a
+new corner), described by the keyframe index's ORB
+(``tracker.keyframe_index``). A point is looked for only where it looks as it did in the keyframe whose descriptor
+it carries (``visible_points``: in front, inside the image, seen from a similar distance and direction).
+
+Frames: ``cam_from_world`` (4, 4) takes world points (map units) into the camera (x right, y down, z forward);
+pixels are undistorted. What a match means (``classify_matches``): a search corner becomes a track with the point's
+id (the point is *found again*); a candidate track (not a map point yet) takes it too (the candidate was the point, made again); a
+map point tracked within ``merge_radius_px`` of the projection is a *duplicate* of the older point and is merged
+into it (the tracker follows the older id from then on; the mapper ties the two in its graph).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slamscale.errors import InvalidInputError
+from slamscale.geometry import camera_centres, transform_points
+from tracker.features import exclusion_mask
+
+
+@dataclass(frozen=True)
+class MapSearchConfig:
+    """enabled: search at every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
+    a few pixels); max_hamming: of ORB's 256 bits (stricter than re-localisation's: the search has no ratio test);
+    merge_radius_px: a tracked map point this close to an older point's projection, with a matching descriptor, is
+    a duplicate of it; max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor
+    (upright single-scale ORB is matched only near the scale it was computed at), either way; max_view_angle_deg:
+    the angle between the rays to the point from the two cameras; border_px: ORB's patch must fit in the image;
+    search_corners / search_quality / search_min_distance_px: the dense corners the points are searched among
+    (cv2.goodFeaturesToTrack over the whole keyframe), kept ``search_min_distance_px`` from the tracks;
+    cull_after_searches / cull_min_found_ratio: a point searched for at least this many times and found less than
+    this fraction of them is removed from the map (PTAM's bad-point rule: occluded, or a bad point);
+    reserve_unfound: where a visible point was not found, the keyframe starts no new candidate (the map already
+    has a point there: it is either found later or culled by the rule before)."""
+
+    enabled: bool = True
+    radius_px: float = 6.0
+    max_hamming: int = 50
+    merge_radius_px: float = 2.0
+    max_depth_ratio: float = 1.4
+    max_view_angle_deg: float = 30.0
+    border_px: float = 16.0
+    search_corners: int = 1500
+    search_quality: float = 0.001
+    search_min_distance_px: float = 4.0
+    cull_after_searches: int = 10
+    cull_min_found_ratio: float = 0.1
+    reserve_unfound: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("radius_px", "merge_radius_px", "border_px", "search_min_distance_px"):
+            if not float(getattr(self, name)) > 0:
+                raise InvalidInputError(f"MapSearchConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        if float(self.merge_radius_px) > float(self.radius_px):
+            raise InvalidInputError(f"MapSearchConfig.merge_radius_px ({self.merge_radius_px}) must not exceed "
+                                    f"radius_px ({self.radius_px})")
+        if not float(self.max_depth_ratio) >= 1.0:
+            raise InvalidInputError(f"MapSearchConfig.max_depth_ratio must be >= 1, got {self.max_depth_ratio!r}")
+        if not 0.0 < float(self.max_view_angle_deg) <= 90.0:
+            raise InvalidInputError(f"MapSearchConfig.max_view_angle_deg must be in (0, 90], got "
+                                    f"{self.max_view_angle_deg!r}")
+        if int(self.cull_after_searches) < 1 or not 0.0 <= float(self.cull_min_found_ratio) <= 1.0:
+            raise InvalidInputError(f"MapSearchConfig.cull_after_searches must be >= 1 and cull_min_found_ratio in "
+                                    f"[0, 1], got {self.cull_after_searches!r}, {self.cull_min_found_ratio!r}")
+        if int(self.search_corners) < 0 or not 0.0 < float(self.search_quality) < 1.0:
+            raise InvalidInputError(f"MapSearchConfig.search_corners must be >= 0 and search_quality in (0, 1), got "
+                                    f"{self.search_corners!r}, {self.search_quality!r}")
+        if not 0 < int(self.max_hamming) <= 256:
+            raise InvalidInputError(f"MapSearchConfig.max_hamming must be in 1..256, got {self.max_hamming!r}")
+
+
+def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray, config: MapSearchConfig) -> np.ndarray:
+    """(N, 2) dense corners of a (H, W) uint8 keyframe to search the map's points among: Shi-Tomasi corners found on
+    the half-resolution image (4x cheaper; the detector's coarse level does the same), only those within
+    ``radius_px`` of a projection ``near_px`` (M, 2), refined to sub-pixel at full resolution (as the detector's);
+    at least ``search_min_distance_px`` from ``exclude_px`` (the tracks) and ``border_px`` from the border."""
+    near_px = np.asarray(near_px, np.float64).reshape(-1, 2)
+    if int(config.search_corners) == 0 or len(near_px) == 0:
+        return np.zeros((0, 2))
+    half = cv2.pyrDown(image)
+    mask = exclusion_mask(half.shape, np.asarray(exclude_px, np.float64).reshape(-1, 2) / 2.0,
+                          config.search_min_distance_px / 2.0, int(np.ceil(config.border_px / 2.0)))
+    corners = cv2.goodFeaturesToTrack(half, int(config.search_corners), float(config.search_quality),
+                                      max(1.0, float(config.search_min_distance_px) / 2.0), mask=mask, blockSize=3)
+    if corners is None:
+        return np.zeros((0, 2))
+    corners = corners.reshape(-1, 2).astype(np.float64) * 2.0 + 0.5
+    close, _ = cKDTree(near_px).query(corners, distance_upper_bound=float(config.radius_px) + 2.0)
+    corners = corners[np.isfinite(close)]
+    if len(corners) == 0:
+        return np.zeros((0, 2))
+    corners = cv2.cornerSubPix(image, corners.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.05))
+    corners = np.asarray(corners, np.float64).reshape(-1, 2)
+    h, w = image.shape
+    b = float(config.border_px)
+    inside = (corners[:, 0] >= b) & (corners[:, 0] < w - b) & (corners[:, 1] >= b) & (corners[:, 1] < h - b)
+    return corners[inside]
+
+
+def visible_points(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
+                   K: np.ndarray, size: tuple[int, int], config: MapSearchConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Which of N points should be found in the camera ``cam_from_world``, and where.
+
+    points_world (N, 3); described_from_world (N, 4, 4): the camera of the keyframe each point's descriptor comes
+    from (NaN: none, never visible); K (3, 3); size (width, height). Returns (mask (N,), projected pixels (M, 2) of
+    the points the mask keeps)."""
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
+    keep = np.isfinite(X).all(axis=1) & np.isfinite(described[:, 3, 3])
+    pc = transform_points(cam_from_world, X)
+    z = pc[:, 2]
+    keep &= z > 1e-9
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = (pc @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
+    w, h = size
+    b = float(config.border_px)
+    keep &= (uv[:, 0] >= b) & (uv[:, 0] < w - b) & (uv[:, 1] >= b) & (uv[:, 1] < h - b)
+    idx = np.flatnonzero(keep)
+    if len(idx):
+        z_then = np.einsum("nij,nj->ni", described[idx, :3, :3], X[idx]) + described[idx, :3, 3]
+        ratio = z[idx] / np.maximum(z_then[:, 2], 1e-12)
+        near_scale = (z_then[:, 2] > 0) & (ratio <= config.max_depth_ratio) & (ratio >= 1.0 / config.max_depth_ratio)
+        ray_now = X[idx] - camera_centres(np.asarray(cam_from_world)[None])[0]
+        ray_then = X[idx] - camera_centres(described[idx])
+        cos = np.sum(ray_now * ray_then, axis=1) / np.maximum(
+            np.linalg.norm(ray_now, axis=1) * np.linalg.norm(ray_then, axis=1), 1e-300)
+        similar_view = cos >= np.cos(np.radians(config.max_view_angle_deg))
+        keep[idx[~(near_scale & similar_view)]] = False
+    return keep, uv[keep]
+
+
+@dataclass(frozen=True, eq=False)
+class SearchMatches:
+    """What the search found, in the keyframe's feature order (its live tracks, then the search corners).
+
+    track_ids (T,): the tracks' ids after the search (a candidate found to be an old point, or a duplicate map
+    point, now carries the old point's id); search_rows (F,) / search_ids (F,): the search corners (rows among them)
+    where a point was found, and its id; merged (M, 2) int64: (duplicate, kept) point ids; n_found: points found
+    again (on candidates and search corners); n_searched: points projected into the keyframe."""
+
+    track_ids: np.ndarray
+    search_rows: np.ndarray
+    search_ids: np.ndarray
+    merged: np.ndarray
+    n_found: int
+    n_searched: int
+
+
+def classify_matches(point_ids: np.ndarray, projected_px: np.ndarray, match_rows: np.ndarray,
+                     match_cols: np.ndarray, track_ids: np.ndarray, track_is_point: np.ndarray,
+                     track_px: np.ndarray, merge_radius_px: float) -> SearchMatches:
+    """Turn (point row, feature col) matches into id changes. Features 0..T-1 are the live tracks (ids
+    ``track_ids``, ``track_is_point`` says which are map points, pixels ``track_px``), T.. the search corners."""
+    tids = np.asarray(track_ids, np.int64).copy()
+    n_tracks = len(tids)
+    search_rows: list[int] = []
+    search_ids: list[int] = []
+    merged: list[tuple[int, int]] = []
+    found = 0
+    for r, c in zip(np.asarray(match_rows).tolist(), np.asarray(match_cols).tolist()):
+        pid = int(point_ids[r])
+        if c >= n_tracks:
+            search_rows.append(c - n_tracks)
+            search_ids.append(pid)
+            found += 1
+        elif not track_is_point[c]:
+            tids[c] = pid
+            found += 1
+        elif np.linalg.norm(np.asarray(track_px[c]) - projected_px[r]) <= merge_radius_px and tids[c] != pid:
+            merged.append((int(tids[c]), pid))
+            tids[c] = pid
+    return SearchMatches(tids, np.asarray(search_rows, np.int64), np.asarray(search_ids, np.int64),
+                         np.asarray(merged, np.int64).reshape(-1, 2), found, len(point_ids))
