@@ -15,6 +15,8 @@ from slamscale.focused_plane import DffMetricObservation
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
 from tracker.interfaces import KeyframeData, MapPointData
+from tracker.local_mapping import LocalMappingConfig
+from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import KeyframeIndex, match_by_projection
 from tracker.map import TrackerMap
 from tracker.map_search import MapSearchConfig, classify_matches, search_corners, visible_points
@@ -134,10 +136,11 @@ def orbit(tmp_path_factory):
     return read_session(out)
 
 
-def _track(orbit, enabled: bool):
+def _track(orbit, enabled: bool, optimised: bool = True):
     config = TrackerConfig()
-    tracker = Tracker(orbit.camera.without_distortion(), replace(config, map_search=replace(config.map_search,
-                                                                                             enabled=enabled)))
+    camera = orbit.camera.without_distortion()
+    mapping = SynchronousMapping(MappingSpec(camera, LocalMappingConfig())) if optimised else None
+    tracker = Tracker(camera, replace(config, map_search=replace(config.map_search, enabled=enabled)), mapping)
     for i in range(len(orbit)):
         tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
     tracker.finish()
@@ -145,14 +148,19 @@ def _track(orbit, enabled: bool):
 
 
 def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
-    """On a 6 s rendered orbit the camera comes back over what it saw: with the search, old points are found
-    again at the keyframes (their ids come back into the tracks), fewer points are made and each is seen by more
+    """On a 6 s rendered orbit (iSAM2 mapping) the camera comes back over what it saw: with the search, old points
+    are found again at the keyframes (their ids come back into the tracks), fewer points are made and each is seen by more
     keyframes; without it, none is found."""
     on, off = _track(orbit, True).mapping_stats, _track(orbit, False).mapping_stats
     assert off.points_found_again == 0 and off.points_merged == 0
     assert on.points_found_again > 100
     assert on.points_made < 0.95 * off.points_made
     assert on.observations_per_point > 1.05 * off.observations_per_point
+
+
+def test_the_tracker_without_optimisation_does_not_search(orbit):
+    """Without a back end nothing would reconcile an old point's drifted position with the view that finds it."""
+    assert _track(orbit, True, optimised=False).mapping_stats.points_found_again == 0
 
 
 # ---- the back ends ----------------------------------------------------------------------------------------------

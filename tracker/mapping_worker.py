@@ -28,7 +28,7 @@ from multiprocessing.connection import Connection
 from dataclasses import dataclass, field
 
 from slamscale.camera import PinholeCamera
-from tracker.local_mapping import DffContext, LocalMapping, LocalMappingConfig
+from tracker.local_mapping import BackendKind, DffContext, LocalMapping, LocalMappingConfig
 from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate, failure_update
 
 logger = logging.getLogger(__name__)
@@ -54,6 +54,11 @@ class MappingSpec:
     def build(self) -> LocalMapping:
         return LocalMapping(self.camera, self.config, self.dff)
 
+    @property
+    def optimises(self) -> bool:
+        """Whether the map is optimised (a GTSAM back end), not only triangulated."""
+        return self.config.backend is not BackendKind.NONE
+
 
 def _short(exc: BaseException) -> str:
     first = (str(exc).strip().splitlines() or [""])[0]
@@ -64,6 +69,7 @@ class SynchronousMapping:
     """The deterministic transport: ``submit`` maps the keyframe at once."""
 
     def __init__(self, spec: MappingSpec) -> None:
+        self.optimises = spec.optimises
         self._core = spec.build()
         self._updates: list[MapUpdate] = []
         self._failed = False
@@ -136,6 +142,7 @@ class ProcessMapping:
     thread, so it never blocks even while the worker is busy inside GTSAM."""
 
     def __init__(self, spec: MappingSpec, start_timeout_s: float = 120.0, finish_timeout_s: float = 3600.0) -> None:
+        self.optimises = spec.optimises
         parent, child = socket.socketpair()
         self._process = subprocess.Popen([sys.executable, "-m", "tracker.mapping_worker", str(child.fileno())],
                                          pass_fds=[child.fileno()], stdin=subprocess.DEVNULL)

@@ -218,6 +218,9 @@ class Tracker:
                                     "camera.without_distortion()")
         self.camera, self.config = camera, config
         self._mapping = mapping if mapping is not None else _no_optimisation(camera)
+        # the search needs a back end: without one, nothing reconciles an old point's drifted position with the
+        # view that finds it again (its residual would stay on every later keyframe)
+        self._search_map_points = config.map_search.enabled and getattr(self._mapping, "optimises", True)
         self._K = camera.K
         self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
         self._index = KeyframeIndex(config.relocalisation)  # every keyframe of the current map
@@ -352,6 +355,7 @@ class Tracker:
             self._mapper_status, self._mapper_reason = u.status, u.reason
             self._mapping.close()
             self._mapping = _no_optimisation(self.camera)
+            self._search_map_points = False
             return
         for r in u.dff:
             self.dff_records[r.frame_index] = r
@@ -674,7 +678,7 @@ class Tracker:
         (``tracker.map_search``). Returns (the ORB description (rows, descriptors) of the tracks' pixels after it,
         for the keyframe index, or None; the (duplicate, kept) point ids merged)."""
         described, merged, reserved = None, np.zeros((0, 2), np.int64), np.zeros((0, 2))
-        if pose is not None and self.config.map_search.enabled and self.map.n_points:
+        if pose is not None and self._search_map_points and self.map.n_points:
             described, merged, reserved = self._search_map(img, pose)
         new = detect_features(img, self.config.features, existing_px=np.vstack([self._tracks.px, reserved]))
         self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
