@@ -19,7 +19,7 @@ from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import KeyframeIndex, match_by_projection
 from tracker.map import TrackerMap
-from tracker.map_search import MapSearchConfig, classify_matches, search_corners, visible_points
+from tracker.map_search import MapSearchConfig, classify_matches, search_corners, spread, visible_points
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
 
@@ -49,6 +49,13 @@ def test_visible_points_keeps_what_the_camera_sees_as_it_was_described():
     np.testing.assert_allclose(uv, [[320.0, 240.0]])
     keep, _ = visible_points(cam, X, described, K, SIZE, MapSearchConfig(max_depth_ratio=2.5, max_view_angle_deg=50))
     assert keep.tolist() == [True, False, False, True, True, False]
+
+
+def test_spread_takes_points_round_robin_over_the_grid_oldest_first():
+    px = np.array([[10.0, 10.0], [12.0, 10.0], [14.0, 10.0], [630.0, 470.0], [631.0, 470.0]])
+    assert spread(px, 2, SIZE).tolist() == [0, 3]
+    assert spread(px, 3, SIZE).tolist() == [0, 1, 3]
+    assert spread(px, 10, SIZE).tolist() == [0, 1, 2, 3, 4]
 
 
 def test_match_by_projection_takes_the_nearest_descriptor_within_the_radius_one_to_one():
@@ -87,7 +94,7 @@ def test_classify_matches_finds_relabels_and_merges():
 
 @pytest.mark.parametrize("bad", [dict(radius_px=0), dict(merge_radius_px=8.0), dict(max_depth_ratio=0.9),
                                  dict(max_view_angle_deg=0), dict(max_hamming=0), dict(cull_after_searches=0),
-                                 dict(search_quality=1.0)])
+                                 dict(search_quality=1.0), dict(max_points=0)])
 def test_bad_search_config_is_refused(bad):
     with pytest.raises(InvalidInputError):
         MapSearchConfig(**bad)
@@ -104,15 +111,18 @@ def test_points_searched_and_seldom_found_are_culled():
     assert m.is_point(ids).tolist() == [True, False, False]
 
 
-def test_orb_description_keeps_the_rows_it_describes():
+def test_orb_description_keeps_the_rows_it_describes(monkeypatch):
     rng = np.random.default_rng(1)
     image = rng.integers(0, 256, (480, 640), dtype=np.uint8)
-    px = np.vstack([rng.uniform([0, 0], [640, 480], (500, 2)), [[31.0, 100.0], [30.99, 100.0], [608.99, 50.0]]])
+    px = np.vstack([rng.uniform([0, 0], [640, 480], (500, 2)), [[31.0, 100.0], [30.99, 100.0], [608.99, 50.0], [608.9999999, 60.0]]])
     index = KeyframeIndex()
     rows, desc = index.describe(image, px)
     each_rows, each_desc = index._describe_each(image, px)
     np.testing.assert_array_equal(rows, each_rows)
     np.testing.assert_array_equal(desc, each_desc)
+    # the border test agrees with ORB's (float32 pixels): no keypoint is dropped behind its back
+    monkeypatch.setattr(KeyframeIndex, "_describe_each", lambda *a: pytest.fail("ORB dropped a keypoint"))
+    index.describe(image, px)
 
 
 def test_search_corners_stay_near_the_projections_and_away_from_the_tracks():

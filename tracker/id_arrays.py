@@ -37,6 +37,11 @@ class IdArray:
         self._ensure(int(ids.max()))
         self._data[ids] = values
 
+    def prefix(self, n: int) -> np.ndarray:
+        """values[0:n] (a copy), unknown ids as ``fill``."""
+        return self.get(np.arange(0)) if n <= 0 else np.concatenate(
+            [self._data[:n], np.full((max(0, n - len(self._data)), *self._tail), self._fill, self._dtype)])
+
     def __getitem__(self, i: int):
         return self._data[i] if 0 <= i < len(self._data) else np.full(self._tail, self._fill, self._dtype)
 

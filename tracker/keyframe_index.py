@@ -143,12 +143,15 @@ class KeyframeIndex:
         size = float(self.config.orb_patch_px)
         # ORB drops keypoints within its edge threshold of the border: leave them out first, so that the rows of
         # the descriptors are known without a class id per keypoint
+        # (ORB tests the rounded float32 pixel: 30.99 stays, 608.99 goes)
         h, w = image.shape[:2]
-        edge = float(self.config.orb_patch_px)
-        rows = np.flatnonzero((px[:, 0] >= edge) & (px[:, 0] < w - edge) & (px[:, 1] >= edge) & (px[:, 1] < h - edge))
+        edge = int(self.config.orb_patch_px)
+        px32 = px.astype(np.float32)
+        r = np.rint(px32)
+        rows = np.flatnonzero((r[:, 0] >= edge) & (r[:, 0] < w - edge) & (r[:, 1] >= edge) & (r[:, 1] < h - edge))
         if len(rows) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-        keypoints = cv2.KeyPoint.convert(px[rows].astype(np.float32), size)
+        keypoints = cv2.KeyPoint.convert(px32[rows], size)
         kept, desc = self._orb.compute(image, keypoints)
         if desc is None or len(kept) != len(rows):
             return self._describe_each(image, px)

@@ -121,7 +121,7 @@ class TrackerMap:
 
     def observation_stats(self) -> tuple[int, float]:
         """(map points this map has had, live or not; the mean number of keyframes that observed each)."""
-        ids = np.flatnonzero(self._was_point.get(np.arange(self._next_id)))
+        ids = np.flatnonzero(self._was_point.prefix(self._next_id))
         return len(ids), float(np.mean(self._keyframes_seen.get(ids))) if len(ids) else 0.0
 
     # ---- keyframes ---------------------------------------------------------------------------------------------
@@ -170,7 +170,7 @@ class TrackerMap:
 
     def points_array(self) -> tuple[np.ndarray, np.ndarray]:
         """point_ids (N,), positions_world (N, 3) of every live point."""
-        ids = np.flatnonzero(self._state.get(np.arange(self._next_id)) == 1).astype(np.int64)
+        ids = np.flatnonzero(self._state.prefix(self._next_id) == 1).astype(np.int64)
         return ids, self.positions(ids)
 
     @property

@@ -3,12 +3,13 @@ projection): map points the tracker no longer follows are projected with the key
 keyframe's features around their projections, so that a point seen again gains an observation instead of being
 made again as a new point, and a new point found where an old one projects is merged into it.
 
-The search runs where the mapper takes observations: at each keyframe, after its pose is tracked and before its new
-corners are detected (so that no new candidate is started where an old point is found; the KLT tracks then carry a
-found point to the next frames, and on to the next keyframe). Its features are the keyframe's live tracks and
-*search corners* (``search_corners``: Shi-Tomasi corners near the projections, dense and without the detector's
-per-cell quota, away from the tracks: a point lost long ago is rarely where the quota-limited detector would put a
-new corner), described by the keyframe index's ORB
+The search runs once per keyframe, in the tracked frame after it (the keyframe's own frame already detects corners
+and sends the keyframe; this keeps each frame's latency bounded): the points found become tracks, which KLT carries
+on and the next keyframe sends to the mapper as observations; the visible points not found are remembered, and the
+next keyframe starts no new candidate where they project (the map already has a point there: it is either found
+later or culled). Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
+corners near the projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
+long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
 (``tracker.keyframe_index``). A point is looked for only where it looks as it did in the keyframe whose descriptor
 it carries (``visible_points``: in front, inside the image, seen from a similar distance and direction).
 
@@ -40,6 +41,8 @@ class MapSearchConfig:
     a duplicate of it; max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor
     (upright single-scale ORB is matched only near the scale it was computed at), either way; max_view_angle_deg:
     the angle between the rays to the point from the two cameras; border_px: ORB's patch must fit in the image;
+    max_points: points searched for per keyframe at most (spread over an 8 x 6 grid, the oldest first in each cell:
+    they tie the keyframe to the oldest part of the map; the cost of a keyframe stays bounded as the map grows);
     search_corners / search_quality / search_min_distance_px: the dense corners the points are searched among
     (cv2.goodFeaturesToTrack over the whole keyframe), kept ``search_min_distance_px`` from the tracks;
     cull_after_searches / cull_min_found_ratio: a point searched for at least this many times and found less than
@@ -54,6 +57,7 @@ class MapSearchConfig:
     max_depth_ratio: float = 1.4
     max_view_angle_deg: float = 30.0
     border_px: float = 16.0
+    max_points: int = 400
     search_corners: int = 1500
     search_quality: float = 0.001
     search_min_distance_px: float = 4.0
@@ -73,6 +77,8 @@ class MapSearchConfig:
         if not 0.0 < float(self.max_view_angle_deg) <= 90.0:
             raise InvalidInputError(f"MapSearchConfig.max_view_angle_deg must be in (0, 90], got "
                                     f"{self.max_view_angle_deg!r}")
+        if int(self.max_points) < 1:
+            raise InvalidInputError(f"MapSearchConfig.max_points must be >= 1, got {self.max_points!r}")
         if int(self.cull_after_searches) < 1 or not 0.0 <= float(self.cull_min_found_ratio) <= 1.0:
             raise InvalidInputError(f"MapSearchConfig.cull_after_searches must be >= 1 and cull_min_found_ratio in "
                                     f"[0, 1], got {self.cull_after_searches!r}, {self.cull_min_found_ratio!r}")
@@ -112,36 +118,69 @@ def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarra
     return corners[inside]
 
 
-def visible_points(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
-                   K: np.ndarray, size: tuple[int, int], config: MapSearchConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Which of N points should be found in the camera ``cam_from_world``, and where.
+def spread(px: np.ndarray, n: int, size: tuple[int, int], cols: int = 8, rows: int = 6) -> np.ndarray:
+    """Sorted indices of at most ``n`` of the (N, 2) pixels, taken round-robin over a cols x rows grid of the
+    (width, height) image, lowest index first within a cell."""
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    if len(px) <= n:
+        return np.arange(len(px))
+    w, h = size
+    cell = (np.clip((px[:, 1] * rows / h).astype(int), 0, rows - 1) * cols
+            + np.clip((px[:, 0] * cols / w).astype(int), 0, cols - 1))
+    order = np.lexsort((np.arange(len(px)), cell))
+    sorted_cells = cell[order]
+    rank = np.arange(len(px)) - np.searchsorted(sorted_cells, sorted_cells, side="left")
+    return np.sort(order[np.lexsort((sorted_cells, rank))][:n])
 
-    points_world (N, 3); described_from_world (N, 4, 4): the camera of the keyframe each point's descriptor comes
-    from (NaN: none, never visible); K (3, 3); size (width, height). Returns (mask (N,), projected pixels (M, 2) of
-    the points the mask keeps)."""
+
+def in_image(cam_from_world: np.ndarray, points_world: np.ndarray, K: np.ndarray, size: tuple[int, int],
+             border_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(mask (N,), projected pixels (M, 2) of the kept points): the (N, 3) points in front of the camera and
+    projected at least ``border_px`` inside the (width, height) image."""
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
-    described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
-    keep = np.isfinite(X).all(axis=1) & np.isfinite(described[:, 3, 3])
     pc = transform_points(cam_from_world, X)
     z = pc[:, 2]
-    keep &= z > 1e-9
+    keep = np.isfinite(pc).all(axis=1) & (z > 1e-9)
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = (pc @ np.asarray(K, np.float64).T)[:, :2] / z[:, None]
     w, h = size
-    b = float(config.border_px)
+    b = float(border_px)
     keep &= (uv[:, 0] >= b) & (uv[:, 0] < w - b) & (uv[:, 1] >= b) & (uv[:, 1] < h - b)
-    idx = np.flatnonzero(keep)
-    if len(idx):
-        z_then = np.einsum("nij,nj->ni", described[idx, :3, :3], X[idx]) + described[idx, :3, 3]
-        ratio = z[idx] / np.maximum(z_then[:, 2], 1e-12)
-        near_scale = (z_then[:, 2] > 0) & (ratio <= config.max_depth_ratio) & (ratio >= 1.0 / config.max_depth_ratio)
-        ray_now = X[idx] - camera_centres(np.asarray(cam_from_world)[None])[0]
-        ray_then = X[idx] - camera_centres(described[idx])
+    return keep, uv[keep]
+
+
+def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
+               config: MapSearchConfig) -> np.ndarray:
+    """(N,) bool: each point is seen from the camera as from the keyframe its descriptor comes from
+    (``described_from_world`` (N, 4, 4), NaN: none): depth ratio within ``max_depth_ratio``, rays within
+    ``max_view_angle_deg``."""
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
+    ok = np.isfinite(described[:, 3, 3])
+    z_now = transform_points(cam_from_world, X)[:, 2]
+    with np.errstate(invalid="ignore"):
+        z_then = np.einsum("nij,nj->ni", described[:, :3, :3], X)[:, 2] + described[:, 2, 3]
+        ratio = z_now / np.where(z_then > 0, z_then, np.nan)
+        ok &= (z_then > 0) & (ratio <= config.max_depth_ratio) & (ratio >= 1.0 / config.max_depth_ratio)
+        ray_now = X - camera_centres(np.asarray(cam_from_world)[None])[0]
+        ray_then = X - camera_centres(np.where(np.isfinite(described), described, 0.0))
         cos = np.sum(ray_now * ray_then, axis=1) / np.maximum(
             np.linalg.norm(ray_now, axis=1) * np.linalg.norm(ray_then, axis=1), 1e-300)
-        similar_view = cos >= np.cos(np.radians(config.max_view_angle_deg))
-        keep[idx[~(near_scale & similar_view)]] = False
-    return keep, uv[keep]
+    return ok & (cos >= np.cos(np.radians(config.max_view_angle_deg)))
+
+
+def visible_points(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
+                   K: np.ndarray, size: tuple[int, int], config: MapSearchConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Which of N points should be found in the camera ``cam_from_world``, and where: ``in_image`` and
+    ``seen_alike``. points_world (N, 3); described_from_world (N, 4, 4): the camera of the keyframe each point's
+    descriptor comes from (NaN: none, never visible); K (3, 3); size (width, height). Returns (mask (N,), projected
+    pixels (M, 2) of the points the mask keeps)."""
+    keep, uv = in_image(cam_from_world, points_world, K, size, config.border_px)
+    idx = np.flatnonzero(keep)
+    alike = seen_alike(cam_from_world, np.asarray(points_world, np.float64).reshape(-1, 3)[idx],
+                       np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)[idx], config)
+    keep[idx[~alike]] = False
+    return keep, uv[alike]
 
 
 @dataclass(frozen=True, eq=False)

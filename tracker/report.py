@@ -118,7 +118,9 @@ def _mapper_summary(result: PipelineResult) -> dict:
     return {"status": s.status.value, "reason": s.reason, "keyframes_sent": s.keyframes_sent,
             "updates_applied": s.updates_applied, "max_keyframes_merged": s.max_keyframes_merged,
             "keyframes_deferred": s.keyframes_deferred, "graph_keyframes": s.graph_keyframes,
-            "graph_points": s.graph_points,
+            "graph_points": s.graph_points, "points_made": s.points_made,
+            "observations_per_point": s.observations_per_point, "points_found_again": s.points_found_again,
+            "points_merged": s.points_merged,
             "solve_median_s": float(np.median(solves)) if solves.size else None,
             "solve_max_s": float(np.max(solves)) if solves.size else None}
 

@@ -6,6 +6,11 @@ every keyframe of the map through :mod:`tracker.keyframe_index`; after
 ``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an
 :class:`EarlierMap`) and initialisation restarts).
 
+Tracking against the map: in the tracked frame after every keyframe the map's points the tracker no longer follows
+are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found again takes its old id (an
+observation for the mapper instead of a new point), a new track found on an old point is merged into it, and no new
+candidate starts where a visible point was not found; points too often searched for and not found are culled.
+
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
 :class:`tracker.messages.MapUpdate` s are applied at the start of the next frames, as they arrive. New map points
@@ -38,7 +43,7 @@ from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
 from tracker.keyframe_index import KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
-from tracker.map_search import MapSearchConfig, SearchMatches, classify_matches, search_corners, visible_points
+from tracker.map_search import MapSearchConfig, classify_matches, in_image, search_corners, seen_alike, spread
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -192,15 +197,6 @@ class _InitialisationFrames:
         return t, est.cam_from_world, tids[keep][est.inliers], px[keep][est.inliers]
 
 
-def _described_rows(described: tuple[np.ndarray, np.ndarray], track_rows: np.ndarray):
-    """The ORB description (rows into ``track_rows``, descriptors) of the tracks ``track_rows`` from the description
-    (track rows, descriptors) of every track."""
-    rows, desc = described
-    pos = np.searchsorted(track_rows, rows)
-    hit = (pos < len(track_rows)) & (track_rows[np.minimum(pos, len(track_rows) - 1)] == rows)
-    return pos[hit], desc[hit]
-
-
 def _no_optimisation(camera: PinholeCamera) -> SynchronousMapping:
     return SynchronousMapping(MappingSpec(camera.without_distortion(), LocalMappingConfig(backend=BackendKind.NONE)))
 
@@ -253,6 +249,9 @@ class Tracker:
         self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
         self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
         self._n_found = self._n_merged = 0
+        self._search_due = False  # the map search runs in the tracked frame after each keyframe
+        self._pending_merges: list[np.ndarray] = []  # (duplicate, kept) pairs for the next keyframe message
+        self._reserved_ids = np.zeros(0, np.int64)  # visible points the last search did not find
         self._updates_this_frame = 0
         self._graph_size = (0, 0)
         self._solve_times: list[float] = []
@@ -564,6 +563,9 @@ class Tracker:
         keep[np.flatnonzero(mapped)[~est.inliers]] = False  # PnP outliers stop being tracked
         self._tracks = self._tracks.select(keep & ~self.map.is_dead(self._tracks.track_id))
         pose = est.cam_from_world
+        if self._search_due:
+            self._search_due = False
+            self._search_map(img, pose)
         gap_ok = ts - self._prev_ts <= tcfg.max_motion_gap_s
         self._velocity = pose @ invert_rigid(self._last_pose) if gap_ok else None
         self._last_pose = pose
@@ -610,13 +612,14 @@ class Tracker:
     def _create_keyframe(self, img, ts, pose) -> None:
         ref = self._kf_id
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
-        described, merged = self._add_candidates(img, pose)
         mapped = self.map.is_point(self._tracks.track_id)
-        rows = np.flatnonzero(mapped)
         self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
-        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped],
-                        None if described is None else _described_rows(described, rows))
+        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped])
+        self._add_candidates(img, pose)
         self.map.count_keyframe_observations(self._tracks.track_id)
+        merged = np.concatenate(self._pending_merges) if self._pending_merges else np.zeros((0, 2), np.int64)
+        self._pending_merges = []
+        self._search_due = self._search_map_points
         reading, hunt = None, None
         if self._requested:
             reading = self._requested.pop()
@@ -672,30 +675,37 @@ class Tracker:
         self._mapping.submit(msg)
         self._apply_updates(self._mapping.poll())
 
-    def _add_candidates(self, img, pose: np.ndarray | None = None):
-        """New corners of a keyframe become candidate tracks; with ``pose`` (and the search enabled) the map's points
-        that are not tracked are first searched for among the keyframe's tracks and new corners
-        (``tracker.map_search``). Returns (the ORB description (rows, descriptors) of the tracks' pixels after it,
-        for the keyframe index, or None; the (duplicate, kept) point ids merged)."""
-        described, merged, reserved = None, np.zeros((0, 2), np.int64), np.zeros((0, 2))
-        if pose is not None and self._search_map_points and self.map.n_points:
-            described, merged, reserved = self._search_map(img, pose)
-        new = detect_features(img, self.config.features, existing_px=np.vstack([self._tracks.px, reserved]))
+    def _add_candidates(self, img, pose: np.ndarray | None = None) -> None:
+        """New corners of a keyframe become candidate tracks; with ``pose``, none starts where a map point the
+        last search did not find projects (``MapSearchConfig.reserve_unfound``)."""
+        existing = self._tracks.px
+        if pose is not None and len(self._reserved_ids):
+            ids = self._reserved_ids[self.map.is_point(self._reserved_ids)]
+            ids = ids[~np.isin(ids, self._tracks.track_id)]
+            _, uv = in_image(pose, self.map.positions(ids), self._K, self.camera.size, 0.0)
+            existing = np.vstack([existing, uv])
+        self._reserved_ids = np.zeros(0, np.int64)
+        new = detect_features(img, self.config.features, existing_px=existing)
         self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
-        return described, merged
 
-    def _search_map(self, img, pose: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
-        """The map's untracked points searched for among this keyframe's tracks and search corners (module
-        ``tracker.map_search``); the points found become tracks, points too often not found are culled. Returns
-        (the ORB description (rows, descriptors) of the tracks, for the keyframe index; the (duplicate, kept) point
-        ids merged; the pixels (N, 2) of the visible points not found, where no new candidate should start)."""
+    def _search_map(self, img, pose: np.ndarray) -> None:
+        """The map's untracked points searched for among this frame's tracks and search corners (module
+        ``tracker.map_search``; run in the tracked frame after a keyframe, so that the keyframe's own frame, which
+        detects corners and sends the keyframe, does not also pay for it): the points found become tracks (their
+        observations go with the next keyframe), duplicates are merged (told to the mapper with the next
+        keyframe), points too often not found are culled, and the visible points not found are kept for the next
+        keyframe's corner detection (``reserve_unfound``)."""
         cfg = self.config.map_search
-        n_tracks = len(self._tracks)
         point_ids, X = self.map.points_array()
-        untracked = ~np.isin(point_ids, self._tracks.track_id)
-        point_ids, X = point_ids[untracked], X[untracked]
+        inside, uv = in_image(pose, X, self._K, self.camera.size, cfg.border_px)  # cheap: every point
+        untracked = ~np.isin(point_ids[inside], self._tracks.track_id)
+        point_ids, X, uv = point_ids[inside][untracked], X[inside][untracked], uv[untracked]
         point_desc, desc_kf = self._index.point_descriptors(point_ids)
-        visible, uv = visible_points(pose, X, self.map.poses(desc_kf), self._K, self.camera.size, cfg)
+        visible = np.flatnonzero(seen_alike(pose, X, self.map.poses(desc_kf), cfg))
+        visible = visible[spread(uv[visible], int(cfg.max_points), self.camera.size)]  # ids ascend: oldest first
+        uv = uv[visible]
+        if len(uv) == 0:
+            return
         dense = search_corners(img, self._tracks.px, uv, cfg)
         px = np.vstack([self._tracks.px, dense])
         rows, desc = self._index.describe(img, px)
@@ -705,21 +715,17 @@ class Tracker:
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
             Tracks.new(dense[found.search_rows], found.search_ids))
         self.map.kill(found.merged[:, 0])
+        if len(found.merged):
+            self._pending_merges.append(found.merged)
         hit = np.zeros(len(uv), dtype=bool)
         hit[r] = True
         culled = self.map.record_search(point_ids[visible], hit, cfg.cull_after_searches, cfg.cull_min_found_ratio)
         if len(culled):
             self._culled.append(culled)
-        reserved = uv[~hit & self.map.is_point(point_ids[visible])] if cfg.reserve_unfound else np.zeros((0, 2))
+        if cfg.reserve_unfound:
+            self._reserved_ids = point_ids[visible][~hit]
         self._n_found += found.n_found
         self._n_merged += len(found.merged)
-        # the tracks' description: the search corners found follow the tracks in the order of search_rows
-        row_of = np.full(len(px), -1, np.int64)
-        row_of[:n_tracks] = np.arange(n_tracks)
-        row_of[n_tracks + found.search_rows] = n_tracks + np.arange(len(found.search_rows))
-        keep = row_of[rows] >= 0
-        order = np.argsort(row_of[rows][keep], kind="stable")
-        return (row_of[rows][keep][order], desc[keep][order]), found.merged, reserved
 
     def _skip(self, reading: DffReading, reason: str) -> None:
         self.dff_records[reading.frame_index] = skipped(reading, reason)
@@ -734,6 +740,7 @@ class Tracker:
         for reading in self._requested:
             self._skip(reading, f"tracking was lost at frame {self._frame_index} before the reading's keyframe")
         self._requested, self._keyframe_requested = [], False
+        self._search_due, self._reserved_ids = False, np.zeros(0, np.int64)
         out = self._relocalise(img, ts)
         return out if out.get("pose") is not None else dict(out, reason=reason)
 
@@ -769,6 +776,7 @@ class Tracker:
             self._recent.clear()
             self._unplaced = None
             self._index = KeyframeIndex(self.config.relocalisation)
+            self._pending_merges = []
             self._sent_keyframes.clear()
             self.is_metric = False
             self._state = TrackerState.WAITING
