@@ -251,3 +251,26 @@ def _duplicate_run(mapper, merge: bool) -> float:
 def test_a_merged_duplicate_is_tied_to_the_point_it_duplicates(mapper_cls):
     assert _duplicate_run(mapper_cls(CAMERA), merge=False) > 1e-3
     assert _duplicate_run(mapper_cls(CAMERA), merge=True) < 2e-4
+
+
+@pytest.mark.parametrize("mapper_cls", [BatchMapper, IncrementalMapper])
+def test_late_observations_join_a_keyframe_already_in_the_graph(mapper_cls):
+    """Observations found after a keyframe was sent are added to it: the point they see gains a factor of that
+    keyframe, and a frozen one is thawed for it."""
+    mapper = mapper_cls(CAMERA, (BatchMapperConfig if mapper_cls is BatchMapper else IncrementalMapperConfig)(
+        mapper=MapperConfig(active_keyframes=10, freeze_every=5)))
+    session, truth = _exploring(mapper, np.random.default_rng(4))
+    last = session.n_keyframes - 1
+    ids = np.array(sorted(session.observations[0]))
+    frozen = [int(i) for i in ids[mapper.is_frozen(ids)]][:10]
+    before = mapper.observation_counts(frozen)
+    P = truth[last]
+    obs = {}
+    for i in frozen:
+        pc = P[:3, :3] @ session.landmarks_world[i] + P[:3, 3]
+        obs[i] = (float(CAMERA.fx_px * pc[0] / pc[2] + CAMERA.cx_px), float(CAMERA.fy_px * pc[1] / pc[2] + CAMERA.cy_px))
+    mapper.add_observations(last, obs)
+    mapper.solve()
+    assert not mapper.is_frozen(frozen).any()
+    assert np.all(mapper.observation_counts(frozen) == 1)  # only the new keyframe's factor: the old ones froze
+    assert np.all(before > 1000)  # (frozen points count as seen enough)

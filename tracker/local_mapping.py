@@ -248,6 +248,7 @@ class LocalMapping:
             self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
             return np.zeros(0, np.int64), np.zeros((0, 3)), bad
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
+        self._add_late_observations(msg)
         merged = {int(b): int(a) for b, a in np.asarray(msg.merged_point_ids, np.int64).reshape(-1, 2).tolist()
                   if b in self._points and a in self._points}
         self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations, merged),
@@ -259,6 +260,23 @@ class LocalMapping:
         pids = np.fromiter(new_points, dtype=np.int64, count=len(new_points))
         positions = np.stack([p.position_world for p in new_points.values()]) if new_points else np.zeros((0, 3))
         return pids, positions, bad
+
+    def _add_late_observations(self, msg: KeyframeMessage) -> None:
+        """The map points an earlier keyframe saw that the tracker's search found after sending it (a keyframe
+        kept out of the graph as redundant takes none)."""
+        if msg.late_observations is None:
+            return
+        kf, ids, px = msg.late_observations
+        if int(kf) in self._culled or not self.backend.has_keyframe(int(kf)):
+            return
+        obs = {int(i): (float(x), float(y)) for i, (x, y) in zip(np.asarray(ids).tolist(), np.asarray(px).tolist())
+               if int(i) in self._points and int(i) not in self._dead}
+        cap = int(self.config.max_frozen_observations_per_keyframe)
+        frozen = [i for i in obs if self.backend.is_frozen([i])[0]]
+        for i in frozen[cap:]:
+            del obs[i]
+        if obs:
+            self.backend.add_observations(int(kf), obs)
 
     def _graph_observations(self, ids: np.ndarray, px: np.ndarray, old: np.ndarray, n_new: int) -> np.ndarray:
         """Which existing points this keyframe observes in the graph (indices into ids / px): the points seen by

@@ -441,17 +441,7 @@ class _MapperBase:
             for okf, px in (p.observations or {}).items():
                 if int(okf) in self._keyframe_set and int(okf) not in self._frozen_kfs:
                     self._waiting_obs.setdefault(pid, {})[int(okf)] = (float(px[0]), float(px[1]))
-        seen: list[int] = []
-        for pid, px in keyframe.observations.items():
-            pid = int(pid)
-            xy = (float(px[0]), float(px[1]))
-            if pid in self._frozen_points:
-                self._thaw(pid, values)  # seen again: back in the graph, held where the frozen map has it
-            if pid in self._points_in_graph:
-                self._keep(self._projection(kf, pid, xy), kf, (pid,))
-                seen.append(pid)
-            else:
-                self._waiting_obs.setdefault(pid, {})[kf] = xy
+        seen = self._observe(kf, keyframe.observations, values)
         touched = set(int(p) for p in keyframe.observations) | {int(p.point_id) for p in new_points}
         for pid in sorted(touched - self._points_in_graph):
             obs = self._waiting_obs.get(pid, {})
@@ -474,6 +464,38 @@ class _MapperBase:
                                       sigma_m) for pid in o.point_ids)
         self._flush_dff()
         self._new_values_from_ingest(values, n_before)
+
+    def _observe(self, kf: int, observations, values: gtsam.Values) -> list[int]:
+        """Projection factors of keyframe ``kf`` on the points of ``observations`` (id -> pixel) that are in the
+        graph (a frozen one is thawed first); the others' observations wait. Returns the points observed now."""
+        seen: list[int] = []
+        for pid, px in observations.items():
+            pid = int(pid)
+            xy = (float(px[0]), float(px[1]))
+            if pid in self._frozen_points:
+                self._thaw(pid, values)  # seen again: back in the graph, held where the frozen map has it
+            if pid in self._points_in_graph:
+                self._keep(self._projection(kf, pid, xy), kf, (pid,))
+                seen.append(pid)
+            else:
+                self._waiting_obs.setdefault(pid, {})[kf] = xy
+        return seen
+
+    def add_observations(self, keyframe_id: int, observations) -> None:
+        """Observations of a keyframe already in the graph (and not frozen), found after it was added; a point it
+        already observes is left as it is. Optimised with the next ``solve``."""
+        kf = int(keyframe_id)
+        if kf not in self._keyframe_set or kf in self._frozen_kfs:
+            return
+        already = set(self._kf_points.get(kf, ()))
+        observations = {int(p): xy for p, xy in observations.items() if int(p) not in already}
+        values = gtsam.Values()
+        self._kf_points.setdefault(kf, []).extend(self._observe(kf, observations, values))
+        self._add_values(values)
+
+    def _add_values(self, values: gtsam.Values) -> None:
+        """New variables (thawed points) for the next solve."""
+        self._estimate.insert(values)
 
     def _thaw(self, pid: int, values: gtsam.Values) -> None:
         """A frozen point seen again re-enters the optimisation at its frozen estimate, held there by a tight prior
@@ -918,6 +940,9 @@ class IncrementalMapper(_MapperBase):
         return self._estimate
 
     def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
+        self._pending_values.insert(values)
+
+    def _add_values(self, values: gtsam.Values) -> None:
         self._pending_values.insert(values)
 
     def finish(self) -> MappingState:

@@ -41,7 +41,8 @@ class KeyframeMessage:
     dropped since its last keyframe (PnP outliers too often); dff: a DFF reading to tie to this keyframe, with
     hunt_from_keyframe: (3, 4, 4) the hunt frames' cameras (first, reference, last) from this keyframe's camera
     (None when unknown); merged_point_ids (M, 2): (duplicate, kept) map points the tracker found to be one point
-    (``tracker.map_search``): it follows the kept id from this keyframe on.
+    (``tracker.map_search``): it follows the kept id from this keyframe on; late_observations: (keyframe id, point
+    ids (L,), pixels (L, 2)) of map points an earlier keyframe saw that the search found only after it was sent.
     """
 
     generation: int
@@ -58,6 +59,7 @@ class KeyframeMessage:
     dff: DffReading | None = None
     hunt_from_keyframe: np.ndarray | None = None
     merged_point_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    late_observations: tuple[int, np.ndarray, np.ndarray] | None = None
 
 
 @dataclass(frozen=True, eq=False)

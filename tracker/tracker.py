@@ -252,6 +252,8 @@ class Tracker:
         self._search_due = False  # the map search runs in the tracked frame after each keyframe
         self._pending_merges: list[np.ndarray] = []  # (duplicate, kept) pairs for the next keyframe message
         self._reserved_ids = np.zeros(0, np.int64)  # visible points the last search did not find
+        self._kf_image: np.ndarray | None = None  # the last keyframe's image (the search's finds are traced back)
+        self._late: tuple[int, np.ndarray, np.ndarray] | None = None  # (keyframe, ids, px) for the next message
         self._updates_this_frame = 0
         self._graph_size = (0, 0)
         self._solve_times: list[float] = []
@@ -618,8 +620,10 @@ class Tracker:
         self._add_candidates(img, pose)
         self.map.count_keyframe_observations(self._tracks.track_id)
         merged = np.concatenate(self._pending_merges) if self._pending_merges else np.zeros((0, 2), np.int64)
+        late, self._late = self._late, None
         self._pending_merges = []
         self._search_due = self._search_map_points
+        self._kf_image = img
         reading, hunt = None, None
         if self._requested:
             reading = self._requested.pop()
@@ -635,7 +639,7 @@ class Tracker:
                 reading = None
         rel = pose @ invert_rigid(self.map.pose(ref))
         self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._tracks.px, dff=reading,
-                   hunt_from_keyframe=hunt, merged=merged)
+                   hunt_from_keyframe=hunt, merged=merged, late=late)
         self._set_reference(kf, ts)
         self._last_pose = self.map.pose(kf)  # this frame is the keyframe (its pose may just have been optimised)
 
@@ -663,13 +667,14 @@ class Tracker:
 
     def _send(self, kf: int, frame_index: int, ts: float, ref: int, cam_from_reference: np.ndarray,
               track_ids: np.ndarray, points_px: np.ndarray, new_points=None, dff: DffReading | None = None,
-              hunt_from_keyframe: np.ndarray | None = None, merged: np.ndarray | None = None) -> None:
+              hunt_from_keyframe: np.ndarray | None = None, merged: np.ndarray | None = None,
+              late: tuple[int, np.ndarray, np.ndarray] | None = None) -> None:
         culled = np.concatenate(self._culled) if self._culled else np.zeros(0, np.int64)
         self._culled = []
         msg = KeyframeMessage(self.map.generation, kf, frame_index, ts, ref, np.asarray(cam_from_reference).copy(),
                               self._version, np.asarray(track_ids, np.int64).copy(),
                               np.asarray(points_px, np.float64).copy(), new_points, culled, dff, hunt_from_keyframe,
-                              np.zeros((0, 2), np.int64) if merged is None else np.asarray(merged, np.int64))
+                              np.zeros((0, 2), np.int64) if merged is None else np.asarray(merged, np.int64), late)
         self._sent_keyframes.append(kf)
         self._n_sent += 1
         self._mapping.submit(msg)
@@ -714,6 +719,7 @@ class Tracker:
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px)
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
             Tracks.new(dense[found.search_rows], found.search_ids))
+        self._trace_to_keyframe(img, found.search_ids, dense[found.search_rows])
         self.map.kill(found.merged[:, 0])
         if len(found.merged):
             self._pending_merges.append(found.merged)
@@ -726,6 +732,18 @@ class Tracker:
             self._reserved_ids = point_ids[visible][~hit]
         self._n_found += found.n_found
         self._n_merged += len(found.merged)
+
+    def _trace_to_keyframe(self, img, ids: np.ndarray, px: np.ndarray) -> None:
+        """The points the search found in this frame, traced back by KLT into the keyframe just made (one frame
+        earlier): observations of that keyframe, sent late with the next one (the mapper adds them to the
+        keyframe it already has). A found point that disagrees with the current map by more than the PnP's
+        tolerance is an outlier of the next frames' poses and would not reach the next keyframe by itself: this
+        observation is where its correction of the map comes from."""
+        if self._kf_image is None or len(ids) == 0:
+            return
+        r = track(img, self._kf_image, px, self.config.klt)
+        self._late = (self._kf_id, np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok])
+        self.map.count_keyframe_observations(self._late[1])
 
     def _skip(self, reading: DffReading, reason: str) -> None:
         self.dff_records[reading.frame_index] = skipped(reading, reason)
@@ -740,7 +758,7 @@ class Tracker:
         for reading in self._requested:
             self._skip(reading, f"tracking was lost at frame {self._frame_index} before the reading's keyframe")
         self._requested, self._keyframe_requested = [], False
-        self._search_due, self._reserved_ids = False, np.zeros(0, np.int64)
+        self._search_due, self._reserved_ids, self._late = False, np.zeros(0, np.int64), None
         out = self._relocalise(img, ts)
         return out if out.get("pose") is not None else dict(out, reason=reason)
 
