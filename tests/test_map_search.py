@@ -19,7 +19,7 @@ from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import KeyframeIndex, match_by_projection
 from tracker.map import TrackerMap
-from tracker.map_search import MapSearchConfig, classify_matches, search_corners, spread, visible_points
+from tracker.map_search import MapSearchConfig, classify_matches, in_image, search_corners, seen_alike, spread
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
 
@@ -34,7 +34,7 @@ def _look_from(centre) -> np.ndarray:
     return T
 
 
-def test_visible_points_keeps_what_the_camera_sees_as_it_was_described():
+def test_points_in_view_and_seen_alike_are_searched_for():
     cam = _look_from([0, 0, 0])
     X = np.array([[0.0, 0.0, 1.0],     # straight ahead, described from the same place: kept
                   [0.0, 0.0, -1.0],    # behind
@@ -44,11 +44,12 @@ def test_visible_points_keeps_what_the_camera_sees_as_it_was_described():
                   [0.1, 0.05, 1.0]])   # never described (NaN pose)
     described = np.stack([_look_from([0, 0, 0]), _look_from([0, 0, 0]), _look_from([0, 0, 0]),
                           _look_from([0, 0, -1.0]), _look_from([1.0, 0, 0]), np.full((4, 4), np.nan)])
-    keep, uv = visible_points(cam, X, described, K, SIZE, MapSearchConfig())
-    assert keep.tolist() == [True, False, False, False, False, False]
-    np.testing.assert_allclose(uv, [[320.0, 240.0]])
-    keep, _ = visible_points(cam, X, described, K, SIZE, MapSearchConfig(max_depth_ratio=2.5, max_view_angle_deg=50))
-    assert keep.tolist() == [True, False, False, True, True, False]
+    inside, uv = in_image(cam, X, K, SIZE, 16.0)
+    assert inside.tolist() == [True, False, False, True, True, True]
+    np.testing.assert_allclose(uv[0], [320.0, 240.0])
+    assert seen_alike(cam, X, described, MapSearchConfig()).tolist() == [True, False, True, False, False, False]
+    wide = MapSearchConfig(max_depth_ratio=2.5, max_view_angle_deg=50)
+    assert seen_alike(cam, X, described, wide)[[0, 3, 4, 5]].tolist() == [True, True, True, False]
 
 
 def test_spread_takes_points_round_robin_over_the_grid_oldest_first():

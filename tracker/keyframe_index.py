@@ -120,12 +120,10 @@ class KeyframeIndex:
     def __len__(self) -> int:
         return len(self._entries)
 
-    def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray,
-            described: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels;
-        ``described``: ``describe(image, points_px)`` when the caller has it already."""
+    def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray) -> None:
+        """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels."""
         ids = np.asarray(point_ids, np.int64).reshape(-1)
-        rows, desc = self.describe(image, points_px) if described is None else described
+        rows, desc = self.describe(image, points_px)
         self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc)
         self._ids.append(int(keyframe_id))
         self._stacked = None

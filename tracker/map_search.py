@@ -11,7 +11,7 @@ later or culled). Its features are the frame's live tracks and *search corners* 
 corners near the projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
 long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
 (``tracker.keyframe_index``). A point is looked for only where it looks as it did in the keyframe whose descriptor
-it carries (``visible_points``: in front, inside the image, seen from a similar distance and direction).
+it carries (``in_image``: in front and inside the image; ``seen_alike``: from a similar distance and direction).
 
 Frames: ``cam_from_world`` (4, 4) takes world points (map units) into the camera (x right, y down, z forward);
 pixels are undistorted. What a match means (``classify_matches``): a search corner becomes a track with the point's
@@ -167,20 +167,6 @@ def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_f
         cos = np.sum(ray_now * ray_then, axis=1) / np.maximum(
             np.linalg.norm(ray_now, axis=1) * np.linalg.norm(ray_then, axis=1), 1e-300)
     return ok & (cos >= np.cos(np.radians(config.max_view_angle_deg)))
-
-
-def visible_points(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
-                   K: np.ndarray, size: tuple[int, int], config: MapSearchConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Which of N points should be found in the camera ``cam_from_world``, and where: ``in_image`` and
-    ``seen_alike``. points_world (N, 3); described_from_world (N, 4, 4): the camera of the keyframe each point's
-    descriptor comes from (NaN: none, never visible); K (3, 3); size (width, height). Returns (mask (N,), projected
-    pixels (M, 2) of the points the mask keeps)."""
-    keep, uv = in_image(cam_from_world, points_world, K, size, config.border_px)
-    idx = np.flatnonzero(keep)
-    alike = seen_alike(cam_from_world, np.asarray(points_world, np.float64).reshape(-1, 3)[idx],
-                       np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)[idx], config)
-    keep[idx[~alike]] = False
-    return keep, uv[alike]
 
 
 @dataclass(frozen=True, eq=False)
