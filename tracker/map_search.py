@@ -1,6 +1,6 @@
-"""The search of the map's points in a keyframe by projection (PTAM's tracking against the map, ORB-SLAM's search by
-projection): map points the tracker no longer follows are projected with the keyframe's pose and matched to the
-keyframe's features around their projections, so that a point seen again gains an observation instead of being
+"""The search of the map's points by projection (PTAM's tracking against the map, ORB-SLAM's search by projection):
+map points the tracker no longer follows are projected with a frame's pose and matched to the frame's features
+around their projections, so that a point seen again gains an observation instead of being
 made again as a new point, and a new point found where an old one projects is merged into it.
 
 The search runs once per keyframe, in the tracked frame after it (the keyframe's own frame already detects corners
@@ -15,9 +15,9 @@ it carries (``in_image``: in front and inside the image; ``seen_alike``: from a 
 
 Frames: ``cam_from_world`` (4, 4) takes world points (map units) into the camera (x right, y down, z forward);
 pixels are undistorted. What a match means (``classify_matches``): a search corner becomes a track with the point's
-id (the point is *found again*); a candidate track (not a map point yet) takes it too (the candidate was the point, made again); a
-map point tracked within ``merge_radius_px`` of the projection is a *duplicate* of the older point and is merged
-into it (the tracker follows the older id from then on; the mapper ties the two in its graph).
+id (the point is *found again*); a candidate track (not a map point yet) takes it too (the candidate was the point,
+made again); a map point tracked within ``merge_radius_px`` of the projection is a *duplicate* of the older point
+and is merged into it (the tracker follows the older id from then on; the mapper ties the two in its graph).
 """
 
 from __future__ import annotations

@@ -7,9 +7,10 @@ every keyframe of the map through :mod:`tracker.keyframe_index`; after
 :class:`EarlierMap`) and initialisation restarts).
 
 Tracking against the map: in the tracked frame after every keyframe the map's points the tracker no longer follows
-are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found again takes its old id (an
-observation for the mapper instead of a new point), a new track found on an old point is merged into it, and no new
-candidate starts where a visible point was not found; points too often searched for and not found are culled.
+are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found again takes its
+old id (an observation for the mapper instead of a new point), a new track found on an old point is merged into it,
+and no new candidate starts where a visible point was not found; points too often searched for and not found are
+culled.
 
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
@@ -143,7 +144,7 @@ class MappingStats:
     graph_points: int = 0
     points_made: int = 0  # map points the current map has had (live or not)
     observations_per_point: float = 0.0  # keyframes that observed each of them, mean (tracker.map.TrackerMap)
-    points_found_again: int = 0  # by the search of the map at keyframes (tracker.map_search)
+    points_found_again: int = 0  # by the search of the map after keyframes (tracker.map_search)
     points_merged: int = 0
 
 
