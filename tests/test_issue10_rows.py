@@ -273,7 +273,7 @@ ROWS = [
         "--synthetic-focus n900 makes the focus reading from depth maps, and .*tum has none",
         setup=_tum_without_depth, guard="tracker.pipeline:run_pipeline"),
     # both pixels where frame 28 has map points around them (360,260 lies on a bare patch: support 1, refused as it
-    # should be; 300,220 and 390,300 had support 3 and 4 until the map search stopped duplicate points: 1 and 1 now)
+    # should be; 300,220 and 390,300 had support 3 and 4 before the map search found old points again: fewer now)
     Row("measure reports how far it followed",
         lambda e: ["measure", e.p("S"), "--frame", "28", "--points", "320,220,390,260", "--follow", "5", "--no-progress",
                    "--json", e.p("m.json")], r"distance at frame 28: \d", ok=True, exit_code=0, setup=_session,

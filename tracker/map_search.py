@@ -5,9 +5,9 @@ made again as a new point, and a new point found where an old one projects is me
 
 The search runs once per keyframe, in the tracked frame after it (the keyframe's own frame already detects corners
 and sends the keyframe; this keeps each frame's latency bounded): the points found become tracks, which KLT carries
-on and the next keyframe sends to the mapper as observations; the visible points not found are remembered, and the
-next keyframe starts no new candidate where they project (the map already has a point there: it is either found
-later or culled). Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
+on and the next keyframe sends to the mapper as observations (and the finds are traced back into the keyframe just
+made, as its late observations); optionally (``reserve_unfound``) the next keyframe starts no new candidate where
+a visible point that was not found projects. Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
 corners near the projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
 long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
 (``tracker.keyframe_index``). A point is looked for only where it looks as it did in the keyframe whose descriptor
@@ -47,8 +47,9 @@ class MapSearchConfig:
     (cv2.goodFeaturesToTrack over the whole keyframe), kept ``search_min_distance_px`` from the tracks;
     cull_after_searches / cull_min_found_ratio: a point searched for at least this many times and found less than
     this fraction of them is removed from the map (PTAM's bad-point rule: occluded, or a bad point);
-    reserve_unfound: where a visible point was not found, the keyframe starts no new candidate (the map already
-    has a point there: it is either found later or culled by the rule before)."""
+    reserve_unfound: where a visible point was not found, the next keyframe starts no new candidate (the map
+    already has a point there: it is either found later or culled by the rule before). Off by default: it made ~7 %
+    fewer points but left the map too sparse for the Metre's support (3 points within 25 px) on a 3 s session."""
 
     enabled: bool = True
     radius_px: float = 6.0
@@ -63,7 +64,7 @@ class MapSearchConfig:
     search_min_distance_px: float = 4.0
     cull_after_searches: int = 10
     cull_min_found_ratio: float = 0.1
-    reserve_unfound: bool = True
+    reserve_unfound: bool = False
 
     def __post_init__(self) -> None:
         for name in ("radius_px", "merge_radius_px", "border_px", "search_min_distance_px"):

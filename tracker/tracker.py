@@ -9,8 +9,7 @@ every keyframe of the map through :mod:`tracker.keyframe_index`; after
 Tracking against the map: in the tracked frame after every keyframe the map's points the tracker no longer follows
 are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found again takes its
 old id (an observation for the mapper instead of a new point), a new track found on an old point is merged into it,
-and no new candidate starts where a visible point was not found; points too often searched for and not found are
-culled.
+and points too often searched for and not found are culled.
 
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
