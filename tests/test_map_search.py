@@ -160,8 +160,8 @@ def _track(orbit, enabled: bool, optimised: bool = True):
 
 def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
     """On a 6 s rendered orbit (iSAM2 mapping) the camera comes back over what it saw: with the search, old points
-    are found again at the keyframes (their ids come back into the tracks), fewer points are made and each is seen by more
-    keyframes; without it, none is found."""
+    are found again after the keyframes (their ids come back into the tracks), no more points are made (935 against
+    942: a 6 s orbit revisits little) and each is seen by more keyframes; without it, none is found."""
     on, off = _track(orbit, True).mapping_stats, _track(orbit, False).mapping_stats
     assert off.points_found_again == 0 and off.points_merged == 0
     assert on.points_found_again > 100
