@@ -271,10 +271,18 @@ class LocalMapping:
             return
         obs = {int(i): (float(x), float(y)) for i, (x, y) in zip(np.asarray(ids).tolist(), np.asarray(px).tolist())
                if int(i) in self._points and int(i) not in self._dead}
-        cap = int(self.config.max_frozen_observations_per_keyframe)
-        frozen = [i for i in obs if self.backend.is_frozen([i])[0]]
-        for i in frozen[cap:]:
-            del obs[i]
+        # the graph's caps as for any keyframe: frozen points up to max_frozen_observations_per_keyframe, the others
+        # only while fewer than max_observations_per_point keyframes see them (a point's clique grows with them)
+        cfg = self.config
+        keys = np.fromiter(obs, dtype=np.int64, count=len(obs))
+        frozen = self.backend.is_frozen(keys)
+        seen = self.backend.observation_counts(keys)
+        keep = set(keys[frozen][:int(cfg.max_frozen_observations_per_keyframe)].tolist())
+        if cfg.max_observations_per_point > 0:
+            keep |= set(keys[~frozen & (seen < cfg.max_observations_per_point)].tolist())
+        else:
+            keep |= set(keys[~frozen].tolist())
+        obs = {i: xy for i, xy in obs.items() if i in keep}
         if obs:
             self.backend.add_observations(int(kf), obs)
 
