@@ -11,7 +11,6 @@ import pytest
 
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
-from slamscale.focused_plane import DffMetricObservation
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
 from tracker.interfaces import KeyframeData, MapPointData
@@ -22,6 +21,7 @@ from tracker.map import TrackerMap
 from tracker.map_search import MapSearchConfig, classify_matches, in_image, search_corners, seen_alike, spread
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
+from test_mapping import exploring_session
 
 K = np.array([[500.0, 0, 320], [0, 500.0, 240], [0, 0, 1]])
 SIZE = (640, 480)
@@ -178,27 +178,6 @@ def test_the_tracker_without_optimisation_does_not_search(orbit):
 CAMERA = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
 
 
-def _exploring(mapper, rng):
-    """A 30-keyframe exploring session into ``mapper`` (exact poses, points perturbed by 0.1 mm), metric from
-    keyframe 0. Returns the simulated session."""
-    from slamscale.sim.geometric import ExploringSceneConfig, simulate_exploring_session
-    from slamscale.sim.trajectories import orbit_trajectory
-
-    cam_from_world = np.linalg.inv(orbit_trajectory(6.0, 5.0, 0).world_from_cam())
-    session = simulate_exploring_session(rng, cam_from_world, CAMERA, ExploringSceneConfig())
-    seen = set()
-    for k in range(session.n_keyframes):
-        obs = session.observations[k]
-        new = [MapPointData(i, session.landmarks_world[i] + rng.normal(0, 1e-4, 3)) for i in obs if i not in seen]
-        seen |= set(obs)
-        metric = []
-        if k == 0:
-            z = session.depths_in(0, list(obs))
-            metric = [DffMetricObservation(0, tuple(obs), 1000.0 * float(np.median(z)), 0.5)]
-        mapper.add_keyframe(KeyframeData(k, k, 0.2 * k, cam_from_world[k], obs), new, metric)
-    return session, cam_from_world
-
-
 @pytest.mark.parametrize("mapper_cls,config_cls", [(BatchMapper, BatchMapperConfig),
                                                     (IncrementalMapper, IncrementalMapperConfig)])
 def test_a_frozen_point_seen_again_anchors_the_keyframe_that_sees_it(mapper_cls, config_cls):
@@ -206,7 +185,7 @@ def test_a_frozen_point_seen_again_anchors_the_keyframe_that_sees_it(mapper_cls,
     only frozen points: they re-enter the graph held where they were frozen, and pull the keyframe to its true pose
     (without them it would see nothing the optimiser could use)."""
     mapper = mapper_cls(CAMERA, config_cls(mapper=MapperConfig(active_keyframes=10, freeze_every=5)))
-    session, truth = _exploring(mapper, np.random.default_rng(4))
+    session, truth = exploring_session(mapper, np.random.default_rng(4))
     ids = np.array(sorted(session.observations[0]))
     ids = ids[mapper.is_frozen(ids)]  # (a few are still seen by active keyframes)
     assert len(ids) >= 30
@@ -260,7 +239,7 @@ def test_late_observations_join_a_keyframe_already_in_the_graph(mapper_cls):
     keyframe, and a frozen one is thawed for it."""
     mapper = mapper_cls(CAMERA, (BatchMapperConfig if mapper_cls is BatchMapper else IncrementalMapperConfig)(
         mapper=MapperConfig(active_keyframes=10, freeze_every=5)))
-    session, truth = _exploring(mapper, np.random.default_rng(4))
+    session, truth = exploring_session(mapper, np.random.default_rng(4))
     last = session.n_keyframes - 1
     ids = np.array(sorted(session.observations[0]))
     frozen = [int(i) for i in ids[mapper.is_frozen(ids)]][:10]

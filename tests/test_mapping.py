@@ -237,13 +237,13 @@ def test_a_keyframe_that_sees_nothing_is_not_fatal(mapper_cls, clean_session):
 
 
 # ---- a graph that stays small ------------------------------------------------------------------------------------
-def _exploring_run(mapper):
-    """A 30-keyframe exploring table-top session (noisy pixels, exact initial poses, points perturbed by 0.1 mm),
-    metric from a DFF-like reading of keyframe 0. Returns (mapper state, true cam_from_world)."""
+def exploring_session(mapper, rng):
+    """A 30-keyframe exploring table-top session fed to ``mapper`` (noisy pixels, exact initial poses, points
+    perturbed by 0.1 mm), metric from a DFF-like reading of keyframe 0. Returns (the simulated session, true
+    cam_from_world)."""
     from slamscale.sim.geometric import ExploringSceneConfig, simulate_exploring_session
     from slamscale.sim.trajectories import orbit_trajectory
 
-    rng = np.random.default_rng(4)
     cam_from_world = np.linalg.inv(orbit_trajectory(6.0, 5.0, 0).world_from_cam())
     camera = PinholeCamera(640, 480, 500.0, 500.0, 319.5, 239.5)
     session = simulate_exploring_session(rng, cam_from_world, camera, ExploringSceneConfig())
@@ -257,6 +257,12 @@ def _exploring_run(mapper):
             z = session.depths_in(0, list(obs))
             metric = [DffMetricObservation(0, tuple(obs), 1000.0 * float(np.median(z)), 0.5)]
         mapper.add_keyframe(KeyframeData(k, k, 0.2 * k, cam_from_world[k], obs), new, metric)
+    return session, cam_from_world
+
+
+def _exploring_run(mapper):
+    """``exploring_session`` with seed 4. Returns (mapper state, true cam_from_world)."""
+    _, cam_from_world = exploring_session(mapper, np.random.default_rng(4))
     return mapper.state(), cam_from_world
 
 

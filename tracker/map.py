@@ -93,24 +93,23 @@ class TrackerMap:
                           min_visible: int) -> np.ndarray:
         """Count a tracking of the points ``ids`` (PnP inlier or not); returns the ids culled now (seen at least
         ``min_visible`` times and an inlier less than ``min_inlier_ratio`` of them). Touches only these points."""
-        ids = np.asarray(ids, dtype=np.int64)
-        visible = self._visible.get(ids) + 1
-        inlier = self._inlier.get(ids) + np.asarray(inliers, dtype=np.int32)
-        self._visible.set(ids, visible)
-        self._inlier.set(ids, inlier)
-        bad = ids[(visible >= min_visible) & (inlier < min_inlier_ratio * visible)]
-        self.kill(bad)
-        return bad
+        return self._count_and_cull(self._visible, self._inlier, ids, inliers, min_visible, min_inlier_ratio)
 
     def record_search(self, searched_ids: np.ndarray, found: np.ndarray, after: int, min_found_ratio: float) -> np.ndarray:
         """Count a search of the points ``searched_ids`` (``found`` (N,) bool); returns the ids culled now (searched
         at least ``after`` times and found less than ``min_found_ratio`` of them)."""
-        ids = np.asarray(searched_ids, dtype=np.int64)
-        searched = self._searched.get(ids) + 1
-        hits = self._found.get(ids) + np.asarray(found, dtype=np.int32)
-        self._searched.set(ids, searched)
-        self._found.set(ids, hits)
-        bad = ids[(searched >= after) & (hits < min_found_ratio * searched)]
+        return self._count_and_cull(self._searched, self._found, searched_ids, found, after, min_found_ratio)
+
+    def _count_and_cull(self, tries: IdArray, hits: IdArray, ids, hit: np.ndarray, min_tries: int,
+                        min_ratio: float) -> np.ndarray:
+        """One more try of each of ``ids`` (``hit`` (N,) bool: it succeeded); kills and returns the ids tried at least
+        ``min_tries`` times that succeeded less than ``min_ratio`` of them."""
+        ids = np.asarray(ids, dtype=np.int64)
+        n_tries = tries.get(ids) + 1
+        n_hits = hits.get(ids) + np.asarray(hit, dtype=np.int32)
+        tries.set(ids, n_tries)
+        hits.set(ids, n_hits)
+        bad = ids[(n_tries >= min_tries) & (n_hits < min_ratio * n_tries)]
         self.kill(bad)
         return bad
 
