@@ -177,14 +177,13 @@ class SearchMatches:
     track_ids (T,): the tracks' ids after the search (a candidate found to be an old point, or a duplicate map
     point, now carries the old point's id); search_rows (F,) / search_ids (F,): the search corners (rows among them)
     where a point was found, and its id; merged (M, 2) int64: (duplicate, kept) point ids; n_found: points found
-    again (on candidates and search corners); n_searched: points projected into the keyframe."""
+    again (on candidates and search corners)."""
 
     track_ids: np.ndarray
     search_rows: np.ndarray
     search_ids: np.ndarray
     merged: np.ndarray
     n_found: int
-    n_searched: int
 
 
 def classify_matches(point_ids: np.ndarray, projected_px: np.ndarray, match_rows: np.ndarray,
@@ -211,4 +210,4 @@ def classify_matches(point_ids: np.ndarray, projected_px: np.ndarray, match_rows
             merged.append((int(tids[c]), pid))
             tids[c] = pid
     return SearchMatches(tids, np.asarray(search_rows, np.int64), np.asarray(search_ids, np.int64),
-                         np.asarray(merged, np.int64).reshape(-1, 2), found, len(point_ids))
+                         np.asarray(merged, np.int64).reshape(-1, 2), found)

@@ -282,7 +282,6 @@ class _MapperBase:
         self._frozen_arrays: tuple | None = None  # values_state(self._frozen), cached
         self._needs_rebuild = False
         self._anchored: set[int] = set()  # thawed points, held by a prior (one view determines them)
-        self._n_merged = 0
 
     # ---- properties -------------------------------------------------------------------------------------------
     @property
@@ -526,7 +525,6 @@ class _MapperBase:
             noise = gtsam.noiseModel.Isotropic.Sigma(3, self._cfg.merge_sigma)
             self._keep(gtsam.BetweenFactorPoint3(point_key(dup), point_key(kept), np.zeros(3), noise), None,
                        (dup, kept))
-            self._n_merged += 1
             return
         waiting = self._waiting_obs.pop(dup, {})
         self._point_init.pop(dup, None)
@@ -535,7 +533,6 @@ class _MapperBase:
             if okf not in seen_by and okf not in self._frozen_kfs and okf in self._keyframe_set:
                 self._keep(self._projection(okf, kept, xy), okf, (kept,))
                 self._kf_points.setdefault(okf, []).append(kept)
-        self._n_merged += 1
 
     def _flush_dff(self) -> None:
         """DFF items whose pose and point are in the graph become one factor per reading."""
