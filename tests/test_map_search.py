@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 import pytest
 
@@ -16,9 +17,10 @@ from slamscale.session_sim import simulate_session
 from tracker.interfaces import KeyframeData, MapPointData
 from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
-from tracker.keyframe_index import KeyframeIndex, match_by_projection
+from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.map import TrackerMap
-from tracker.map_search import MapSearchConfig, classify_matches, in_image, search_corners, seen_alike, spread
+from tracker.map_search import (MapSearchConfig, classify_matches, in_image, match_at_octaves, octave_shift,
+                                search_corners, seen_alike, spread)
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
 from test_mapping import exploring_session
@@ -115,15 +117,68 @@ def test_points_searched_and_seldom_found_are_culled():
 def test_orb_description_keeps_the_rows_it_describes(monkeypatch):
     rng = np.random.default_rng(1)
     image = rng.integers(0, 256, (480, 640), dtype=np.uint8)
-    px = np.vstack([rng.uniform([0, 0], [640, 480], (500, 2)), [[31.0, 100.0], [30.99, 100.0], [608.99, 50.0], [608.9999999, 60.0]]])
-    index = KeyframeIndex()
-    rows, desc = index.describe(image, px)
-    each_rows, each_desc = index._describe_each(image, px)
+    edge = KeyframeIndexConfig().orb_edge_px
+    px = np.vstack([rng.uniform([0, 0], [640, 480], (500, 2)), [[edge, 100.0], [edge - 0.01, 100.0],
+                                                                [640 - edge - 0.01, 50.0], [640 - edge - 1e-7, 60.0]]])
+    index = KeyframeIndex(point_levels=3)
+    rows, desc = index.describe_levels(image, px, 3)
+    each_rows, each_desc = index._describe_each(image, px, range(3))
     np.testing.assert_array_equal(rows, each_rows)
     np.testing.assert_array_equal(desc, each_desc)
+    assert desc.shape == (len(rows), 3, 32)
+    np.testing.assert_array_equal(index.describe(image, px, octave=2)[1], desc[:, 2])
     # the border test agrees with ORB's (float32 pixels): no keypoint is dropped behind its back
     monkeypatch.setattr(KeyframeIndex, "_describe_each", lambda *a: pytest.fail("ORB dropped a keypoint"))
     index.describe(image, px)
+
+
+def _texture(seed: int, size=(480, 640)) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur((rng.random(size) * 255).astype(np.float32), (0, 0), 2.0).clip(0, 255).astype(np.uint8)
+
+
+def test_orb_octaves_describe_the_image_shrunk():
+    image = _texture(3)
+    index = KeyframeIndex(point_levels=2)
+    px = np.random.default_rng(4).uniform(60, 400, (200, 2))
+    rows, desc = index.describe_levels(image, px, 2)
+    small = cv2.resize(image, None, fx=1 / ORB_SCALE, fy=1 / ORB_SCALE, interpolation=cv2.INTER_AREA)
+    small_rows, small_desc = index.describe(small, px[rows] / ORB_SCALE)
+    same_scale = np.unpackbits(small_desc ^ desc[small_rows, 1], axis=1).sum(axis=1)
+    other_scale = np.unpackbits(small_desc ^ desc[small_rows, 0], axis=1).sum(axis=1)
+    assert np.median(same_scale) < 25 < np.median(other_scale)
+
+
+def test_a_point_seen_from_farther_is_matched_at_its_octave():
+    """A keyframe described a patch; the frame sees it 1.44x smaller (from 1.44x farther): only the point's octave-2
+    descriptor matches the frame's octave 0; from 1.44x closer the frame's octave 2 matches the point's octave 0."""
+    near = _texture(5, (960, 1280))
+    far = cv2.resize(near, None, fx=1 / ORB_SCALE ** 2, fy=1 / ORB_SCALE ** 2, interpolation=cv2.INTER_AREA)
+    index = KeyframeIndex(point_levels=3)
+    pts_near = np.random.default_rng(6).uniform(200, 600, (80, 2))
+    pts_far = pts_near / ORB_SCALE ** 2
+    rows, point_desc = index.describe_levels(near, pts_near, 3)
+    frame_px = pts_far[rows] + np.random.default_rng(7).normal(0, 0.3, (len(rows), 2))
+    projected = pts_far[rows] + 2.0
+    describe = lambda p, o: index.describe(far, p, o)
+    cam = np.eye(4)
+    X = np.column_stack([np.zeros((len(rows), 2)), np.full(len(rows), 1.44)])
+    then = np.tile(np.eye(4), (len(rows), 1, 1))
+    then[:, 2, 3] = 1.0 - 1.44  # the keyframe was 1.44x closer: depth 1.0 there, 1.44 now
+    shift = octave_shift(cam, X, then, 3, ORB_SCALE)
+    assert np.all(shift == -2)
+    r, c = match_at_octaves(projected, point_desc, shift, frame_px, describe, 6.0, 50)
+    assert len(r) >= 0.8 * len(rows) and np.array_equal(r, c)
+    r0, _ = match_at_octaves(projected, point_desc, np.zeros_like(shift), frame_px, describe, 6.0, 50)
+    assert len(r0) < 0.3 * len(rows)
+    # the other way round: the keyframe saw the far image, the frame the near one
+    rows_far, far_desc = index.describe_levels(far, pts_far, 3)
+    inside = rows_far[np.all((pts_near[rows_far] > 40) & (pts_near[rows_far] < [1240, 920]), axis=1)]
+    keep = np.isin(rows_far, inside)
+    describe_near = lambda p, o: index.describe(near, p, o)
+    r, c = match_at_octaves(pts_near[rows_far][keep] + 2.0, far_desc[keep], np.full(keep.sum(), 2),
+                            pts_near[rows_far][keep], describe_near, 6.0, 50)
+    assert len(r) >= 0.8 * keep.sum() and np.array_equal(r, c)
 
 
 def test_search_corners_stay_near_the_projections_and_away_from_the_tracks():

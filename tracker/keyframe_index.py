@@ -32,6 +32,9 @@ class KeyframeIndexConfig:
     thumbnail_px: tuple[int, int] = (40, 30)  # (width, height), PTAM 2's size
     thumbnail_blur_sigma: float = 2.5  # pixels of the thumbnail
     orb_patch_px: int = 31
+    # no descriptor closer to the border than this: the upright pattern reaches 15 px from its centre, ORB's 7 x 7
+    # blur 3 more (ORB's default, the patch size, left 21 % of a 640 x 480 frame undescribed)
+    orb_edge_px: int = 19
     max_hamming: int = 64  # of 256 bits
     ratio: float = 0.8  # best / second-best Hamming distance
     candidates: int = 3  # keyframes whose matches are pooled per frame while lost
@@ -45,6 +48,9 @@ class KeyframeIndexConfig:
             raise InvalidInputError(f"KeyframeIndexConfig.ratio must be in (0, 1], got {self.ratio!r}")
         if not float(self.search_radius_px) > 0:
             raise InvalidInputError(f"KeyframeIndexConfig.search_radius_px must be > 0, got {self.search_radius_px!r}")
+        if int(self.orb_edge_px) < int(self.orb_patch_px) // 2 + 3:
+            raise InvalidInputError(f"KeyframeIndexConfig.orb_edge_px must be at least orb_patch_px // 2 + 3 (ORB's "
+                                    f"pattern and blur), got {self.orb_edge_px!r}")
         for name in ("candidates", "max_hamming", "orb_patch_px"):
             if int(getattr(self, name)) < 1:
                 raise InvalidInputError(f"KeyframeIndexConfig.{name} must be >= 1, got {getattr(self, name)!r}")
@@ -97,6 +103,9 @@ def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame
     return _one_to_one(point[best].tolist(), feature[best].tolist())
 
 
+ORB_SCALE = 1.2  # OpenCV ORB's default scale factor between octaves (the index's ORB keeps it)
+
+
 def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> np.ndarray:
     """PTAM 2's small blurry image of a (H, W) uint8 frame: (h, w) float32, zero mean."""
     small = cv2.resize(image, tuple(int(v) for v in config.thumbnail_px), interpolation=cv2.INTER_AREA)
@@ -107,14 +116,21 @@ def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConf
 class KeyframeIndex:
     """The keyframes of one map (ids as the tracker's map gives them)."""
 
-    def __init__(self, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> None:
+    def __init__(self, config: KeyframeIndexConfig = KeyframeIndexConfig(), point_levels: int = 1) -> None:
+        """point_levels: each map point keeps its latest descriptor at this many ORB octaves (scale factor
+        ``ORB_SCALE``: octave l describes the keyframe shrunk by ORB_SCALE ** l), so that the map search can match a
+        point seen from farther away than then."""
+        if int(point_levels) < 1:
+            raise InvalidInputError(f"KeyframeIndex point_levels must be >= 1, got {point_levels!r}")
         self.config = config
-        self._orb = cv2.ORB_create(patchSize=int(config.orb_patch_px), edgeThreshold=int(config.orb_patch_px))
+        self.point_levels = int(point_levels)
+        self._orb = cv2.ORB_create(patchSize=int(config.orb_patch_px), edgeThreshold=int(config.orb_edge_px))
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self._entries: dict[int, _Entry] = {}
         self._ids: list[int] = []
         self._stacked: np.ndarray | None = None  # the thumbnails as one (K, h, w) array, rebuilt after adds
-        self._point_descriptor = IdArray((32,), fill=0, dtype=np.uint8)  # of the latest keyframe observation
+        # of the latest keyframe observation, at each octave
+        self._point_descriptor = IdArray((self.point_levels, 32), fill=0, dtype=np.uint8)
         self._point_keyframe = IdArray((), fill=-1, dtype=np.int64)  # that keyframe (-1: never described)
 
     def __len__(self) -> int:
@@ -123,45 +139,60 @@ class KeyframeIndex:
     def add(self, keyframe_id: int, image: np.ndarray, point_ids: np.ndarray, points_px: np.ndarray) -> None:
         """Index keyframe ``keyframe_id``: its (H, W) uint8 image, the map points it tracks and their pixels."""
         ids = np.asarray(point_ids, np.int64).reshape(-1)
-        rows, desc = self.describe(image, points_px)
-        self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc)
+        rows, desc = self.describe_levels(image, points_px, self.point_levels)
+        self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc[:, 0])
         self._ids.append(int(keyframe_id))
         self._stacked = None
         self._point_descriptor.set(ids[rows], desc)
         self._point_keyframe.set(ids[rows], int(keyframe_id))
 
     def point_descriptors(self, point_ids) -> tuple[np.ndarray, np.ndarray]:
-        """(descriptors (N, 32) uint8, keyframe ids (N,)) of the points' latest keyframe observations; keyframe -1
-        (and a zero descriptor) for a point no keyframe has described."""
+        """(descriptors (N, point_levels, 32) uint8, keyframe ids (N,)) of the points' latest keyframe
+        observations, octave 0 first; keyframe -1 (and zero descriptors) for a point no keyframe has described."""
         return self._point_descriptor.get(point_ids), self._point_keyframe.get(point_ids)
 
-    def describe(self, image: np.ndarray, points_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, 32) uint8 descriptors), upright."""
+    def describe(self, image: np.ndarray, points_px: np.ndarray, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, 32) uint8 descriptors), upright, at ORB
+        octave ``octave`` (the image shrunk by ORB_SCALE ** octave)."""
+        rows, desc = self.describe_levels(image, points_px, 1, first_octave=octave)
+        return rows, desc[:, 0]
+
+    def describe_levels(self, image: np.ndarray, points_px: np.ndarray, levels: int,
+                        first_octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, levels, 32) uint8 descriptors at the
+        octaves first_octave .. first_octave + levels - 1), upright, in one ORB call."""
         px = np.asarray(points_px, np.float64).reshape(-1, 2)
         size = float(self.config.orb_patch_px)
         # ORB drops keypoints within its edge threshold of the border: leave them out first, so that the rows of
         # the descriptors are known without a class id per keypoint
         # (ORB tests the rounded float32 pixel: 30.99 stays, 608.99 goes)
         h, w = image.shape[:2]
-        edge = int(self.config.orb_patch_px)
+        edge = int(self.config.orb_edge_px)
         px32 = px.astype(np.float32)
         r = np.rint(px32)
         rows = np.flatnonzero((r[:, 0] >= edge) & (r[:, 0] < w - edge) & (r[:, 1] >= edge) & (r[:, 1] < h - edge))
         if len(rows) == 0:
             return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-        keypoints = cv2.KeyPoint.convert(px32[rows], size)
+        octaves = range(int(first_octave), int(first_octave) + int(levels))
+        # ORB takes each keypoint's octave from the keypoint and returns them grouped by octave, in order
+        keypoints = [k for o in octaves for k in cv2.KeyPoint.convert(px32[rows], size, 0.0, o)]
         kept, desc = self._orb.compute(image, keypoints)
-        if desc is None or len(kept) != len(rows):
-            return self._describe_each(image, px)
-        return rows.astype(np.int64), desc
+        if desc is None or len(kept) != len(keypoints):
+            return self._describe_each(image, px, octaves)
+        return rows.astype(np.int64), desc.reshape(len(octaves), len(rows), 32).transpose(1, 0, 2)
 
-    def _describe_each(self, image: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _describe_each(self, image: np.ndarray, px: np.ndarray, octaves: range) -> tuple[np.ndarray, np.ndarray]:
         size = float(self.config.orb_patch_px)
-        keypoints = [cv2.KeyPoint(x, y, size, 0.0, 0, 0, k) for k, (x, y) in enumerate(px.tolist())]
-        kept, desc = self._orb.compute(image, keypoints) if keypoints else ((), None)
-        if desc is None or not kept:
-            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
-        return np.array([k.class_id for k in kept], dtype=np.int64), desc
+        found = []
+        for o in octaves:
+            keypoints = [cv2.KeyPoint(x, y, size, 0.0, 0, o, k) for k, (x, y) in enumerate(px.tolist())]
+            kept, desc = self._orb.compute(image, keypoints) if keypoints else ((), None)
+            if desc is None or not kept:
+                return np.zeros(0, np.int64), np.zeros((0, len(octaves), 32), np.uint8)
+            found.append(dict(zip((k.class_id for k in kept), desc)))
+        rows = sorted(set.intersection(*(set(f) for f in found)))
+        desc = np.array([[f[r] for f in found] for r in rows], np.uint8).reshape(len(rows), len(octaves), 32)
+        return np.array(rows, dtype=np.int64), desc
 
     def candidates(self, image: np.ndarray, n: int | None = None) -> list[int]:
         """The ``n`` (default ``config.candidates``) keyframe ids whose thumbnails are closest to the frame's."""

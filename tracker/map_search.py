@@ -31,6 +31,7 @@ from scipy.spatial import cKDTree
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
 from tracker.features import exclusion_mask
+from tracker.keyframe_index import match_by_projection
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ class MapSearchConfig:
     radius_px: float = 6.0
     max_hamming: int = 50
     merge_radius_px: float = 2.0
-    max_depth_ratio: float = 1.4
+    max_depth_ratio: float = 1.75
     max_view_angle_deg: float = 30.0
     border_px: float = 16.0
     max_points: int = 400
@@ -65,6 +66,7 @@ class MapSearchConfig:
     cull_after_searches: int = 10
     cull_min_found_ratio: float = 0.1
     reserve_unfound: bool = False
+    scale_levels: int = 3
 
     def __post_init__(self) -> None:
         for name in ("radius_px", "merge_radius_px", "border_px", "search_min_distance_px"):
@@ -78,6 +80,8 @@ class MapSearchConfig:
         if not 0.0 < float(self.max_view_angle_deg) <= 90.0:
             raise InvalidInputError(f"MapSearchConfig.max_view_angle_deg must be in (0, 90], got "
                                     f"{self.max_view_angle_deg!r}")
+        if int(self.scale_levels) < 1:
+            raise InvalidInputError(f"MapSearchConfig.scale_levels must be >= 1, got {self.scale_levels!r}")
         if int(self.max_points) < 1:
             raise InvalidInputError(f"MapSearchConfig.max_points must be >= 1, got {self.max_points!r}")
         if int(self.cull_after_searches) < 1 or not 0.0 <= float(self.cull_min_found_ratio) <= 1.0:
@@ -91,24 +95,26 @@ class MapSearchConfig:
 
 
 def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray, config: MapSearchConfig) -> np.ndarray:
-    """(N, 2) dense corners of a (H, W) uint8 keyframe to search the map's points among: Shi-Tomasi corners found on
-    the half-resolution image (4x cheaper; the detector's coarse level does the same), only those within
-    ``radius_px`` of a projection ``near_px`` (M, 2), refined to sub-pixel at full resolution (as the detector's);
-    at least ``search_min_distance_px`` from ``exclude_px`` (the tracks) and ``border_px`` from the border."""
+    """(N, 2) dense corners of a (H, W) uint8 frame to search the map's points among: Shi-Tomasi corners at full
+    resolution with the detector's 5 px block, only inside discs of ``radius_px`` + 1 around the projections
+    ``near_px`` (M, 2) (so that the ``search_corners`` budget is spent where points are looked for), refined to
+    sub-pixel, at least ``search_min_distance_px`` from ``exclude_px`` (the tracks) and ``border_px`` from the
+    border. (Half resolution, over the whole frame, found a corner with a matching descriptor within 6 px for 28 %
+    of the points searched for, this 45 %: the half-resolution corners sit a pixel or two off the full-resolution
+    corner the point was made at.)"""
     near_px = np.asarray(near_px, np.float64).reshape(-1, 2)
     if int(config.search_corners) == 0 or len(near_px) == 0:
         return np.zeros((0, 2))
-    half = cv2.pyrDown(image)
-    mask = exclusion_mask(half.shape, np.asarray(exclude_px, np.float64).reshape(-1, 2) / 2.0,
-                          config.search_min_distance_px / 2.0, int(np.ceil(config.border_px / 2.0)))
-    corners = cv2.goodFeaturesToTrack(half, int(config.search_corners), float(config.search_quality),
-                                      max(1.0, float(config.search_min_distance_px) / 2.0), mask=mask, blockSize=3)
+    mask = exclusion_mask(image.shape, np.asarray(exclude_px, np.float64).reshape(-1, 2),
+                          config.search_min_distance_px, int(np.ceil(config.border_px)))
+    windows = np.zeros_like(mask)
+    r = int(np.ceil(config.radius_px)) + 1
+    for x, y in np.rint(near_px).astype(np.int64).tolist():
+        cv2.circle(windows, (x, y), r, 255, -1)
+    corners = cv2.goodFeaturesToTrack(image, int(config.search_corners), float(config.search_quality),
+                                      float(config.search_min_distance_px), mask=cv2.bitwise_and(mask, windows),
+                                      blockSize=5)
     if corners is None:
-        return np.zeros((0, 2))
-    corners = corners.reshape(-1, 2).astype(np.float64) * 2.0 + 0.5
-    close, _ = cKDTree(near_px).query(corners, distance_upper_bound=float(config.radius_px) + 2.0)
-    corners = corners[np.isfinite(close)]
-    if len(corners) == 0:
         return np.zeros((0, 2))
     corners = cv2.cornerSubPix(image, corners.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
                                (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.05))
@@ -168,6 +174,55 @@ def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_f
         cos = np.sum(ray_now * ray_then, axis=1) / np.maximum(
             np.linalg.norm(ray_now, axis=1) * np.linalg.norm(ray_then, axis=1), 1e-300)
     return ok & (cos >= np.cos(np.radians(config.max_view_angle_deg)))
+
+
+def octave_shift(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
+                 levels: int, scale: float) -> np.ndarray:
+    """(N,) int: how many ORB octaves (factor ``scale``) larger each point looks now than in the keyframe its
+    descriptor comes from (its depth then over its depth now), rounded and clipped to +-(levels - 1). A positive
+    shift is matched by describing the frame at that octave against the point's octave-0 descriptor; a negative one
+    by the point's descriptor at octave -shift against the frame's octave 0."""
+    X = np.asarray(points_world, np.float64).reshape(-1, 3)
+    described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
+    z_now = transform_points(cam_from_world, X)[:, 2]
+    z_then = np.einsum("nij,nj->ni", described[:, :3, :3], X)[:, 2] + described[:, 2, 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = np.rint(np.log(z_then / z_now) / np.log(float(scale)))
+    shift = np.where(np.isfinite(shift), shift, 0.0)
+    return np.clip(shift, -(int(levels) - 1), int(levels) - 1).astype(np.int64)
+
+
+def match_at_octaves(projected_px: np.ndarray, point_descriptors: np.ndarray, shift: np.ndarray,
+                     frame_px: np.ndarray, describe, radius_px: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+    """Guided matching across scales: point k (projected at ``projected_px[k]``, descriptors (K, L, 32) at L
+    octaves, ``shift[k]`` from ``octave_shift``) takes the frame feature within ``radius_px`` nearest in Hamming
+    distance (at most ``max_hamming``), its descriptor at octave max(-shift, 0) against the frame's at octave
+    max(shift, 0); ``describe(px (M, 2), octave)`` gives (rows of px it described, their (R, 32) descriptors). A
+    feature claimed by two points goes to neither. Returns (rows into the points, rows into ``frame_px``)."""
+    shift = np.asarray(shift, np.int64)
+    frame_px = np.asarray(frame_px, np.float64).reshape(-1, 2)
+    if len(shift) == 0 or len(frame_px) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    query = np.asarray(point_descriptors)[np.arange(len(shift)), np.maximum(-shift, 0)]
+    tree = cKDTree(frame_px)
+    rows, cols = [], []
+    for octave in np.unique(np.maximum(shift, 0)).tolist():
+        points = np.flatnonzero(np.maximum(shift, 0) == octave)
+        near = tree.query_ball_point(projected_px[points], r=float(radius_px))
+        features = np.unique(np.fromiter((j for c in near for j in c), dtype=np.int64))
+        if len(features) == 0:
+            continue
+        described, desc = describe(frame_px[features], octave)
+        r, c = match_by_projection(projected_px[points], query[points], frame_px[features[described]], desc,
+                                   radius_px, max_hamming)
+        rows.append(points[r])
+        cols.append(features[described][c])
+    if not rows:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    rows, cols = np.concatenate(rows), np.concatenate(cols)
+    unique, counts = np.unique(cols, return_counts=True)
+    single = np.isin(cols, unique[counts == 1])
+    return rows[single], cols[single]
 
 
 @dataclass(frozen=True, eq=False)

@@ -41,9 +41,10 @@ from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
-from tracker.keyframe_index import KeyframeIndex, KeyframeIndexConfig, match_by_projection
+from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
-from tracker.map_search import MapSearchConfig, classify_matches, in_image, search_corners, seen_alike, spread
+from tracker.map_search import (MapSearchConfig, classify_matches, in_image, match_at_octaves, octave_shift,
+                                search_corners, seen_alike, spread)
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -219,7 +220,7 @@ class Tracker:
         self._search_map_points = config.map_search.enabled and getattr(self._mapping, "optimises", True)
         self._K = camera.K
         self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
-        self._index = KeyframeIndex(config.relocalisation)  # every keyframe of the current map
+        self._index = KeyframeIndex(config.relocalisation, self._point_levels())  # every keyframe of the map
         self._state = TrackerState.WAITING
         self._frame_index = -1
         self._last_input_ts: float | None = None
@@ -258,6 +259,10 @@ class Tracker:
         self._graph_size = (0, 0)
         self._solve_times: list[float] = []
         self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
+
+    def _point_levels(self) -> int:
+        """ORB octaves each map point's descriptor is kept at (the map search's; 1 without it)."""
+        return int(self.config.map_search.scale_levels) if self._search_map_points else 1
 
     def request_keyframe(self, reading: DffReading | None = None) -> None:
         """Make the next successfully tracked frame a keyframe (the frame of an autofocus lock, so that its DFF
@@ -706,16 +711,18 @@ class Tracker:
         untracked = ~np.isin(point_ids[inside], self._tracks.track_id)
         point_ids, X, uv = point_ids[inside][untracked], X[inside][untracked], uv[untracked]
         point_desc, desc_kf = self._index.point_descriptors(point_ids)
-        visible = np.flatnonzero(seen_alike(pose, X, self.map.poses(desc_kf), cfg))
+        desc_pose = self.map.poses(desc_kf)
+        visible = np.flatnonzero(seen_alike(pose, X, desc_pose, cfg))
         visible = visible[spread(uv[visible], int(cfg.max_points), self.camera.size)]  # ids ascend: oldest first
         uv = uv[visible]
         if len(uv) == 0:
             return
+        shift = octave_shift(pose, X[visible], desc_pose[visible], self._index.point_levels, ORB_SCALE)
         dense = search_corners(img, self._tracks.px, uv, cfg)
         px = np.vstack([self._tracks.px, dense])
-        rows, desc = self._index.describe(img, px)
-        r, c = match_by_projection(uv, point_desc[visible], px[rows], desc, cfg.radius_px, cfg.max_hamming)
-        found = classify_matches(point_ids[visible], uv, r, rows[c], self._tracks.track_id,
+        r, c = match_at_octaves(uv, point_desc[visible], shift, px, lambda p, o: self._index.describe(img, p, o),
+                                cfg.radius_px, cfg.max_hamming)
+        found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px)
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
             Tracks.new(dense[found.search_rows], found.search_ids))
@@ -793,7 +800,7 @@ class Tracker:
             self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
             self._recent.clear()
             self._unplaced = None
-            self._index = KeyframeIndex(self.config.relocalisation)
+            self._index = KeyframeIndex(self.config.relocalisation, self._point_levels())
             self._pending_merges = []
             self._sent_keyframes.clear()
             self.is_metric = False
