@@ -2,6 +2,7 @@
 on rendered long sessions, through the real tracker and mapper.
 
     python -m benchmarks.map_search [--sessions-dir DIR] [--duration 60] [--seeds 0 1 2] [--mappers incremental batch]
+                                    [--jobs 1] [--out benchmarks/results/map_search.json]
 
 Each run is ``tracker.pipeline.run_pipeline`` in deterministic mode with one DFF reading (``dff_readings
 until-metric``: after it the scale rests on the map alone, so it drifts as the map does). Per run: the map points the
@@ -9,7 +10,7 @@ tracker made, the mean number of keyframes that observed each, the points found 
 final metric scale error, the scale drift of the final trajectory (``slamscale.evaluation.scale_drift``: the Sim(3)
 scale over 1 m windows of ground-truth path against the distance travelled, % per m) and the Sim(3) ATE. The session
 of seed 0 is ``long{D}`` (``benchmarks.long_session``'s), the others ``long{D}_s{seed}``; missing ones are rendered.
-Writes benchmarks/results/map_search.json.
+Writes benchmarks/results/map_search.json (or ``--out``).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import argparse
 import math
 import subprocess
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -100,22 +102,24 @@ def main(argv=None) -> dict:
     ap.add_argument("--duration", type=int, default=60)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--mappers", nargs="+", default=["incremental", "batch"], choices=["incremental", "batch"])
+    ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (deterministic runs: the numbers "
+                                                        "do not depend on it, only the wall times)")
+    ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     sessions = [_session(args.sessions_dir, args.duration, s) for s in args.seeds]
+    plan = [(session, mapper, search) for session in sessions for mapper in args.mappers for search in (False, True)]
     rows = []
-    for session in sessions:
-        for mapper in args.mappers:
-            for search in (False, True):
-                row = run_once(session, mapper, search)
-                rows.append(row)
-                print(f"{session.name:12s} {mapper:11s} search {'on ' if search else 'off'}  points {row['points_made']:6d}"
-                      f"  views/point {row['observations_per_point']:5.2f}  found {row['points_found_again']:6d}"
-                      f"  merged {row['points_merged']:4d}  scale {_pct(row['scale_error'])}  drift "
-                      f"{_fmt(row.get('drift_percent_per_m'))} %/m  ATE Sim(3) {_fmt(row['ate_sim3_mm'])} mm"
-                      f"  ({row['wall_s']:.0f} s)", flush=True)
-                result = {"benchmark": "map_search", "duration_s": args.duration, "runs": rows,
-                          "summary": _summary(rows)}
-                write_json_atomic(OUT, result)
+    with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        for row in pool.map(run_once, *zip(*plan)):  # in the plan's order
+            rows.append(row)
+            print(f"{row['session']:12s} {row['mapper']:11s} search {'on ' if row['search'] else 'off'}  points "
+                  f"{row['points_made']:6d}  views/point {row['observations_per_point']:5.2f}  found "
+                  f"{row['points_found_again']:6d}  merged {row['points_merged']:4d}  scale {_pct(row['scale_error'])}"
+                  f"  drift {_fmt(row.get('drift_percent_per_m'))} %/m  ATE Sim(3) {_fmt(row['ate_sim3_mm'])} mm"
+                  f"  ({row['wall_s']:.0f} s)", flush=True)
+            result = {"benchmark": "map_search", "duration_s": args.duration, "jobs": args.jobs, "runs": rows,
+                      "summary": _summary(rows)}
+            write_json_atomic(args.out, result)
     for mapper, s in result["summary"].items():
         print(f"{mapper}: views/point x{np.median(s['observations_per_point_ratio']):.2f}, points made "
               f"x{np.median(s['points_made_ratio']):.2f}, median |drift| {np.median(s['abs_drift_percent_per_m_off']):.3f}"
