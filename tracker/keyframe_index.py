@@ -3,16 +3,18 @@ pick the keyframes that look like a frame, and ORB descriptors of each keyframe'
 
 A keyframe is added once, when the tracker makes it: its thumbnail (the image shrunk to ``thumbnail_px``, Gaussian
 blurred, zero mean, as float32) and the ORB descriptors (opencv-contrib's ORB, computed at the tracked pixels of its
-map points, upright: a hand-held AR camera rolls little, and the tracked corners have no ORB orientation; points
-within ORB's patch of the border are left out) with their point ids. Memory is about
-thumbnail (4.8 kB) + 40 bytes per observation per keyframe: ~15 MB for a 300 s session's ~1300 keyframes.
+map points, upright: a hand-held AR camera rolls little, and the tracked corners have no ORB orientation (oriented
+ORB, with the intensity-centroid angle computed at the corners, found half as many of the map search's points on
+the rendered long session as upright); points within ``orb_edge_px`` of the border are left out) with their point
+ids. Memory is about thumbnail (4.8 kB) + 40 bytes per observation per keyframe: ~15 MB for a 300 s session's ~1300
+keyframes.
 
 ``candidates(image)`` ranks keyframes by the sum of squared differences of the zero-mean thumbnails (PTAM 2);
 ``match(keyframe_id, frame)`` pairs its descriptors with a frame's (``frame_features``: ORB descriptors at the frame's
 corners from the tracker's own detector; Lowe's ratio test, a Hamming limit), giving map-point ids and frame pixels
-for a PnP. Each map point also keeps the descriptor of its latest keyframe observation and that keyframe
-(``point_descriptors``), for the search of the map's points by projection (``tracker.map_search``). Nothing here
-knows poses: the caller checks the geometry.
+for a PnP. Each map point also keeps the descriptor of its latest keyframe observation, at ``point_levels`` ORB
+octaves, and that keyframe (``point_descriptors``), for the search of the map's points by projection
+(``tracker.map_search``). Nothing here knows poses: the caller checks the geometry.
 """
 
 from __future__ import annotations

@@ -10,7 +10,9 @@ made, as its late observations); optionally (``reserve_unfound``) the next keyfr
 a visible point that was not found projects. Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
 corners near the projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
 long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
-(``tracker.keyframe_index``). A point is looked for only where it looks as it did in the keyframe whose descriptor
+(``tracker.keyframe_index``) at the octave at which the point looks as large as when it was described (a point
+seen from 1.44x farther is matched by its descriptor taken at octave 2 of its keyframe; one seen from closer by the
+frame's descriptor at the octave that shrinks it back). A point is looked for only where it looks as it did in the keyframe whose descriptor
 it carries (``in_image``: in front and inside the image; ``seen_alike``: from a similar distance and direction).
 
 Frames: ``cam_from_world`` (4, 4) takes world points (map units) into the camera (x right, y down, z forward);
@@ -39,13 +41,17 @@ class MapSearchConfig:
     """enabled: search at every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
     a few pixels); max_hamming: of ORB's 256 bits (stricter than re-localisation's: the search has no ratio test);
     merge_radius_px: a tracked map point this close to an older point's projection, with a matching descriptor, is
-    a duplicate of it; max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor
-    (upright single-scale ORB is matched only near the scale it was computed at), either way; max_view_angle_deg:
+    a duplicate of it; max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor,
+    either way (beyond it, even the nearest ORB octave is more than ~1.2x off the scale it was computed at);
+    scale_levels: ORB octaves (factor 1.2) each point's descriptor is kept at and the frame is described at, so
+    that a point seen from up to 1.2 ** (scale_levels - 1) times farther or closer is matched at its own scale
+    (``octave_shift``, ``match_at_octaves``); max_view_angle_deg:
     the angle between the rays to the point from the two cameras; border_px: ORB's patch must fit in the image;
     max_points: points searched for per keyframe at most (spread over an 8 x 6 grid, the oldest first in each cell:
     they tie the keyframe to the oldest part of the map; the cost of a keyframe stays bounded as the map grows);
     search_corners / search_quality / search_min_distance_px: the dense corners the points are searched among
-    (cv2.goodFeaturesToTrack over the whole keyframe), kept ``search_min_distance_px`` from the tracks;
+    (cv2.goodFeaturesToTrack at full resolution in discs around the projections), kept ``search_min_distance_px``
+    from the tracks;
     cull_after_searches / cull_min_found_ratio: a point searched for at least this many times and found less than
     this fraction of them is removed from the map (PTAM's bad-point rule: occluded, or a bad point);
     reserve_unfound: where a visible point was not found, the next keyframe starts no new candidate (the map
@@ -193,7 +199,8 @@ def octave_shift(cam_from_world: np.ndarray, points_world: np.ndarray, described
 
 
 def match_at_octaves(projected_px: np.ndarray, point_descriptors: np.ndarray, shift: np.ndarray,
-                     frame_px: np.ndarray, describe, radius_px: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+                     frame_px: np.ndarray, describe, radius_px: float,
+                     max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
     """Guided matching across scales: point k (projected at ``projected_px[k]``, descriptors (K, L, 32) at L
     octaves, ``shift[k]`` from ``octave_shift``) takes the frame feature within ``radius_px`` nearest in Hamming
     distance (at most ``max_hamming``), its descriptor at octave max(-shift, 0) against the frame's at octave
