@@ -93,6 +93,10 @@ def test_classify_matches_finds_relabels_and_merges():
     assert found.merged.tolist() == [[10, 1]]
     assert found.search_rows.tolist() == [0] and found.search_ids.tolist() == [4]
     assert found.n_found == 2
+    # the duplicate is elsewhere in 3D (same_point says no): not merged, the track keeps its own id
+    apart = classify_matches(point_ids, projected, np.array([0, 1, 2, 3]), np.array([0, 1, 2, 3]), track_ids,
+                             is_point, track_px, 2.0, same_point=lambda col, row: False)
+    assert apart.track_ids.tolist() == [10, 2, 12] and len(apart.merged) == 0
 
 
 @pytest.mark.parametrize("bad", [dict(radius_px=0), dict(merge_radius_px=8.0), dict(max_depth_ratio=0.9),

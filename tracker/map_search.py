@@ -24,6 +24,7 @@ and is merged into it (the tracker follows the older id from then on; the mapper
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -41,7 +42,9 @@ class MapSearchConfig:
     """enabled: search at every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
     a few pixels); max_hamming: of ORB's 256 bits (stricter than re-localisation's: the search has no ratio test);
     merge_radius_px: a tracked map point this close to an older point's projection, with a matching descriptor, is
-    a duplicate of it; max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor,
+    a duplicate of it if the two are also within ``max_merge_distance_ratio`` of its depth of each other in 3D (on
+    the rendered long sessions a merge without this check, of points a pixel apart in the image but apart in
+    depth, drove the scale drift of two of six runs from 0.33 to 1.6 and 0.56 to 2.1 %/m); max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor,
     either way (beyond it, even the nearest ORB octave is more than ~1.2x off the scale it was computed at);
     scale_levels: ORB octaves (factor 1.2) each point's descriptor is kept at and the frame is described at, so
     that a point seen from up to 1.2 ** (scale_levels - 1) times farther or closer is matched at its own scale
@@ -62,6 +65,7 @@ class MapSearchConfig:
     radius_px: float = 6.0
     max_hamming: int = 50
     merge_radius_px: float = 2.0
+    max_merge_distance_ratio: float = 0.02
     max_depth_ratio: float = 1.75
     max_view_angle_deg: float = 30.0
     border_px: float = 16.0
@@ -81,6 +85,9 @@ class MapSearchConfig:
         if float(self.merge_radius_px) > float(self.radius_px):
             raise InvalidInputError(f"MapSearchConfig.merge_radius_px ({self.merge_radius_px}) must not exceed "
                                     f"radius_px ({self.radius_px})")
+        if not float(self.max_merge_distance_ratio) >= 0.0:
+            raise InvalidInputError(f"MapSearchConfig.max_merge_distance_ratio must be >= 0, got "
+                                    f"{self.max_merge_distance_ratio!r}")
         if not float(self.max_depth_ratio) >= 1.0:
             raise InvalidInputError(f"MapSearchConfig.max_depth_ratio must be >= 1, got {self.max_depth_ratio!r}")
         if not 0.0 < float(self.max_view_angle_deg) <= 90.0:
@@ -250,9 +257,12 @@ class SearchMatches:
 
 def classify_matches(point_ids: np.ndarray, projected_px: np.ndarray, match_rows: np.ndarray,
                      match_cols: np.ndarray, track_ids: np.ndarray, track_is_point: np.ndarray,
-                     track_px: np.ndarray, merge_radius_px: float) -> SearchMatches:
+                     track_px: np.ndarray, merge_radius_px: float,
+                     same_point: Callable[[int, int], bool] | None = None) -> SearchMatches:
     """Turn (point row, feature col) matches into id changes. Features 0..T-1 are the live tracks (ids
-    ``track_ids``, ``track_is_point`` says which are map points, pixels ``track_px``), T.. the search corners."""
+    ``track_ids``, ``track_is_point`` says which are map points, pixels ``track_px``), T.. the search corners.
+    ``same_point(track col, point row)``: whether a tracked map point matched to a point close to its projection is
+    where that point is in 3D too (it is merged only then; default: always)."""
     tids = np.asarray(track_ids, np.int64).copy()
     n_tracks = len(tids)
     search_rows: list[int] = []
@@ -268,7 +278,8 @@ def classify_matches(point_ids: np.ndarray, projected_px: np.ndarray, match_rows
         elif not track_is_point[c]:
             tids[c] = pid
             found += 1
-        elif np.linalg.norm(np.asarray(track_px[c]) - projected_px[r]) <= merge_radius_px and tids[c] != pid:
+        elif (np.linalg.norm(np.asarray(track_px[c]) - projected_px[r]) <= merge_radius_px and tids[c] != pid
+              and (same_point is None or same_point(c, r))):
             merged.append((int(tids[c]), pid))
             tids[c] = pid
     return SearchMatches(tids, np.asarray(search_rows, np.int64), np.asarray(search_ids, np.int64),

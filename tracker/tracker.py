@@ -722,8 +722,16 @@ class Tracker:
         px = np.vstack([self._tracks.px, dense])
         r, c = match_at_octaves(uv, point_desc[visible], shift, px, lambda p, o: self._index.describe(img, p, o),
                                 cfg.radius_px, cfg.max_hamming)
+        track_X = self.map.positions(self._tracks.track_id)  # NaN: a candidate
+        X_visible, centre = X[visible], camera_centre(pose)
+
+        def same_point(col: int, row: int) -> bool:
+            gap = np.linalg.norm(track_X[col] - X_visible[row])
+            return bool(gap <= cfg.max_merge_distance_ratio * np.linalg.norm(X_visible[row] - centre))
+
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
-                                 self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px)
+                                 self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px,
+                                 same_point)
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
             Tracks.new(dense[found.search_rows], found.search_ids))
         self._trace_to_keyframe(img, found.search_ids, dense[found.search_rows])
