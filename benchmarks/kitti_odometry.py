@@ -1,9 +1,9 @@
 """The tracker and its mapping on the two real KITTI odometry excerpts (``../shared/data/kitti_odometry_2x51``):
 Sim(3) ATE as a fraction of the ground-truth path length (issue 14's target: <= 0.5 %).
 
-    python -m benchmarks.kitti_odometry [--modes deterministic parallel]
+    python -m benchmarks.kitti_odometry [--modes deterministic parallel] [--config FILE|PRESET] [--out FILE]
 
-Per excerpt and mapping mode (iSAM2, ``run_pipeline`` with the default configuration; no DFF: outdoor distances are
+Per excerpt and mapping mode (iSAM2, ``run_pipeline`` with the default configuration or ``--config``; no DFF: outdoor distances are
 far beyond its range, so the map stays up to scale): frames tracked, the initialisation frame, keyframes, map points,
 Sim(3) ATE (``tracker.report.evaluate_result``) in metres and as % of the path. Writes
 benchmarks/results/kitti_odometry.json.
@@ -21,6 +21,7 @@ import numpy as np
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import open_sequence
 from tracker.mapping_worker import MappingMode
+from slamscale.config import resolve_config
 from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result
 
@@ -29,10 +30,10 @@ DATA = REPO.parent / "shared" / "data" / "kitti_odometry_2x51"
 OUT = REPO / "benchmarks" / "results" / "kitti_odometry.json"
 
 
-def run_excerpt(folder: Path, mode: MappingMode) -> dict:
+def run_excerpt(folder: Path, mode: MappingMode, base: PipelineConfig = PipelineConfig()) -> dict:
     seq = open_sequence(folder)
     t0 = time.perf_counter()
-    res = run_pipeline(seq, replace(PipelineConfig(), mode=mode))
+    res = run_pipeline(seq, replace(base, mode=mode))
     wall = time.perf_counter() - t0
     ev = evaluate_result(res, seq.groundtruth) or {}
     gt = seq.groundtruth.positions_m
@@ -49,17 +50,21 @@ def run_excerpt(folder: Path, mode: MappingMode) -> dict:
 def main(argv=None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--modes", nargs="+", default=["deterministic", "parallel"])
+    parser.add_argument("--config", default=None, metavar="FILE|PRESET",
+                        help="pipeline configuration of every run (e.g. benchmarks/configs/map_search.toml)")
+    parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args(argv)
+    base = resolve_config(PipelineConfig, "pipeline", args.config)
     rows = []
     for name in ("a", "b"):
         for mode in args.modes:
-            row = run_excerpt(DATA / name, MappingMode(mode))
+            row = run_excerpt(DATA / name, MappingMode(mode), base)
             rows.append(row)
             print(f"KITTI {name} {mode:13s} tracked {row['tracked']}/{row['frames']} (init at {row['init_frame']}), "
                   f"Sim(3) ATE {row['ate_sim3_m']:.3f} m = {row['ate_percent_of_path']:.2f} % of {row['path_m']:.1f} m",
                   flush=True)
-    write_json_atomic(OUT, {"benchmark": "kitti_odometry", "data": str(DATA.relative_to(REPO.parent)),
-                            "target_percent_of_path": 0.5, "runs": rows})
+    write_json_atomic(args.out, {"benchmark": "kitti_odometry", "data": str(DATA.relative_to(REPO.parent)),
+                                 "config": args.config, "target_percent_of_path": 0.5, "runs": rows})
     return rows
 
 

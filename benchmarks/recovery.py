@@ -2,6 +2,7 @@
 which the camera is back where the map began (a revisit), each applied to the rendered 30 s long session.
 
     python -m benchmarks.recovery [--sessions-dir DIR] [--modes deterministic parallel] [--out RESULTS.json]
+                                  [--config FILE|PRESET]
 
 Perturbations (``slamscale.sim.perturb`` on the session of ``benchmarks.long_session``): ``blackout`` 1 s of black
 frames from 15 s; ``covered`` 1 s of a dark, smooth image from 15 s; ``blur`` 0.5 s of a 60 px horizontal motion blur
@@ -34,6 +35,7 @@ from slamscale.session_sim import simulate_session
 from slamscale.sim.perturb import perturb_session, perturbation, whip_pan_trajectory
 from slamscale.sim.trajectories import long_session_trajectory
 from tracker.mapping_worker import MappingMode
+from slamscale.config import resolve_config
 from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result, scale_over_time
 
@@ -67,13 +69,15 @@ def _change(history: list[dict], t_start: float, t_after: float) -> tuple[float 
     return before, later, None if before is None or later is None else (1 + later) / (1 + before) - 1
 
 
-def run_case(session: Path, name: str, mode: MappingMode, unperturbed_history: list[dict]) -> dict:
+def run_case(session: Path, name: str, mode: MappingMode, unperturbed_history: list[dict],
+             base: PipelineConfig = PipelineConfig()) -> dict:
     """One perturbed session; ``unperturbed_history``: the scale over time of the same session without the
-    perturbation in the same mode (its scale change over the same interval is the run's own drift)."""
+    perturbation in the same mode (its scale change over the same interval is the run's own drift); ``base``: the
+    configuration (``--config``), run in ``mode``."""
     info = perturbation(session)
     seq = read_session(session)
     t0 = time.perf_counter()
-    res = run_pipeline(seq, replace(PipelineConfig(), mode=mode))
+    res = run_pipeline(seq, replace(base, mode=mode))
     wall = time.perf_counter() - t0
     ts = np.asarray(seq.timestamps_s)
     last = int(info["last_frame"])
@@ -100,13 +104,16 @@ def main(argv=None) -> list[dict]:
     parser.add_argument("--modes", nargs="+", default=["deterministic", "parallel"])
     parser.add_argument("--cases", nargs="+", default=list(PERTURBATIONS), choices=list(PERTURBATIONS))
     parser.add_argument("--out", type=Path, default=RESULTS / "recovery.json")
+    parser.add_argument("--config", default=None, metavar="FILE|PRESET",
+                        help="pipeline configuration of every run (e.g. benchmarks/configs/map_search.toml)")
     args = parser.parse_args(argv)
+    base = resolve_config(PipelineConfig, "pipeline", args.config)
     source = ensure_session(args.sessions_dir, 30)
     rows = []
     unperturbed = {}
     for mode in args.modes:
         seq = read_session(source)
-        res = run_pipeline(seq, replace(PipelineConfig(), mode=MappingMode(mode)))
+        res = run_pipeline(seq, replace(base, mode=MappingMode(mode)))
         unperturbed[mode] = scale_over_time(res, seq.groundtruth)
     for name in args.cases:
         kind, start, duration = PERTURBATIONS[name]
@@ -116,7 +123,7 @@ def main(argv=None) -> list[dict]:
         elif not session.exists():
             perturb_session(source, session, kind, start, duration)
         for mode in args.modes:
-            row = run_case(session, name, MappingMode(mode), unperturbed[mode])
+            row = run_case(session, name, MappingMode(mode), unperturbed[mode], base)
             rows.append(row)
             pct = (lambda x: "n/a" if x is None else f"{100 * x:+.2f} %")
             print(f"{name:9s} {mode:13s} recovered after {row['frames_to_recover']} frames, existing map "
@@ -124,7 +131,7 @@ def main(argv=None) -> list[dict]:
                   f"{pct(row['scale_error_after_1s'])} (change {pct(row['scale_change'])}, unperturbed "
                   f"{pct(row['scale_change_unperturbed'])}), final "
                   f"{pct(row['final_scale_error'])}, ATE {row['ate_sim3_mm']:.1f} mm", flush=True)
-            write_json_atomic(args.out, {"benchmark": "recovery", "runs": rows})
+            write_json_atomic(args.out, {"benchmark": "recovery", "config": args.config, "runs": rows})
     return rows
 
 
