@@ -110,11 +110,11 @@ class MapSearchConfig:
 def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray, config: MapSearchConfig) -> np.ndarray:
     """(N, 2) dense corners of a (H, W) uint8 frame to search the map's points among: Shi-Tomasi corners at full
     resolution with the detector's 5 px block, only inside discs of ``radius_px`` + 1 around the projections
-    ``near_px`` (M, 2) (so that the ``search_corners`` budget is spent where points are looked for), refined to
-    sub-pixel, at least ``search_min_distance_px`` from ``exclude_px`` (the tracks) and ``border_px`` from the
-    border. (Half resolution, over the whole frame, found a corner with a matching descriptor within 6 px for 28 %
-    of the points searched for, this 45 %: the half-resolution corners sit a pixel or two off the full-resolution
-    corner the point was made at.)"""
+    ``near_px`` (M, 2) (so that the ``search_corners`` budget is spent where points are looked for), at whole
+    pixels (``refine_corners`` refines those a point is found at), at least ``search_min_distance_px`` from
+    ``exclude_px`` (the tracks) and ``border_px`` from the border. (Half resolution, over the whole frame, found a
+    corner with a matching descriptor within 6 px for 28 % of the points searched for, this 45 %: the
+    half-resolution corners sit a pixel or two off the full-resolution corner the point was made at.)"""
     near_px = np.asarray(near_px, np.float64).reshape(-1, 2)
     if int(config.search_corners) == 0 or len(near_px) == 0:
         return np.zeros((0, 2))
@@ -129,13 +129,18 @@ def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarra
                                       blockSize=5)
     if corners is None:
         return np.zeros((0, 2))
-    corners = cv2.cornerSubPix(image, corners.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
+    return corners.reshape(-1, 2).astype(np.float64)
+
+
+def refine_corners(image: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """(N, 2) sub-pixel positions of the (N, 2) corners of ``search_corners`` (as the detector's): only the corners
+    a point was found at are refined (the search matches at whole pixels, as ORB describes them)."""
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    if len(px) == 0:
+        return px
+    refined = cv2.cornerSubPix(image, px.astype(np.float32).reshape(-1, 1, 2), (3, 3), (-1, -1),
                                (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 10, 0.05))
-    corners = np.asarray(corners, np.float64).reshape(-1, 2)
-    h, w = image.shape
-    b = float(config.border_px)
-    inside = (corners[:, 0] >= b) & (corners[:, 0] < w - b) & (corners[:, 1] >= b) & (corners[:, 1] < h - b)
-    return corners[inside]
+    return np.asarray(refined, np.float64).reshape(-1, 2)
 
 
 def spread(px: np.ndarray, n: int, size: tuple[int, int], cols: int = 8, rows: int = 6) -> np.ndarray:

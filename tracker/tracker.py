@@ -44,7 +44,7 @@ from tracker.features import FeatureConfig, detect_features
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
 from tracker.map_search import (MapSearchConfig, classify_matches, in_image, match_at_octaves, octave_shift,
-                                search_corners, seen_alike, spread)
+                                refine_corners, search_corners, seen_alike, spread)
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -732,9 +732,10 @@ class Tracker:
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px,
                                  same_point)
+        found_px = refine_corners(img, dense[found.search_rows])
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
-            Tracks.new(dense[found.search_rows], found.search_ids))
-        self._trace_to_keyframe(img, found.search_ids, dense[found.search_rows])
+            Tracks.new(found_px, found.search_ids))
+        self._trace_to_keyframe(img, found.search_ids, found_px)
         self.map.kill(found.merged[:, 0])
         if len(found.merged):
             self._pending_merges.append(found.merged)
