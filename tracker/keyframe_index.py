@@ -73,7 +73,7 @@ class _Entry:
     descriptors: np.ndarray  # (M, 32) uint8
 
 
-def _one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
+def one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
     """The (row, col) match pairs whose col no other pair claims (a frame corner matched twice goes to neither)."""
     rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
     if len(cols):
@@ -102,7 +102,7 @@ def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame
     point, feature, dist = point[order], feature[order], dist[order]
     first = np.r_[True, point[1:] != point[:-1]]
     best = first & (dist <= max_hamming)
-    return _one_to_one(point[best].tolist(), feature[best].tolist())
+    return one_to_one(point[best].tolist(), feature[best].tolist())
 
 
 ORB_SCALE = 1.2  # OpenCV ORB's default scale factor between octaves (the index's ORB keeps it)
@@ -167,14 +167,14 @@ class KeyframeIndex:
         size = float(self.config.orb_patch_px)
         # ORB drops keypoints within its edge threshold of the border: leave them out first, so that the rows of
         # the descriptors are known without a class id per keypoint
-        # (ORB tests the rounded float32 pixel: 30.99 stays, 608.99 goes)
+        # (ORB tests the rounded float32 pixel: with the 19 px edge, 18.99 stays and 620.99 goes in a 640 px row)
         h, w = image.shape[:2]
         edge = int(self.config.orb_edge_px)
         px32 = px.astype(np.float32)
         r = np.rint(px32)
         rows = np.flatnonzero((r[:, 0] >= edge) & (r[:, 0] < w - edge) & (r[:, 1] >= edge) & (r[:, 1] < h - edge))
         if len(rows) == 0:
-            return np.zeros(0, np.int64), np.zeros((0, 32), np.uint8)
+            return np.zeros(0, np.int64), np.zeros((0, int(levels), 32), np.uint8)
         octaves = range(int(first_octave), int(first_octave) + int(levels))
         # ORB takes each keypoint's octave from the keypoint and returns them grouped by octave, in order
         keypoints = [k for o in octaves for k in cv2.KeyPoint.convert(px32[rows], size, 0.0, o)]
@@ -227,7 +227,7 @@ class KeyframeIndex:
                     m[0].distance < self.config.ratio * m[1].distance:
                 rows.append(m[0].queryIdx)
                 cols.append(m[0].trainIdx)
-        rows, cols = _one_to_one(rows, cols)
+        rows, cols = one_to_one(rows, cols)
         return entry.point_ids[rows], frame.px[cols]
 
     def observations(self, keyframe_ids) -> tuple[np.ndarray, np.ndarray]:

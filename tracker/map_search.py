@@ -12,8 +12,9 @@ corners near the projections, dense and without the detector's per-cell quota, a
 long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
 (``tracker.keyframe_index``) at the octave at which the point looks as large as when it was described (a point
 seen from 1.44x farther is matched by its descriptor taken at octave 2 of its keyframe; one seen from closer by the
-frame's descriptor at the octave that shrinks it back). A point is looked for only where it looks as it did in the keyframe whose descriptor
-it carries (``in_image``: in front and inside the image; ``seen_alike``: from a similar distance and direction).
+frame's descriptor at the octave that shrinks it back). A point is looked for only where it looks as it did in the
+keyframe whose descriptor it carries (``in_image``: in front and inside the image; ``seen_alike``: from a similar
+distance and direction).
 
 Frames: ``cam_from_world`` (4, 4) takes world points (map units) into the camera (x right, y down, z forward);
 pixels are undistorted. What a match means (``classify_matches``): a search corner becomes a track with the point's
@@ -34,7 +35,7 @@ from scipy.spatial import cKDTree
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
 from tracker.features import exclusion_mask
-from tracker.keyframe_index import match_by_projection
+from tracker.keyframe_index import match_by_projection, one_to_one
 
 
 @dataclass(frozen=True)
@@ -44,12 +45,13 @@ class MapSearchConfig:
     merge_radius_px: a tracked map point this close to an older point's projection, with a matching descriptor, is
     a duplicate of it if the two are also within ``max_merge_distance_ratio`` of its depth of each other in 3D (on
     the rendered long sessions a merge without this check, of points a pixel apart in the image but apart in
-    depth, drove the scale drift of two of six runs from 0.33 to 1.6 and 0.56 to 2.1 %/m); max_depth_ratio: the point's depth now against its depth in the keyframe of its descriptor,
-    either way (beyond it, even the nearest ORB octave is more than ~1.2x off the scale it was computed at);
-    scale_levels: ORB octaves (factor 1.2) each point's descriptor is kept at and the frame is described at, so
-    that a point seen from up to 1.2 ** (scale_levels - 1) times farther or closer is matched at its own scale
-    (``octave_shift``, ``match_at_octaves``); max_view_angle_deg:
-    the angle between the rays to the point from the two cameras; border_px: ORB's patch must fit in the image;
+    depth, drove the scale drift of two of six runs from 0.33 to 1.6 and 0.56 to 2.1 %/m); max_depth_ratio: the
+    point's depth now against its depth in the keyframe of its descriptor, either way (beyond it, even the nearest
+    ORB octave is more than ~1.2x off the scale it was computed at); scale_levels: ORB octaves (factor 1.2) each
+    point's descriptor is kept at and the frame is described at, so that a point seen from up to
+    1.2 ** (scale_levels - 1) times farther or closer is matched at its own scale (``octave_shift``,
+    ``match_at_octaves``); max_view_angle_deg: the angle between the rays to the point from the two cameras;
+    border_px: ORB's patch must fit in the image;
     max_points: points searched for per keyframe at most (spread over an 8 x 6 grid, the oldest first in each cell:
     they tie the keyframe to the oldest part of the map; the cost of a keyframe stays bounded as the map grows);
     search_corners / search_quality / search_min_distance_px: the dense corners the points are searched among
@@ -238,10 +240,7 @@ def match_at_octaves(projected_px: np.ndarray, point_descriptors: np.ndarray, sh
         cols.append(features[described][c])
     if not rows:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    rows, cols = np.concatenate(rows), np.concatenate(cols)
-    unique, counts = np.unique(cols, return_counts=True)
-    single = np.isin(cols, unique[counts == 1])
-    return rows[single], cols[single]
+    return one_to_one(np.concatenate(rows).tolist(), np.concatenate(cols).tolist())
 
 
 @dataclass(frozen=True, eq=False)
