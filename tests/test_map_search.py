@@ -206,11 +206,12 @@ def orbit(tmp_path_factory):
     return read_session(out)
 
 
-def _track(orbit, enabled: bool, optimised: bool = True):
+def _track(orbit, enabled: bool, optimised: bool = True, **search):
     config = TrackerConfig()
     camera = orbit.camera.without_distortion()
     mapping = SynchronousMapping(MappingSpec(camera, LocalMappingConfig())) if optimised else None
-    tracker = Tracker(camera, replace(config, map_search=replace(config.map_search, enabled=enabled)), mapping)
+    tracker = Tracker(camera, replace(config, map_search=replace(config.map_search, enabled=enabled, **search)),
+                      mapping)
     for i in range(len(orbit)):
         tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
     tracker.finish()
@@ -226,6 +227,12 @@ def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
     assert on.points_found_again > 100
     assert on.points_made <= off.points_made
     assert on.observations_per_point > 1.05 * off.observations_per_point  # measured: 7.07 against 6.42
+    assert on.points_merged == 0  # merging duplicates is off by default
+
+
+def test_the_tracker_merges_duplicates_when_asked(orbit):
+    merging = _track(orbit, True, merge_duplicates=True).mapping_stats
+    assert merging.points_merged > 0 and merging.points_found_again > 100
 
 
 def test_the_tracker_without_optimisation_does_not_search(orbit):

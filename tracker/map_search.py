@@ -42,6 +42,9 @@ from tracker.keyframe_index import match_by_projection, one_to_one
 class MapSearchConfig:
     """enabled: search at every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
     a few pixels); max_hamming: of ORB's 256 bits (stricter than re-localisation's: the search has no ratio test);
+    merge_duplicates: merge duplicates (below); off by default: on the rendered sessions merging added no views per
+    point (12.72 against 12.74 on the 30 s session) and, even with the 3D check, moved that session's final scale
+    error with a reading at every refocus from -0.7 to +2.5 %;
     merge_radius_px: a tracked map point this close to an older point's projection, with a matching descriptor, is
     a duplicate of it if the two are also within ``max_merge_distance_ratio`` of its depth of each other in 3D (on
     the rendered long sessions a merge without this check, of points a pixel apart in the image but apart in
@@ -66,6 +69,7 @@ class MapSearchConfig:
     enabled: bool = False  # opt in: see the README (the demo's scale error +1.8 -> +4.2 % with it)
     radius_px: float = 6.0
     max_hamming: int = 50
+    merge_duplicates: bool = False
     merge_radius_px: float = 2.0
     max_merge_distance_ratio: float = 0.02
     max_depth_ratio: float = 1.75

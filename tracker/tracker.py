@@ -727,7 +727,8 @@ class Tracker:
 
         def same_point(col: int, row: int) -> bool:
             gap = np.linalg.norm(track_X[col] - X_visible[row])
-            return bool(gap <= cfg.max_merge_distance_ratio * np.linalg.norm(X_visible[row] - centre))
+            return cfg.merge_duplicates and bool(
+                gap <= cfg.max_merge_distance_ratio * np.linalg.norm(X_visible[row] - centre))
 
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px,
