@@ -722,14 +722,7 @@ class Tracker:
         px = np.vstack([self._tracks.px, dense])
         r, c = match_at_octaves(uv, point_desc[visible], shift, px, lambda p, o: self._index.describe(img, p, o),
                                 cfg.radius_px, cfg.max_hamming)
-        track_X = self.map.positions(self._tracks.track_id)  # NaN: a candidate
-        X_visible, centre = X[visible], camera_centre(pose)
-
-        def same_point(col: int, row: int) -> bool:
-            gap = np.linalg.norm(track_X[col] - X_visible[row])
-            return cfg.merge_duplicates and bool(
-                gap <= cfg.max_merge_distance_ratio * np.linalg.norm(X_visible[row] - centre))
-
+        same_point = self._same_point(pose, X[visible]) if cfg.merge_duplicates else (lambda col, row: False)
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px,
                                  same_point)
@@ -749,6 +742,18 @@ class Tracker:
             self._reserved_ids = point_ids[visible][~hit]
         self._n_found += found.n_found
         self._n_merged += len(found.merged)
+
+    def _same_point(self, pose: np.ndarray, points_world: np.ndarray):
+        """(track col, point row) -> whether the tracked map point and the searched point ``points_world[row]`` are
+        within ``max_merge_distance_ratio`` of its depth of each other in 3D (a candidate track never is)."""
+        track_X = self.map.positions(self._tracks.track_id)  # NaN: a candidate
+        centre, ratio = camera_centre(pose), float(self.config.map_search.max_merge_distance_ratio)
+
+        def same_point(col: int, row: int) -> bool:
+            gap = np.linalg.norm(track_X[col] - points_world[row])
+            return bool(gap <= ratio * np.linalg.norm(points_world[row] - centre))
+
+        return same_point
 
     def _trace_to_keyframe(self, img, ids: np.ndarray, px: np.ndarray) -> None:
         """The points the search found in this frame, traced back by KLT into the keyframe just made (one frame
