@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
+from slamscale.config import resolve_config
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import open_sequence
 from tracker.mapping_worker import MappingMode
-from slamscale.config import resolve_config
 from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result
 

@@ -1,7 +1,7 @@
 """Long AR sessions through ``slamscale run``, as a user runs them: wall time, tracking latency, memory, metric scale.
 
     python -m benchmarks.long_session [--durations 30 60 120 300] [--mappers incremental batch]
-                                      [--modes parallel deterministic] [--dff every until-metric] [--config FILE]
+                                      [--modes parallel deterministic] [--dff every until-metric] [--config FILE|PRESET]
 
 Sessions are rendered once with ``slamscale simulate --trajectory long --duration-s D`` into ``--sessions-dir``
 (default ``~/.cache/slamscale-benchmarks/long``: outside the repository, 300 s is about 1.2 GB). Each run is the
@@ -72,16 +72,12 @@ def _tree_rss_bytes(pid: int) -> int:
     return total
 
 
-def _config_name(config: Path | None) -> str | None:
-    return None if config is None else str(config)
-
-
-def run_once(session: Path, mapper: str, mode: str, dff: str, duration_s: float, config: Path | None = None) -> dict:
+def run_once(session: Path, mapper: str, mode: str, dff: str, duration_s: float, config: str | None = None) -> dict:
     """One ``slamscale run`` (with ``--config config`` if given) under the memory sampler; the report's numbers."""
     with tempfile.TemporaryDirectory(prefix="slamscale-long-") as tmp:
         out = Path(tmp) / "report"
         cmd = _SLAMSCALE + ["run", str(session), "--out", str(out), "--mapping", mapper, "--mapping-mode", mode,
-                            "--dff-readings", dff, "--no-progress"] + (["--config", str(config)] if config else [])
+                            "--dff-readings", dff, "--no-progress"] + (["--config", config] if config else [])
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         rss = []
@@ -204,8 +200,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--dff", nargs="+", default=["every"], help="DFF reading policies to run")
     parser.add_argument("--sessions-dir", type=Path, default=DEFAULT_SESSIONS)
     parser.add_argument("--out", type=Path, default=RESULTS / "long_session.json")
-    parser.add_argument("--config", type=Path, default=None,
-                        help="a pipeline configuration file for every run (e.g. one with [tracker.map_search] enabled)")
+    parser.add_argument("--config", default=None, metavar="FILE|PRESET",
+                        help="pipeline configuration of every run (e.g. benchmarks/configs/map_search.toml)")
     args = parser.parse_args(argv)
     rows = []
     for duration in args.durations:
@@ -222,9 +218,8 @@ def main(argv=None) -> dict:
                           f"{t.get('tracking_max_ms', math.nan):.1f} ms  RSS {row['peak_rss_mb']:.0f} MB  scale "
                           f"{_pct(row.get('scale_error'))} local |.| median {_pct(row.get('median_abs_local_scale_error'))}",
                           flush=True)
-                    write_json_atomic(args.out, {"machine": _machine(), "config": _config_name(args.config),
-                                                 "runs": rows})
-    result = {"machine": _machine(), "config": _config_name(args.config), "runs": rows}
+                    write_json_atomic(args.out, {"machine": _machine(), "config": args.config, "runs": rows})
+    result = {"machine": _machine(), "config": args.config, "runs": rows}
     write_json_atomic(args.out, result)
     _plots(rows, args.out)
     return result

@@ -29,13 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.long_session import DEFAULT_SESSIONS, RESULTS, ensure_session
+from slamscale.config import resolve_config
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
 from slamscale.sim.perturb import perturb_session, perturbation, whip_pan_trajectory
 from slamscale.sim.trajectories import long_session_trajectory
 from tracker.mapping_worker import MappingMode
-from slamscale.config import resolve_config
 from tracker.pipeline import PipelineConfig, run_pipeline
 from tracker.report import evaluate_result, scale_over_time
 
