@@ -19,8 +19,8 @@ from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.map import TrackerMap
-from tracker.map_search import (MapSearchConfig, classify_matches, in_image, match_at_octaves, octave_shift,
-                                search_corners, seen_alike, spread)
+from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image, match_at_octaves,
+                                octave_shift, search_corners, seen_alike, spread)
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
 from test_mapping import exploring_session
@@ -198,6 +198,44 @@ def test_search_corners_stay_near_the_projections_and_away_from_the_tracks():
     assert len(search_corners(image, tracks, np.zeros((0, 2)), MapSearchConfig())) == 0
 
 
+def test_octave_0_described_on_the_part_around_the_points_is_the_whole_image_description():
+    image = _texture(8)
+    index = KeyframeIndex(point_levels=1)
+    px = np.random.default_rng(9).uniform([150, 100], [260, 220], (60, 2))
+    px = np.vstack([px, [[KeyframeIndexConfig().orb_edge_px, 160.0]]])  # one at the image's edge
+    rows, desc = index.describe(image, px)
+    whole_rows, whole_desc = index.describe_levels(image, px, 1)
+    np.testing.assert_array_equal(rows, whole_rows)
+    np.testing.assert_array_equal(desc, whole_desc[:, 0])
+
+
+def test_search_corners_in_a_band_are_those_of_the_whole_frame():
+    """The corner measure is computed on the box around the discs only: the same corners as a masked
+    goodFeaturesToTrack over the whole frame (the quality threshold is relative to the best corner in the discs)."""
+    image = _texture(10)
+    rng = np.random.default_rng(11)
+    near = rng.uniform([30, 30], [200, 450], (40, 2))
+    tracks = rng.uniform([0, 0], [640, 480], (300, 2))
+    cfg = MapSearchConfig()
+    corners = search_corners(image, tracks, near, cfg)
+    from tracker.features import exclusion_mask
+    mask = exclusion_mask(image.shape, tracks, cfg.search_min_distance_px, int(np.ceil(cfg.border_px)))
+    windows = np.zeros_like(mask)
+    for x, y in np.rint(near).astype(int).tolist():
+        cv2.circle(windows, (x, y), int(np.ceil(cfg.radius_px)) + 1, 255, -1)
+    whole = cv2.goodFeaturesToTrack(image, cfg.search_corners, cfg.search_quality, cfg.search_min_distance_px,
+                                    mask=cv2.bitwise_and(mask, windows), blockSize=5).reshape(-1, 2)
+    assert len(corners) > 50
+    np.testing.assert_array_equal(corners[np.lexsort(corners.T)], whole[np.lexsort(whole.T)])
+
+
+def test_image_bands_partition_the_image():
+    px = np.array([[-3.0, 0], [0, 0], [213.3, 0], [213.4, 5], [426.6, 1], [426.7, 1], [639.9, 2], [650.0, 2]])
+    which = np.stack([image_band(px, b, 3, 640) for b in range(3)])
+    assert np.all(which.sum(axis=0) == 1)
+    np.testing.assert_array_equal(which.argmax(axis=0), [0, 0, 0, 1, 1, 2, 2, 2])
+
+
 # ---- the tracker ----------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def orbit(tmp_path_factory):
@@ -228,6 +266,32 @@ def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
     assert on.points_made <= off.points_made
     assert on.observations_per_point > 1.05 * off.observations_per_point  # measured: 7.07 against 6.42
     assert on.points_merged == 0  # merging duplicates is off by default
+
+
+def test_the_search_is_spread_over_the_frames_after_each_keyframe(orbit, monkeypatch):
+    """The keyframe's own frame neither indexes it nor searches; the frame after indexes it, the next ones search
+    one band each, the bands in turn."""
+    work: list[tuple[int, str]] = []
+    index_keyframe, search_map, create = Tracker._index_keyframe, Tracker._search_map, Tracker._create_keyframe
+
+    def record(name, original):
+        def wrapped(self, *args):
+            if name != "index" or self._index_due is not None:
+                work.append((self._frame_index, name if name != "search" else f"band {args[-1]}"))
+            return original(self, *args)
+        return wrapped
+
+    monkeypatch.setattr(Tracker, "_index_keyframe", record("index", index_keyframe))
+    monkeypatch.setattr(Tracker, "_search_map", record("search", search_map))
+    monkeypatch.setattr(Tracker, "_create_keyframe", record("keyframe", create))
+    _track(orbit, True, bands=3)
+    frames = [f for f, _ in work]
+    assert len(frames) == len(set(frames))  # one piece of work a frame
+    bands = [int(w.split()[1]) for _, w in work if w.startswith("band")]
+    assert len(bands) > 30 and bands == [i % 3 for i in range(len(bands))]
+    after = {f: w for f, w in work}
+    keyframes = [f for f, w in work if w == "keyframe"]
+    assert all(after.get(f + 1) in ("index", "keyframe") for f in keyframes[:-1])
 
 
 def test_the_tracker_merges_duplicates_when_asked(orbit):

@@ -83,20 +83,25 @@ def one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarray
     return rows, cols
 
 
+def pairs_within(a_px: np.ndarray, b_px: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """(rows into a, rows into b) of every pair of the (N, 2) and (M, 2) pixels at most ``radius_px`` apart (in
+    no particular order)."""
+    a_px = np.asarray(a_px, np.float64).reshape(-1, 2)
+    b_px = np.asarray(b_px, np.float64).reshape(-1, 2)
+    if len(a_px) == 0 or len(b_px) == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    pairs = cKDTree(a_px).sparse_distance_matrix(cKDTree(b_px), float(radius_px), output_type="ndarray")
+    return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
+
+
 def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame_px: np.ndarray,
                         frame_descriptors: np.ndarray, radius_px: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
     """Guided matching: each of K points projected at ``projected_px`` (K, 2) with ``descriptors`` (K, 32) takes the
     frame feature within ``radius_px`` whose descriptor is nearest in Hamming distance (at most ``max_hamming``); a
     feature claimed by two points goes to neither. Returns (rows into the points, rows into the frame features)."""
-    if len(projected_px) == 0 or len(frame_px) == 0:
+    point, feature = pairs_within(projected_px, frame_px, radius_px)
+    if len(point) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    near = cKDTree(np.asarray(frame_px, np.float64)).query_ball_point(np.asarray(projected_px, np.float64),
-                                                                      r=float(radius_px))
-    counts = np.fromiter((len(c) for c in near), dtype=np.int64, count=len(near))
-    if counts.sum() == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    point = np.repeat(np.arange(len(near)), counts)
-    feature = np.fromiter((j for c in near for j in c), dtype=np.int64, count=int(counts.sum()))
     dist = np.unpackbits(frame_descriptors[feature] ^ descriptors[point], axis=1).sum(axis=1)
     order = np.lexsort((dist, point))  # per point, nearest descriptor first
     point, feature, dist = point[order], feature[order], dist[order]
@@ -155,8 +160,18 @@ class KeyframeIndex:
 
     def describe(self, image: np.ndarray, points_px: np.ndarray, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, 32) uint8 descriptors), upright, at ORB
-        octave ``octave`` (the image shrunk by ORB_SCALE ** octave)."""
-        rows, desc = self.describe_levels(image, points_px, 1, first_octave=octave)
+        octave ``octave`` (the image shrunk by ORB_SCALE ** octave). At octave 0 ORB is given only the part of the
+        image around the points (its pyramid and blur cost as much as the image is large; the descriptors are the
+        same: every pixel they read is inside it)."""
+        px = np.asarray(points_px, np.float64).reshape(-1, 2)
+        offset = np.zeros(2)
+        if int(octave) == 0 and len(px):
+            h, w = image.shape[:2]
+            reach = int(self.config.orb_edge_px) + 2
+            lo = np.maximum(np.floor(px.min(axis=0)).astype(int) - reach, 0)
+            hi = np.minimum(np.ceil(px.max(axis=0)).astype(int) + reach + 1, (w, h))
+            image, offset = image[lo[1]:hi[1], lo[0]:hi[0]], lo.astype(np.float64)
+        rows, desc = self.describe_levels(image, px - offset, 1, first_octave=octave)
         return rows, desc[:, 0]
 
     def describe_levels(self, image: np.ndarray, points_px: np.ndarray, levels: int,

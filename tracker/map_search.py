@@ -3,8 +3,9 @@ map points the tracker no longer follows are projected with a frame's pose and m
 around their projections, so that a point seen again gains an observation instead of being
 made again as a new point, and a new point found where an old one projects is merged into it.
 
-The search runs once per keyframe, in the tracked frame after it (the keyframe's own frame already detects corners
-and sends the keyframe; this keeps each frame's latency bounded): the points found become tracks, which KLT carries
+The search runs once per keyframe, spread over the tracked frames after it, one vertical band of the image in each
+(the keyframe's own frame already detects corners and sends the keyframe; this keeps each frame's latency
+bounded): the points found become tracks, which KLT carries
 on and the next keyframe sends to the mapper as observations (and the finds are traced back into the keyframe just
 made, as its late observations); optionally (``reserve_unfound``) the next keyframe starts no new candidate where
 a visible point that was not found projects. Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
@@ -30,12 +31,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
 from tracker.features import exclusion_mask
-from tracker.keyframe_index import match_by_projection, one_to_one
+from tracker.keyframe_index import match_by_projection, one_to_one, pairs_within
 
 
 @dataclass(frozen=True)
@@ -62,6 +62,10 @@ class MapSearchConfig:
     from the tracks;
     cull_after_searches / cull_min_found_ratio: a point searched for at least this many times and found less than
     this fraction of them is removed from the map (PTAM's bad-point rule: occluded, or a bad point);
+    bands: the search after a keyframe is spread over the next ``bands`` tracked frames, each searching the points
+    that project into one vertical band of the image (``image_band``; its corners are detected in that band only),
+    the bands taken in turn across keyframes: no frame pays for the whole search (on the rendered
+    60 s session a frame with the whole search took ~36 ms, the others ~12 ms); max_points is shared between them;
     reserve_unfound: where a visible point was not found, the next keyframe starts no new candidate (the map
     already has a point there: it is either found later or culled by the rule before). Off by default: it made ~7 %
     fewer points but left the map too sparse for the Metre's support (3 points within 25 px) on a 3 s session."""
@@ -83,6 +87,7 @@ class MapSearchConfig:
     cull_min_found_ratio: float = 0.1
     reserve_unfound: bool = False
     scale_levels: int = 3
+    bands: int = 3
 
     def __post_init__(self) -> None:
         for name in ("radius_px", "merge_radius_px", "border_px", "search_min_distance_px"):
@@ -99,6 +104,8 @@ class MapSearchConfig:
         if not 0.0 < float(self.max_view_angle_deg) <= 90.0:
             raise InvalidInputError(f"MapSearchConfig.max_view_angle_deg must be in (0, 90], got "
                                     f"{self.max_view_angle_deg!r}")
+        if isinstance(self.bands, bool) or not isinstance(self.bands, int) or self.bands < 1:
+            raise InvalidInputError(f"MapSearchConfig.bands must be an integer >= 1, got {self.bands!r}")
         if int(self.scale_levels) < 1:
             raise InvalidInputError(f"MapSearchConfig.scale_levels must be >= 1, got {self.scale_levels!r}")
         if int(self.max_points) < 1:
@@ -113,6 +120,14 @@ class MapSearchConfig:
             raise InvalidInputError(f"MapSearchConfig.max_hamming must be in 1..256, got {self.max_hamming!r}")
 
 
+def image_band(px: np.ndarray, band: int, bands: int, width: int) -> np.ndarray:
+    """(N,) bool: the (N, 2) pixels in vertical band ``band`` of ``bands`` equal bands of an image ``width`` wide
+    (each pixel is in exactly one band; those left or right of the image in the first or the last)."""
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    which = np.clip(np.floor(px[:, 0] * int(bands) / float(width)), 0, int(bands) - 1)
+    return which == int(band)
+
+
 def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray, config: MapSearchConfig) -> np.ndarray:
     """(N, 2) dense corners of a (H, W) uint8 frame to search the map's points among: Shi-Tomasi corners at full
     resolution with the detector's 5 px block, only inside discs of ``radius_px`` + 1 around the projections
@@ -120,22 +135,36 @@ def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarra
     pixels (``refine_corners`` refines those a point is found at), at least ``search_min_distance_px`` from
     ``exclude_px`` (the tracks) and ``border_px`` from the border. (Half resolution, over the whole frame, found a
     corner with a matching descriptor within 6 px for 28 % of the points searched for, this 45 %: the
-    half-resolution corners sit a pixel or two off the full-resolution corner the point was made at.)"""
+    half-resolution corners sit a pixel or two off the full-resolution corner the point was made at.) The corner
+    measure is computed over the whole image it is given, mask or not: it is given the box around the discs only
+    (one band of the image, ``image_band``, is a third of it), so the quality threshold is relative to the best
+    corner within the discs."""
     near_px = np.asarray(near_px, np.float64).reshape(-1, 2)
     if int(config.search_corners) == 0 or len(near_px) == 0:
         return np.zeros((0, 2))
-    mask = exclusion_mask(image.shape, np.asarray(exclude_px, np.float64).reshape(-1, 2),
-                          config.search_min_distance_px, int(np.ceil(config.border_px)))
-    windows = np.zeros_like(mask)
+    h, w = image.shape[:2]
     r = int(np.ceil(config.radius_px)) + 1
-    for x, y in np.rint(near_px).astype(np.int64).tolist():
+    reach = r + 3  # the discs, and the measure's 5 px block and 3 px Sobel around them
+    x0, y0 = np.maximum(np.floor(near_px.min(axis=0)).astype(int) - reach, 0)
+    x1, y1 = np.minimum(np.ceil(near_px.max(axis=0)).astype(int) + reach + 1, (w, h))
+    exclude = np.asarray(exclude_px, np.float64).reshape(-1, 2) - (x0, y0)
+    d = float(config.search_min_distance_px)
+    exclude = exclude[np.all((exclude >= -d - 1) & (exclude <= (x1 - x0 + d, y1 - y0 + d)), axis=1)]
+    mask = exclusion_mask((y1 - y0, x1 - x0), exclude, d, 0)
+    b = int(np.ceil(config.border_px))
+    mask[:, : max(0, b - x0)] = 0
+    mask[: max(0, b - y0)] = 0
+    mask[:, max(0, w - b - x0):] = 0
+    mask[max(0, h - b - y0):] = 0
+    windows = np.zeros_like(mask)
+    for x, y in (np.rint(near_px).astype(np.int64) - (x0, y0)).tolist():
         cv2.circle(windows, (x, y), r, 255, -1)
-    corners = cv2.goodFeaturesToTrack(image, int(config.search_corners), float(config.search_quality),
-                                      float(config.search_min_distance_px), mask=cv2.bitwise_and(mask, windows),
+    corners = cv2.goodFeaturesToTrack(np.ascontiguousarray(image[y0:y1, x0:x1]), int(config.search_corners),
+                                      float(config.search_quality), d, mask=cv2.bitwise_and(mask, windows),
                                       blockSize=5)
     if corners is None:
         return np.zeros((0, 2))
-    return corners.reshape(-1, 2).astype(np.float64)
+    return corners.reshape(-1, 2).astype(np.float64) + (x0, y0)
 
 
 def refine_corners(image: np.ndarray, px: np.ndarray) -> np.ndarray:
@@ -229,12 +258,10 @@ def match_at_octaves(projected_px: np.ndarray, point_descriptors: np.ndarray, sh
     if len(shift) == 0 or len(frame_px) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     query = np.asarray(point_descriptors)[np.arange(len(shift)), np.maximum(-shift, 0)]
-    tree = cKDTree(frame_px)
     rows, cols = [], []
     for octave in np.unique(np.maximum(shift, 0)).tolist():
         points = np.flatnonzero(np.maximum(shift, 0) == octave)
-        near = tree.query_ball_point(projected_px[points], r=float(radius_px))
-        features = np.unique(np.fromiter((j for c in near for j in c), dtype=np.int64))
+        features = np.unique(pairs_within(projected_px[points], frame_px, radius_px)[1])
         if len(features) == 0:
             continue
         described, desc = describe(frame_px[features], octave)

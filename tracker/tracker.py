@@ -43,8 +43,8 @@ from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
-from tracker.map_search import (MapSearchConfig, classify_matches, in_image, match_at_octaves, octave_shift,
-                                refine_corners, search_corners, seen_alike, spread)
+from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image,
+                                match_at_octaves, octave_shift, refine_corners, search_corners, seen_alike, spread)
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -250,7 +250,9 @@ class Tracker:
         self.dff_records: dict[int, DffReading] = {}  # frame_index -> latest state of each reading
         self._n_sent = self._n_applied = self._max_merged = self._n_deferred = 0
         self._n_found = self._n_merged = 0
-        self._search_due = False  # the map search runs in the tracked frame after each keyframe
+        self._bands_due = 0  # the map search runs in the tracked frames after each keyframe, one band in each
+        self._next_band = 0  # the image band the next search frame searches (cyclic over keyframes)
+        self._index_due: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # (kf, image, ids, px)
         self._pending_merges: list[np.ndarray] = []  # (duplicate, kept) pairs for the next keyframe message
         self._reserved_ids = np.zeros(0, np.int64)  # visible points the last search did not find
         self._kf_image: np.ndarray | None = None  # the last keyframe's image (the search's finds are traced back)
@@ -570,9 +572,12 @@ class Tracker:
         keep[np.flatnonzero(mapped)[~est.inliers]] = False  # PnP outliers stop being tracked
         self._tracks = self._tracks.select(keep & ~self.map.is_dead(self._tracks.track_id))
         pose = est.cam_from_world
-        if self._search_due:
-            self._search_due = False
-            self._search_map(img, pose)
+        if self._index_due is not None:  # one piece of the keyframe's work in each frame after it
+            self._index_keyframe()
+        elif self._bands_due:
+            self._bands_due -= 1
+            band, self._next_band = self._next_band, (self._next_band + 1) % self.config.map_search.bands
+            self._search_map(img, pose, band)
         gap_ok = ts - self._prev_ts <= tcfg.max_motion_gap_s
         self._velocity = pose @ invert_rigid(self._last_pose) if gap_ok else None
         self._last_pose = pose
@@ -621,13 +626,13 @@ class Tracker:
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
         mapped = self.map.is_point(self._tracks.track_id)
         self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
-        self._index.add(kf, img, self._tracks.track_id[mapped], self._tracks.px[mapped])
+        self._index_due = (kf, img, self._tracks.track_id[mapped].copy(), self._tracks.px[mapped].copy())
         self._add_candidates(img, pose)
         self.map.count_keyframe_observations(self._tracks.track_id)
         merged = np.concatenate(self._pending_merges) if self._pending_merges else np.zeros((0, 2), np.int64)
         late, self._late = self._late, None
         self._pending_merges = []
-        self._search_due = self._search_map_points
+        self._bands_due = self.config.map_search.bands if self._search_map_points else 0
         self._kf_image = img
         reading, hunt = None, None
         if self._requested:
@@ -698,22 +703,36 @@ class Tracker:
         new = detect_features(img, self.config.features, existing_px=existing)
         self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
 
-    def _search_map(self, img, pose: np.ndarray) -> None:
-        """The map's untracked points searched for among this frame's tracks and search corners (module
-        ``tracker.map_search``; run in the tracked frame after a keyframe, so that the keyframe's own frame, which
-        detects corners and sends the keyframe, does not also pay for it): the points found become tracks (their
-        observations go with the next keyframe), duplicates are merged (told to the mapper with the next
-        keyframe), points too often not found are culled, and the visible points not found are kept for the next
-        keyframe's corner detection (``reserve_unfound``)."""
+    def _index_keyframe(self) -> None:
+        """The last keyframe into the keyframe index (its ORB descriptors at every octave, ~4 ms), in the frame
+        after it (or on losing the track, before re-localising; the map search's bands follow in the frames after
+        that): the keyframe's own frame detects corners and sends the keyframe, and its latency is the highest."""
+        if self._index_due is not None:
+            kf, img, ids, px = self._index_due
+            self._index_due = None
+            self._index.add(kf, img, ids, px)
+
+    def _search_map(self, img, pose: np.ndarray, band: int) -> None:
+        """The map's untracked points projecting into vertical image band ``band`` (of
+        ``MapSearchConfig.bands``) searched for among this frame's tracks and search corners (module
+        ``tracker.map_search``; run in the tracked frames after a keyframe, one band in each, so that no frame pays
+        for the whole search, nor the keyframe's own, which detects corners and sends the keyframe): the points
+        found become tracks (their observations go with the next keyframe), duplicates are merged (told to the
+        mapper with the next keyframe), points too often not found are culled, and the visible points not found
+        are kept for the next keyframe's corner detection (``reserve_unfound``)."""
         cfg = self.config.map_search
         point_ids, X = self.map.points_array()
         inside, uv = in_image(pose, X, self._K, self.camera.size, cfg.border_px)  # cheap: every point
+        in_band = image_band(uv, band, cfg.bands, self.camera.size[0])
+        inside[np.flatnonzero(inside)[~in_band]] = False
+        uv = uv[in_band]
         untracked = ~np.isin(point_ids[inside], self._tracks.track_id)
         point_ids, X, uv = point_ids[inside][untracked], X[inside][untracked], uv[untracked]
         point_desc, desc_kf = self._index.point_descriptors(point_ids)
         desc_pose = self.map.poses(desc_kf)
         visible = np.flatnonzero(seen_alike(pose, X, desc_pose, cfg))
-        visible = visible[spread(uv[visible], int(cfg.max_points), self.camera.size)]  # ids ascend: oldest first
+        n_band = -(-int(cfg.max_points) // int(cfg.bands))
+        visible = visible[spread(uv[visible], n_band, self.camera.size)]  # ids ascend: oldest first
         uv = uv[visible]
         if len(uv) == 0:
             return
@@ -739,7 +758,7 @@ class Tracker:
         if len(culled):
             self._culled.append(culled)
         if cfg.reserve_unfound:
-            self._reserved_ids = point_ids[visible][~hit]
+            self._reserved_ids = np.concatenate([self._reserved_ids, point_ids[visible][~hit]])
         self._n_found += found.n_found
         self._n_merged += len(found.merged)
 
@@ -756,16 +775,19 @@ class Tracker:
         return same_point
 
     def _trace_to_keyframe(self, img, ids: np.ndarray, px: np.ndarray) -> None:
-        """The points the search found in this frame, traced back by KLT into the keyframe just made (one frame
-        earlier): observations of that keyframe, sent late with the next one (the mapper adds them to the
-        keyframe it already has). A found point that disagrees with the current map by more than the PnP's
+        """The points the search found in this frame, traced back by KLT into the keyframe just made (one to
+        ``MapSearchConfig.bands`` frames earlier): observations of that keyframe, sent late with the next one (the
+        mapper adds them to the keyframe it already has). A found point that disagrees with the current map by more than the PnP's
         tolerance is an outlier of the next frames' poses and would not reach the next keyframe by itself: this
         observation is where its correction of the map comes from."""
         if self._kf_image is None or len(ids) == 0:
             return
         r = track(img, self._kf_image, px, self.config.klt)
-        self._late = (self._kf_id, np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok])
-        self.map.count_keyframe_observations(self._late[1])
+        ids, px = np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok]
+        self.map.count_keyframe_observations(ids)
+        if self._late is not None and self._late[0] == self._kf_id:  # an earlier band's, of the same keyframe
+            ids, px = np.concatenate([self._late[1], ids]), np.vstack([self._late[2], px])
+        self._late = (self._kf_id, ids, px)
 
     def _skip(self, reading: DffReading, reason: str) -> None:
         self.dff_records[reading.frame_index] = skipped(reading, reason)
@@ -780,7 +802,8 @@ class Tracker:
         for reading in self._requested:
             self._skip(reading, f"tracking was lost at frame {self._frame_index} before the reading's keyframe")
         self._requested, self._keyframe_requested = [], False
-        self._search_due, self._reserved_ids, self._late = False, np.zeros(0, np.int64), None
+        self._bands_due, self._reserved_ids, self._late = 0, np.zeros(0, np.int64), None
+        self._index_keyframe()
         out = self._relocalise(img, ts)
         return out if out.get("pose") is not None else dict(out, reason=reason)
 
