@@ -19,8 +19,8 @@ from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.map import TrackerMap
-from tracker.map_search import (MapSearchConfig, alike_view, classify_matches, image_band, in_image,
-                                match_at_octaves, octave_shift, search_corners, seen_alike, spread)
+from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image, match_at_octaves,
+                                octave_shift, search_corners, seen_alike, spread)
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
 from test_mapping import exploring_session
@@ -52,28 +52,6 @@ def test_points_in_view_and_seen_alike_are_searched_for():
     assert seen_alike(cam, X, described, MapSearchConfig()).tolist() == [True, False, True, False, False, False]
     wide = MapSearchConfig(max_depth_ratio=2.5, max_view_angle_deg=50)
     assert seen_alike(cam, X, described, wide)[[0, 3, 4, 5]].tolist() == [True, True, True, False]
-
-
-def test_a_point_is_looked_for_with_its_latest_view_that_is_alike_else_its_first():
-    cam = _look_from([0, 0, 0])
-    X = np.array([[0.0, 0.0, 1.0]] * 4)
-    here, aside, none = _look_from([0, 0, 0]), _look_from([1.0, 0, 0]), np.full((4, 4), np.nan)
-    views = np.stack([np.stack(v) for v in ([here, here], [here, aside], [aside, aside], [none, none])])
-    assert alike_view(cam, X, views, MapSearchConfig()).tolist() == [1, 0, -1, -1]
-
-
-def test_each_point_keeps_the_descriptors_of_its_first_and_latest_keyframes():
-    index = KeyframeIndex()
-    px = np.random.default_rng(12).uniform(60, 400, (30, 2))
-    first, later = _texture(13), _texture(14)
-    index.add(0, first, np.arange(30), px)
-    index.add(1, later, np.arange(10, 40), np.vstack([px[10:], px[:10]]))
-    index.add(2, later, np.arange(10, 20), px[10:20])
-    desc, kf = index.point_descriptors([0, 15, 25, 35, 99])
-    assert kf.tolist() == [[0, 0], [0, 2], [0, 1], [1, 1], [-1, -1]]
-    np.testing.assert_array_equal(desc[0, 0], index.describe(first, px[[0]])[1])
-    np.testing.assert_array_equal(desc[2, 1], index.describe(later, px[[25]])[1])
-    assert not desc[4].any()
 
 
 def test_spread_takes_points_round_robin_over_the_grid_oldest_first():

@@ -12,9 +12,9 @@ keyframes.
 ``candidates(image)`` ranks keyframes by the sum of squared differences of the zero-mean thumbnails (PTAM 2);
 ``match(keyframe_id, frame)`` pairs its descriptors with a frame's (``frame_features``: ORB descriptors at the frame's
 corners from the tracker's own detector; Lowe's ratio test, a Hamming limit), giving map-point ids and frame pixels
-for a PnP. Each map point also keeps the descriptors of its first and of its latest keyframe observation, at
-``point_levels`` ORB octaves, and those keyframes (``point_descriptors``), for the search of the map's points by
-projection (``tracker.map_search``: a point is looked for where it looks as in either). Nothing here knows poses: the caller checks the geometry.
+for a PnP. Each map point also keeps the descriptor of its latest keyframe observation, at ``point_levels`` ORB
+octaves, and that keyframe (``point_descriptors``), for the search of the map's points by projection
+(``tracker.map_search``). Nothing here knows poses: the caller checks the geometry.
 """
 
 from __future__ import annotations
@@ -111,7 +111,6 @@ def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame
 
 
 ORB_SCALE = 1.2  # OpenCV ORB's default scale factor between octaves (the index's ORB keeps it)
-POINT_VIEWS = ("first", "latest")  # the keyframe observations each map point keeps a descriptor of
 
 
 def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConfig()) -> np.ndarray:
@@ -137,9 +136,9 @@ class KeyframeIndex:
         self._entries: dict[int, _Entry] = {}
         self._ids: list[int] = []
         self._stacked: np.ndarray | None = None  # the thumbnails as one (K, h, w) array, rebuilt after adds
-        # of the first and of the latest keyframe observation (POINT_VIEWS), at each octave
-        self._point_descriptor = IdArray((len(POINT_VIEWS), self.point_levels, 32), fill=0, dtype=np.uint8)
-        self._point_keyframe = IdArray((len(POINT_VIEWS),), fill=-1, dtype=np.int64)  # those keyframes (-1: none)
+        # of the latest keyframe observation, at each octave
+        self._point_descriptor = IdArray((self.point_levels, 32), fill=0, dtype=np.uint8)
+        self._point_keyframe = IdArray((), fill=-1, dtype=np.int64)  # that keyframe (-1: never described)
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -151,18 +150,12 @@ class KeyframeIndex:
         self._entries[int(keyframe_id)] = _Entry(thumbnail(image, self.config), ids[rows], desc[:, 0])
         self._ids.append(int(keyframe_id))
         self._stacked = None
-        ids = ids[rows]
-        held_desc, held_kf = self._point_descriptor.get(ids), self._point_keyframe.get(ids)
-        new = held_kf[:, 0] < 0
-        held_desc[new, 0], held_kf[new, 0] = desc[new], int(keyframe_id)
-        held_desc[:, 1], held_kf[:, 1] = desc, int(keyframe_id)
-        self._point_descriptor.set(ids, held_desc)
-        self._point_keyframe.set(ids, held_kf)
+        self._point_descriptor.set(ids[rows], desc)
+        self._point_keyframe.set(ids[rows], int(keyframe_id))
 
     def point_descriptors(self, point_ids) -> tuple[np.ndarray, np.ndarray]:
-        """(descriptors (N, 2, point_levels, 32) uint8, keyframe ids (N, 2)) of the points' first and latest
-        keyframe observations (``POINT_VIEWS``), octave 0 first; keyframe -1 (and zero descriptors) for a point no
-        keyframe has described."""
+        """(descriptors (N, point_levels, 32) uint8, keyframe ids (N,)) of the points' latest keyframe
+        observations, octave 0 first; keyframe -1 (and zero descriptors) for a point no keyframe has described."""
         return self._point_descriptor.get(point_ids), self._point_keyframe.get(point_ids)
 
     def describe(self, image: np.ndarray, points_px: np.ndarray, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:

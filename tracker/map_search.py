@@ -229,19 +229,6 @@ def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_f
     return ok & (cos >= np.cos(np.radians(config.max_view_angle_deg)))
 
 
-def alike_view(cam_from_world: np.ndarray, points_world: np.ndarray, views_from_world: np.ndarray,
-               config: MapSearchConfig) -> np.ndarray:
-    """(N,) int: for each point, the last of its V views (``views_from_world`` (N, V, 4, 4): the keyframes its
-    descriptors come from, first to latest; NaN: none) that the camera sees it alike from (``seen_alike``), -1 when
-    none is."""
-    views = np.asarray(views_from_world, np.float64)
-    n, v = views.shape[:2]
-    X = np.asarray(points_world, np.float64).reshape(-1, 3)
-    alike = seen_alike(cam_from_world, np.repeat(X, v, axis=0), views.reshape(n * v, 4, 4), config).reshape(n, v)
-    last = v - 1 - np.argmax(alike[:, ::-1], axis=1)
-    return np.where(alike.any(axis=1), last, -1)
-
-
 def octave_shift(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
                  levels: int, scale: float) -> np.ndarray:
     """(N,) int: how many ORB octaves (factor ``scale``) larger each point looks now than in the keyframe its

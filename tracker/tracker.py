@@ -43,8 +43,8 @@ from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, detect_features
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
-from tracker.map_search import (MapSearchConfig, alike_view, classify_matches, image_band, in_image,
-                                match_at_octaves, octave_shift, refine_corners, search_corners, spread)
+from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image,
+                                match_at_octaves, octave_shift, refine_corners, search_corners, seen_alike, spread)
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
@@ -728,21 +728,18 @@ class Tracker:
         uv = uv[in_band]
         untracked = ~np.isin(point_ids[inside], self._tracks.track_id)
         point_ids, X, uv = point_ids[inside][untracked], X[inside][untracked], uv[untracked]
-        point_desc, desc_kf = self._index.point_descriptors(point_ids)  # (N, views, ...): first, latest
-        view_pose = self.map.poses(desc_kf.reshape(-1)).reshape(*desc_kf.shape, 4, 4)
-        view = alike_view(pose, X, view_pose, cfg)
-        visible = np.flatnonzero(view >= 0)
-        point_desc, desc_pose = point_desc[visible, view[visible]], view_pose[visible, view[visible]]
+        point_desc, desc_kf = self._index.point_descriptors(point_ids)
+        desc_pose = self.map.poses(desc_kf)
+        visible = np.flatnonzero(seen_alike(pose, X, desc_pose, cfg))
         n_band = -(-int(cfg.max_points) // int(cfg.bands))
-        chosen = spread(uv[visible], n_band, self.camera.size)  # ids ascend: oldest first
-        visible, point_desc, desc_pose = visible[chosen], point_desc[chosen], desc_pose[chosen]
+        visible = visible[spread(uv[visible], n_band, self.camera.size)]  # ids ascend: oldest first
         uv = uv[visible]
         if len(uv) == 0:
             return
-        shift = octave_shift(pose, X[visible], desc_pose, self._index.point_levels, ORB_SCALE)
+        shift = octave_shift(pose, X[visible], desc_pose[visible], self._index.point_levels, ORB_SCALE)
         dense = search_corners(img, self._tracks.px, uv, cfg)
         px = np.vstack([self._tracks.px, dense])
-        r, c = match_at_octaves(uv, point_desc, shift, px, lambda p, o: self._index.describe(img, p, o),
+        r, c = match_at_octaves(uv, point_desc[visible], shift, px, lambda p, o: self._index.describe(img, p, o),
                                 cfg.radius_px, cfg.max_hamming)
         same_point = self._same_point(pose, X[visible]) if cfg.merge_duplicates else (lambda col, row: False)
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
