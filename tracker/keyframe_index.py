@@ -103,11 +103,18 @@ def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame
     if len(point) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     dist = np.unpackbits(frame_descriptors[feature] ^ descriptors[point], axis=1).sum(axis=1)
-    order = np.lexsort((dist, point))  # per point, nearest descriptor first
-    point, feature, dist = point[order], feature[order], dist[order]
-    first = np.r_[True, point[1:] != point[:-1]]
-    best = first & (dist <= max_hamming)
-    return one_to_one(point[best].tolist(), feature[best].tolist())
+    return one_to_one(*(a.tolist() for a in nearest_descriptor(point, feature, dist, max_hamming)))
+
+
+def nearest_descriptor(point: np.ndarray, feature: np.ndarray, hamming: np.ndarray,
+                       max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
+    """(points, features): of the candidate (point, feature) pairs with their Hamming distances, each point's nearest
+    feature, if within ``max_hamming`` (ties: the first pair)."""
+    order = np.lexsort((hamming, point))  # per point, nearest descriptor first
+    point, feature, hamming = point[order], feature[order], hamming[order]
+    first = np.r_[True, point[1:] != point[:-1]] if len(point) else np.zeros(0, bool)
+    best = first & (hamming <= max_hamming)
+    return point[best], feature[best]
 
 
 ORB_SCALE = 1.2  # OpenCV ORB's default scale factor between octaves (the index's ORB keeps it)

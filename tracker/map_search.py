@@ -35,7 +35,7 @@ import numpy as np
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
 from tracker.features import exclusion_mask
-from tracker.keyframe_index import match_by_projection, one_to_one, pairs_within
+from tracker.keyframe_index import nearest_descriptor, one_to_one, pairs_within
 
 
 @dataclass(frozen=True)
@@ -258,17 +258,20 @@ def match_at_octaves(projected_px: np.ndarray, point_descriptors: np.ndarray, sh
     if len(shift) == 0 or len(frame_px) == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     query = np.asarray(point_descriptors)[np.arange(len(shift)), np.maximum(-shift, 0)]
+    point, feature = pairs_within(projected_px, frame_px, radius_px)
+    frame_octave = np.maximum(shift, 0)[point]
     rows, cols = [], []
-    for octave in np.unique(np.maximum(shift, 0)).tolist():
-        points = np.flatnonzero(np.maximum(shift, 0) == octave)
-        features = np.unique(pairs_within(projected_px[points], frame_px, radius_px)[1])
-        if len(features) == 0:
-            continue
+    for octave in np.unique(frame_octave).tolist():
+        pairs = frame_octave == octave
+        features, pair_feature = np.unique(feature[pairs], return_inverse=True)
         described, desc = describe(frame_px[features], octave)
-        r, c = match_by_projection(projected_px[points], query[points], frame_px[features[described]], desc,
-                                   radius_px, max_hamming)
-        rows.append(points[r])
-        cols.append(features[described][c])
+        row_of = np.full(len(features), -1)
+        row_of[described] = np.arange(len(described))
+        ok = row_of[pair_feature] >= 0
+        p, f, d = point[pairs][ok], features[pair_feature[ok]], desc[row_of[pair_feature[ok]]]
+        r, c = nearest_descriptor(p, f, np.unpackbits(d ^ query[p], axis=1).sum(axis=1), max_hamming)
+        rows.append(r)
+        cols.append(c)
     if not rows:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     return one_to_one(np.concatenate(rows).tolist(), np.concatenate(cols).tolist())

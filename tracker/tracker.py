@@ -782,8 +782,15 @@ class Tracker:
         observation is where its correction of the map comes from."""
         if self._kf_image is None or len(ids) == 0:
             return
-        r = track(img, self._kf_image, px, self.config.klt)
-        ids, px = np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok]
+        # on the box around the points only (LK's pyramids cost as much as the images are large), wide enough for
+        # the coarsest level's window and the few frames' motion since the keyframe
+        klt = self.config.klt
+        h, w = img.shape[:2]
+        reach = (int(klt.window_px) // 2 + 1) * 2 ** int(klt.max_level) + 16
+        x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - reach, 0)
+        x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + reach + 1, (w, h))
+        r = track(img[y0:y1, x0:x1], self._kf_image[y0:y1, x0:x1], px - (x0, y0), klt)
+        ids, px = np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok] + (x0, y0)
         self.map.count_keyframe_observations(ids)
         if self._late is not None and self._late[0] == self._kf_id:  # an earlier band's, of the same keyframe
             ids, px = np.concatenate([self._late[1], ids]), np.vstack([self._late[2], px])
