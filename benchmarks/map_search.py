@@ -1,4 +1,4 @@
-"""Tracking against the map: the search of the map's points at every keyframe (``tracker.map_search``) on and off,
+"""Tracking against the map: the search of the map's points after every keyframe (``tracker.map_search``) on and off,
 on rendered long sessions, through the real tracker and mapper.
 
     python -m benchmarks.map_search [--sessions-dir DIR] [--duration 60] [--seeds 0 1 2] [--mappers incremental batch]

@@ -256,23 +256,11 @@ def _track(orbit, enabled: bool, optimised: bool = True, **search):
     return tracker
 
 
-def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit):
-    """On a 6 s rendered orbit (iSAM2 mapping) the camera comes back over what it saw: with the search, old points
-    are found again after the keyframes (their ids come back into the tracks), no more points are made (935 against
-    942: a 6 s orbit revisits little) and each is seen by more keyframes; without it, none is found."""
-    on, off = _track(orbit, True).mapping_stats, _track(orbit, False).mapping_stats
-    assert off.points_found_again == 0 and off.points_merged == 0
-    assert on.points_found_again > 100
-    assert on.points_made <= off.points_made
-    assert on.observations_per_point > 1.05 * off.observations_per_point  # measured: 7.07 against 6.42
-    assert on.points_merged == 0  # merging duplicates is off by default
-
-
-def test_the_search_is_spread_over_the_frames_after_each_keyframe(orbit, monkeypatch):
-    """The keyframe's own frame neither indexes it nor searches; the frame after indexes it, the next ones search
-    one band each, the bands in turn."""
+@pytest.fixture(scope="module")
+def searched(orbit):
+    """The tracker with the search (default parameters) on the orbit, and the keyframe work it did in each frame:
+    (frame, "keyframe" | "index" | "band B")."""
     work: list[tuple[int, str]] = []
-    index_keyframe, search_map, create = Tracker._index_keyframe, Tracker._search_map, Tracker._create_keyframe
 
     def record(name, original):
         def wrapped(self, *args):
@@ -281,15 +269,36 @@ def test_the_search_is_spread_over_the_frames_after_each_keyframe(orbit, monkeyp
             return original(self, *args)
         return wrapped
 
-    monkeypatch.setattr(Tracker, "_index_keyframe", record("index", index_keyframe))
-    monkeypatch.setattr(Tracker, "_search_map", record("search", search_map))
-    monkeypatch.setattr(Tracker, "_create_keyframe", record("keyframe", create))
-    _track(orbit, True, bands=3)
+    with pytest.MonkeyPatch.context() as patch:
+        for name, method in (("index", "_index_keyframe"), ("search", "_search_map"),
+                             ("keyframe", "_create_keyframe")):
+            patch.setattr(Tracker, method, record(name, getattr(Tracker, method)))
+        tracker = _track(orbit, True)
+    return tracker, work
+
+
+def test_the_tracker_finds_old_points_again_instead_of_making_new_ones(orbit, searched):
+    """On a 6 s rendered orbit (iSAM2 mapping) the camera comes back over what it saw: with the search, old points
+    are found again after the keyframes (their ids come back into the tracks), no more points are made (a 6 s orbit
+    revisits little) and each is seen by more keyframes; without it, none is found."""
+    on, off = searched[0].mapping_stats, _track(orbit, False).mapping_stats
+    assert off.points_found_again == 0 and off.points_merged == 0
+    assert on.points_found_again > 100
+    assert on.points_made <= off.points_made
+    assert on.observations_per_point > 1.05 * off.observations_per_point
+    assert on.points_merged == 0  # merging duplicates is off by default
+
+
+def test_the_search_is_spread_over_the_frames_after_each_keyframe(searched):
+    """The keyframe's own frame neither indexes it nor searches; the frame after indexes it, the next ones search
+    one band each (MapSearchConfig.bands, 3), the bands in turn."""
+    work = searched[1]
     frames = [f for f, _ in work]
     assert len(frames) == len(set(frames))  # one piece of work a frame
     bands = [int(w.split()[1]) for _, w in work if w.startswith("band")]
+    assert MapSearchConfig().bands == 3
     assert len(bands) > 30 and bands == [i % 3 for i in range(len(bands))]
-    after = {f: w for f, w in work}
+    after = dict(work)
     keyframes = [f for f, w in work if w == "keyframe"]
     assert all(after.get(f + 1) in ("index", "keyframe") for f in keyframes[:-1])
 

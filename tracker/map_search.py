@@ -40,7 +40,7 @@ from tracker.keyframe_index import nearest_descriptor, one_to_one, pairs_within
 
 @dataclass(frozen=True)
 class MapSearchConfig:
-    """enabled: search at every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
+    """enabled: search after every keyframe; radius_px: around each projection (the keyframe's pose is a PnP estimate:
     a few pixels); max_hamming: of ORB's 256 bits (stricter than re-localisation's: the search has no ratio test);
     merge_duplicates: merge duplicates (below); off by default: on the rendered sessions merging added no views per
     point (12.72 against 12.74 on the 30 s session) and, even with the 3D check, moved that session's final scale

@@ -6,10 +6,11 @@ every keyframe of the map through :mod:`tracker.keyframe_index`; after
 ``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an
 :class:`EarlierMap`) and initialisation restarts).
 
-Tracking against the map: in the tracked frame after every keyframe the map's points the tracker no longer follows
-are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found again takes its
-old id (an observation for the mapper instead of a new point), a new track found on an old point is merged into it,
-and points too often searched for and not found are culled.
+Tracking against the map (opt-in): after every keyframe, in the tracked frames that follow it (the frame after the
+keyframe indexes it, each of the next ones searches one vertical band of the image), the map's points the tracker no
+longer follows are projected and searched for among the frame's corners (:mod:`tracker.map_search`): a point found
+again takes its old id (an observation for the mapper instead of a new point), a new track found on an old point is
+merged into it (``merge_duplicates``), and points too often searched for and not found are culled.
 
 The tracker never waits for the mapper (PTAM's parallel tracking and mapping): a keyframe goes to the mapping
 transport as a :class:`tracker.messages.KeyframeMessage` (``submit`` never blocks) and the mapper's
