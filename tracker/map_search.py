@@ -5,11 +5,11 @@ made again as a new point, and a new point found where an old one projects is me
 
 The search runs once per keyframe, spread over the tracked frames after it, one vertical band of the image in each
 (the keyframe's own frame already detects corners and sends the keyframe; this keeps each frame's latency
-bounded): the points found become tracks, which KLT carries
-on and the next keyframe sends to the mapper as observations (and the finds are traced back into the keyframe just
-made, as its late observations); optionally (``reserve_unfound``) the next keyframe starts no new candidate where
-a visible point that was not found projects. Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi
-corners near the projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
+bounded): the points found become tracks, which KLT carries on and the next keyframe sends to the mapper as
+observations (and the finds are traced back into the keyframe just made, as its late observations); optionally
+(``reserve_unfound``) the next keyframe starts no new candidate where a visible point that was not found projects.
+Its features are the frame's live tracks and *search corners* (``search_corners``: Shi-Tomasi corners near the
+projections, dense and without the detector's per-cell quota, away from the tracks: a point lost
 long ago is rarely where the quota-limited detector would put a new corner), described by the keyframe index's ORB
 (``tracker.keyframe_index``) at the octave at which the point looks as large as when it was described (a point
 seen from 1.44x farther is matched by its descriptor taken at octave 2 of its keyframe; one seen from closer by the
@@ -128,7 +128,8 @@ def image_band(px: np.ndarray, band: int, bands: int, width: int) -> np.ndarray:
     return which == int(band)
 
 
-def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray, config: MapSearchConfig) -> np.ndarray:
+def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarray,
+                   config: MapSearchConfig) -> np.ndarray:
     """(N, 2) dense corners of a (H, W) uint8 frame to search the map's points among: Shi-Tomasi corners at full
     resolution with the detector's 5 px block, only inside discs of ``radius_px`` + 1 around the projections
     ``near_px`` (M, 2) (so that the ``search_corners`` budget is spent where points are looked for), at whole

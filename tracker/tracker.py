@@ -776,11 +776,11 @@ class Tracker:
         return same_point
 
     def _trace_to_keyframe(self, img, ids: np.ndarray, px: np.ndarray) -> None:
-        """The points the search found in this frame, traced back by KLT into the keyframe just made (one to
-        ``MapSearchConfig.bands`` frames earlier): observations of that keyframe, sent late with the next one (the
-        mapper adds them to the keyframe it already has). A found point that disagrees with the current map by more than the PnP's
-        tolerance is an outlier of the next frames' poses and would not reach the next keyframe by itself: this
-        observation is where its correction of the map comes from."""
+        """The points the search found in this frame, traced back by KLT into the keyframe just made (two to
+        ``MapSearchConfig.bands`` + 1 frames earlier): observations of that keyframe, sent late with the next one
+        (the mapper adds them to the keyframe it already has). A found point that disagrees with the current map by
+        more than the PnP's tolerance is an outlier of the next frames' poses and would not reach the next keyframe
+        by itself: this observation is where its correction of the map comes from."""
         if self._kf_image is None or len(ids) == 0:
             return
         # on the box around the points only (LK's pyramids cost as much as the images are large), wide enough for
