@@ -1,8 +1,8 @@
 """Tracking against the map: the search of the map's points after every keyframe (``tracker.map_search``) on and off,
 on rendered long sessions, through the real tracker and mapper.
 
-    python -m benchmarks.map_search [--sessions-dir DIR] [--duration 60] [--seeds 0 1 2] [--mappers incremental batch]
-                                    [--jobs 1] [--out benchmarks/results/map_search.json]
+    python -m benchmarks.map_search [--sessions-dir DIR] [--duration 60] [--seeds 0 1 2 3 4]
+                                    [--mappers incremental batch] [--jobs 1] [--out benchmarks/results/map_search.json]
 
 Each run is ``tracker.pipeline.run_pipeline`` in deterministic mode with one DFF reading (``dff_readings
 until-metric``: after it the scale rests on the map alone, so it drifts as the map does). Per run: the map points the
@@ -10,6 +10,8 @@ tracker made, the mean number of keyframes that observed each, the points found 
 final metric scale error, the scale drift of the final trajectory (``slamscale.evaluation.scale_drift``: the Sim(3)
 scale over 1 m windows of ground-truth path against the distance travelled, % per m) and the Sim(3) ATE. The session
 of seed 0 is ``long{D}`` (``benchmarks.long_session``'s), the others ``long{D}_s{seed}``; missing ones are rendered.
+Five sessions by default: a single session's drift changes by several times under small changes of the search (two
+commits differing only in the KLT trace back to the keyframe gave 0.15 and 1.54 %/m on session 1).
 Writes benchmarks/results/map_search.json (or ``--out``).
 """
 
@@ -100,7 +102,7 @@ def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sessions-dir", type=Path, default=DEFAULT_SESSIONS)
     ap.add_argument("--duration", type=int, default=60)
-    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4])
     ap.add_argument("--mappers", nargs="+", default=["incremental", "batch"], choices=["incremental", "batch"])
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (deterministic runs: the numbers "
                                                         "do not depend on it, only the wall times)")
