@@ -14,6 +14,7 @@ from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
+from tracker.features import exclusion_mask
 from tracker.interfaces import KeyframeData, MapPointData
 from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
@@ -218,7 +219,6 @@ def test_search_corners_in_a_band_are_those_of_the_whole_frame():
     tracks = rng.uniform([0, 0], [640, 480], (300, 2))
     cfg = MapSearchConfig()
     corners = search_corners(image, tracks, near, cfg)
-    from tracker.features import exclusion_mask
     mask = exclusion_mask(image.shape, tracks, cfg.search_min_distance_px, int(np.ceil(cfg.border_px)))
     windows = np.zeros_like(mask)
     for x, y in np.rint(near).astype(int).tolist():
