@@ -70,7 +70,7 @@ class MapSearchConfig:
     already has a point there: it is either found later or culled by the rule before). Off by default: it made ~7 %
     fewer points but left the map too sparse for the Metre's support (3 points within 25 px) on a 3 s session."""
 
-    enabled: bool = False  # opt in: see the README (the 300 s session's p95 latency 23 -> 45 ms with it)
+    enabled: bool = False  # opt in: see the README (the drift not lowered; the 300 s p95 13.8 -> 15.9 ms, or 23 -> 45)
     radius_px: float = 6.0
     max_hamming: int = 50
     merge_duplicates: bool = False
