@@ -41,6 +41,16 @@ class FeatureConfig:
             raise InvalidInputError(f"FeatureConfig.quality_level must be in (0, 1), got {self.quality_level!r}")
 
 
+def box_around(px: np.ndarray, reach_px: int, size: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1): the whole-pixel box ``image[y0:y1, x0:x1]`` that holds every one of the (N >= 1, 2) pixels
+    with ``reach_px`` around it, clipped to an image of ``size`` (width, height); for work that needs only the
+    neighbourhood of some points (its cost grows with the image it is given)."""
+    px = np.asarray(px, np.float64).reshape(-1, 2)
+    x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - int(reach_px), 0)
+    x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + int(reach_px) + 1, size)
+    return int(x0), int(y0), int(x1), int(y1)
+
+
 def exclusion_mask(shape: tuple[int, int], existing_px: np.ndarray, radius_px: float, border_px: int) -> np.ndarray:
     mask = np.zeros(shape, dtype=np.uint8)
     h, w = shape

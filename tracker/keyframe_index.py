@@ -26,6 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slamscale.errors import InvalidInputError
+from tracker.features import box_around
 from tracker.id_arrays import IdArray
 
 
@@ -171,14 +172,12 @@ class KeyframeIndex:
         image around the points (its pyramid and blur cost as much as the image is large; the descriptors are the
         same: every pixel they read is inside it)."""
         px = np.asarray(points_px, np.float64).reshape(-1, 2)
-        offset = np.zeros(2)
+        x0 = y0 = 0
         if int(octave) == 0 and len(px):
             h, w = image.shape[:2]
-            reach = int(self.config.orb_edge_px) + 2
-            lo = np.maximum(np.floor(px.min(axis=0)).astype(int) - reach, 0)
-            hi = np.minimum(np.ceil(px.max(axis=0)).astype(int) + reach + 1, (w, h))
-            image, offset = image[lo[1]:hi[1], lo[0]:hi[0]], lo.astype(np.float64)
-        rows, desc = self.describe_levels(image, px - offset, 1, first_octave=octave)
+            x0, y0, x1, y1 = box_around(px, int(self.config.orb_edge_px) + 2, (w, h))
+            image = image[y0:y1, x0:x1]
+        rows, desc = self.describe_levels(image, px - (x0, y0), 1, first_octave=octave)
         return rows, desc[:, 0]
 
     def describe_levels(self, image: np.ndarray, points_px: np.ndarray, levels: int,

@@ -34,7 +34,7 @@ import numpy as np
 
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
-from tracker.features import exclusion_mask
+from tracker.features import box_around, exclusion_mask
 from tracker.keyframe_index import nearest_descriptor, one_to_one, pairs_within
 
 
@@ -146,8 +146,7 @@ def search_corners(image: np.ndarray, exclude_px: np.ndarray, near_px: np.ndarra
     h, w = image.shape[:2]
     r = int(np.ceil(config.radius_px)) + 1
     reach = r + 3  # the discs, and the measure's 5 px block and 3 px Sobel around them
-    x0, y0 = np.maximum(np.floor(near_px.min(axis=0)).astype(int) - reach, 0)
-    x1, y1 = np.minimum(np.ceil(near_px.max(axis=0)).astype(int) + reach + 1, (w, h))
+    x0, y0, x1, y1 = box_around(near_px, reach, (w, h))
     exclude = np.asarray(exclude_px, np.float64).reshape(-1, 2) - (x0, y0)
     d = float(config.search_min_distance_px)
     exclude = exclude[np.all((exclude >= -d - 1) & (exclude <= (x1 - x0 + d, y1 - y0 + d)), axis=1)]

@@ -41,7 +41,7 @@ from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.online_dff import DffReading, skipped
-from tracker.features import FeatureConfig, detect_features
+from tracker.features import FeatureConfig, box_around, detect_features
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
 from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image,
@@ -788,8 +788,7 @@ class Tracker:
         klt = self.config.klt
         h, w = img.shape[:2]
         reach = (int(klt.window_px) // 2 + 1) * 2 ** int(klt.max_level) + 16
-        x0, y0 = np.maximum(np.floor(px.min(axis=0)).astype(int) - reach, 0)
-        x1, y1 = np.minimum(np.ceil(px.max(axis=0)).astype(int) + reach + 1, (w, h))
+        x0, y0, x1, y1 = box_around(px, reach, (w, h))
         r = track(img[y0:y1, x0:x1], self._kf_image[y0:y1, x0:x1], px - (x0, y0), klt)
         ids, px = np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok] + (x0, y0)
         self.map.count_keyframe_observations(ids)
