@@ -22,7 +22,7 @@ class KeyframeConfig:
     """Thresholds of the keyframe policy."""
 
     min_frames_between: int = 2
-    min_tracked_ratio: float = 0.7
+    min_tracked_ratio: float = 0.8  # of the map points tracked at the last keyframe (see README: KITTI b)
     min_tracked_points: int = 120
     min_parallax_deg: float = 3.0  # median ray angle of the tracked map points, last keyframe vs now
     max_interval_s: float = 1.0

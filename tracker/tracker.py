@@ -231,6 +231,7 @@ class Tracker:
         self._last_pose = np.eye(4)
         self._velocity: np.ndarray | None = None  # cam_now_from_cam_previous
         self._kf_id, self._kf_frame, self._kf_ts, self._n_at_kf = -1, 0, 0.0, 0
+        self._kf_track_ids: np.ndarray | None = None  # the tracks at the reference keyframe
         self._ref: tuple | None = None  # (frame_index, t, image) of the initialisation reference
         self._lost_frames = 0
         self._requested: list[DffReading] = []
@@ -400,6 +401,7 @@ class Tracker:
         self.map.kill(u.removed_point_ids)
         self.map.kill(u.rejected_track_ids)
         self.map.set_points(u.point_ids, u.points_world)
+        self._recount_reference()
         if rel is not None:
             self._last_pose = orthonormalised(rel @ self.map.pose(self._kf_id))
         self._version = u.version
@@ -674,7 +676,15 @@ class Tracker:
 
     def _set_reference(self, keyframe_id: int, ts: float) -> None:
         self._kf_id, self._kf_frame, self._kf_ts = keyframe_id, self._frame_index, ts
-        self._n_at_kf = int(np.sum(self.map.is_point(self._tracks.track_id)))
+        self._kf_track_ids = self._tracks.track_id.copy()
+        self._n_at_kf = int(np.sum(self.map.is_point(self._kf_track_ids)))
+
+    def _recount_reference(self) -> None:
+        """The reference keyframe's tracked map points, counted again once the mapper's new points have arrived: a
+        worker returns the points it triangulated from the keyframe's candidates a few frames after it, and counted
+        at the keyframe only, the keyframe policy's tracked ratio would be measured against too few points."""
+        if self._kf_track_ids is not None:
+            self._n_at_kf = max(self._n_at_kf, int(np.sum(self.map.is_point(self._kf_track_ids))))
 
     def _send(self, kf: int, frame_index: int, ts: float, ref: int, cam_from_reference: np.ndarray,
               track_ids: np.ndarray, points_px: np.ndarray, new_points=None, dff: DffReading | None = None,
@@ -842,7 +852,7 @@ class Tracker:
                                             *self.trajectory(), self.map.points_array()[1],
                                             len(self.map.keyframe_ids), self.is_metric))
             self.map = TrackerMap(self.map.generation + 1, *self.map.next_ids, keep_images=tcfg.relocalisation_keyframes)
-            self._traj, self._unit_scale, self._kf_id = [], [1.0], -1
+            self._traj, self._unit_scale, self._kf_id, self._kf_track_ids = [], [1.0], -1, None
             self._recent.clear()
             self._unplaced = None
             self._index = KeyframeIndex(self.config.relocalisation, self._point_levels())
@@ -899,7 +909,7 @@ class Tracker:
         self._tracks = Tracks.new(px[est.inliers], ids[est.inliers])
         self._last_pose, self._velocity = est.cam_from_world, None
         self._kf_id, self._kf_frame, self._kf_ts = kf_id, self._frame_index, ts
-        self._n_at_kf = est.n_inliers
+        self._kf_track_ids, self._n_at_kf = self._tracks.track_id.copy(), est.n_inliers
         self._record_pose(ts, self._last_pose)
         self._state = TrackerState.TRACKING
         logger.info("frame %d re-localised against keyframe %d (%s)", self._frame_index, kf_id, how)
