@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import signal
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from slamscale.sim.geometric import initial_map_estimate, simulate_session
 from tracker.local_mapping import BackendKind, LocalMapping, LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, ProcessMapping, SynchronousMapping
 from tracker.messages import KeyframeMessage, MapperStatus
+from slamscale.errors import InvalidInputError
 
 
 def _messages(n_keyframes: int = 10, seed: int = 3) -> tuple[list[KeyframeMessage], object]:
@@ -181,3 +183,36 @@ def test_a_new_generation_starts_a_new_map():
     assert mapping.generation == 1 and all(u.generation == 1 for u in updates)
     assert mapping.backend.n_keyframes == 3
     assert min(_final_points(updates)) >= 10_000
+
+
+def test_only_a_mapper_without_optimisation_can_be_seeded():
+    messages, session = _messages()
+    with pytest.raises(InvalidInputError, match="without optimisation"):
+        LocalMapping(session.camera).seed(0, 5, {}, np.zeros(0, np.int64), np.zeros((0, 3)), False)
+
+
+def test_a_seeded_stand_in_goes_on_in_the_map_it_was_given():
+    """Seeded with a mapper's first five keyframes and its points (the tracker's map when its mapper failed), a
+    stand-in without optimisation places the later keyframes where a mapper that saw every keyframe places them, in
+    the same unit, and keeps the metric flag it was given."""
+    messages, session = _messages()
+    cfg = LocalMappingConfig(backend=BackendKind.NONE)
+    full = LocalMapping(session.camera, cfg)
+    for m in messages[:5]:
+        list(full.process([m]))
+    seed = full.finish()  # every pose and point
+    for m in messages[5:]:
+        list(full.process([m]))
+    reference = full.finish()
+    stand_in = LocalMapping(session.camera, cfg)
+    stand_in.seed(0, 7, dict(zip(seed.keyframe_ids.tolist(), seed.cam_from_world)), seed.point_ids,
+                  seed.points_world, True)
+    later = [replace(m, map_version=7) for m in messages[5:]]  # what the tracker sends after update 7
+    updates = [u for m in later for u in stand_in.process([m])] + [stand_in.finish()]
+    assert [u.version for u in updates] == list(range(8, 8 + len(updates)))
+    assert all(u.is_metric and u.unit_change == 1.0 and u.status is MapperStatus.OK for u in updates)
+    got = dict(zip(updates[-1].keyframe_ids.tolist(), updates[-1].cam_from_world))
+    want = dict(zip(reference.keyframe_ids.tolist(), reference.cam_from_world))
+    assert sorted(got) == sorted(want)
+    for k in want:
+        np.testing.assert_allclose(got[k], want[k], atol=1e-9)

@@ -189,3 +189,54 @@ def test_playback_stops_waiting_for_a_mapper_that_sends_nothing(monkeypatch):
     loop._pace()
     assert SilentTracker.calls == 1 and loop.max_in_flight is None
     assert "stopped waiting" in loop.pacing_stopped and loop.waits_s == []
+
+
+class _FailsOnceMetric:
+    """The deterministic transport whose mapper fails at the first keyframe after the map turned metric."""
+
+    def __init__(self, spec) -> None:
+        from tracker.mapping_worker import SynchronousMapping
+        self._inner = SynchronousMapping(spec)
+        self.optimises = self._inner.optimises
+        self.failed_at: int | None = None
+        self._metric = False
+
+    def submit(self, message) -> None:
+        if self._metric and self.failed_at is None:
+            self.failed_at = message.keyframe_id
+            self._inner._fail(f"mapping failed at keyframe {message.keyframe_id}: injected by the test")
+        elif self.failed_at is None:
+            self._inner.submit(message)
+
+    def _seen(self, updates):
+        self._metric = self._metric or any(u.is_metric for u in updates)
+        return updates
+
+    def wait(self, timeout_s):
+        return self._seen(self._inner.wait(timeout_s))
+
+    def poll(self):
+        return self._seen(self._inner.poll())
+
+    def finish(self):
+        return self._seen(self._inner.poll() if self.failed_at is not None else self._inner.finish())
+
+    def close(self) -> None:
+        self._inner.close()
+
+
+def test_a_mapper_failure_keeps_the_map_its_frame_and_its_metric_unit(tum, metric_run, monkeypatch):
+    """Tracking goes on without optimisation from the map as it was (the stand-in mapper is seeded with it): the
+    result stays metric, its scale as good as a run's without a failure, and it says that the mapper failed."""
+    import tracker.pipeline as pipeline
+    made = []
+    monkeypatch.setattr(pipeline, "open_mapping", lambda mode, spec: made.append(_FailsOnceMetric(spec)) or made[-1])
+    r = run_pipeline(with_synthetic_focus(tum, SYNTHETIC.synthetic_focus), SYNTHETIC)
+    assert made and made[0].failed_at is not None, "the map never turned metric before its last keyframe"
+    assert r.mapping_stats.status.value == "failed" and any("injected by the test" in n for n in r.notes)
+    assert r.n_tracked == metric_run.n_tracked and r.keyframes is not None
+    assert len(r.keyframes.timestamps_s) > made[0].failed_at  # keyframes after the failure were mapped too
+    assert r.is_metric
+    ev = evaluate_result(r, tum.groundtruth)
+    # the loose tier of the run without a failure (a fresh stand-in that knew nothing of the map made it -35 %)
+    assert abs(ev["scale_error"]) < 0.10 and ev["ate_se3_mm"] < 20.0, ev

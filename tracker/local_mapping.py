@@ -39,6 +39,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slamscale.camera import PinholeCamera
+from slamscale.errors import InvalidInputError
 from slamscale.focus import Roi
 from slamscale.geometry import camera_centres, invert_rigid, orthonormalised, scale_translation, transform_points
 from slamscale.lens import ThinLens
@@ -165,6 +166,25 @@ class LocalMapping:
     @property
     def version(self) -> int:
         return self._version
+
+    def seed(self, generation: int, version: int, keyframe_poses: dict[int, np.ndarray], point_ids: np.ndarray,
+             points_world: np.ndarray, is_metric: bool) -> None:
+        """Go on from a map as the tracker holds it (after its mapper failed): keyframes (cam_from_world) and points in
+        the unit of the tracker's last applied update ``version`` of map ``generation``. Only without optimisation
+        (``BackendKind.NONE``): the stand-in triangulates the new points in that unit and never rescales it."""
+        if self.config.backend is not BackendKind.NONE:
+            raise InvalidInputError(f"only a mapper without optimisation can be seeded, not {self.config.backend}")
+        self._reset(generation)
+        self._version, self._unit_at_version = int(version), {int(version): 1.0}
+        ids = np.asarray(point_ids, np.int64)
+        pts = np.asarray(points_world, np.float64).reshape(-1, 3)
+        self._poses = {int(k): np.asarray(v, np.float64) for k, v in keyframe_poses.items()}
+        self._points = set(ids.tolist())
+        self._last_keyframe = max(self._poses, default=-1)
+        self._sent_poses.set(np.fromiter(self._poses, np.int64, len(self._poses)),
+                             np.stack(list(self._poses.values())) if self._poses else np.zeros((0, 4, 4)))
+        self._sent_points.set(ids, pts)
+        self.backend.seed(self._poses, ids, pts, is_metric)
 
     def _unit_ratio(self, map_version: int) -> float:
         """Current units per unit of update ``map_version``."""

@@ -1007,7 +1007,25 @@ class IncrementalMapper(_MapperBase):
 
 
 class NoOptimisationMapper(_MapperBase):
-    """Keeps the initial estimates as they are (no GTSAM solve): for the tracker alone, and after a mapper failure."""
+    """Keeps the initial estimates as they are (no GTSAM solve): for the tracker alone, and after a mapper failure
+    (``seed``: started from the map as the tracker holds it, in its unit)."""
+
+    _metric = False
+
+    def seed(self, keyframe_poses: dict[int, np.ndarray], point_ids: np.ndarray, points_world: np.ndarray,
+             is_metric: bool) -> None:
+        """Start from existing keyframes (cam_from_world) and points instead of an empty map; ``is_metric``: whether
+        their unit is metres (it stays so: nothing here rescales the map)."""
+        if self._keyframe_order:
+            raise InvalidInputError("seed a mapper before its first keyframe")
+        for kf, pose in keyframe_poses.items():
+            self._estimate.insert(pose_key(int(kf)), pose3_from_cam_from_world(pose))
+            self._keyframe_order.append(int(kf))
+            self._keyframe_set.add(int(kf))
+        for pid, X in zip(np.asarray(point_ids, np.int64).tolist(), np.asarray(points_world, np.float64).reshape(-1, 3)):
+            self._estimate.insert(point_key(pid), gtsam.Point3(*X))
+            self._points_in_graph.add(pid)
+        self._metric = bool(is_metric)
 
     def _new_values_from_ingest(self, values: gtsam.Values, first_new_factor: int) -> None:
         self._estimate.insert(values)
@@ -1022,4 +1040,4 @@ class NoOptimisationMapper(_MapperBase):
 
     @property
     def is_metric(self) -> bool:
-        return False
+        return self._metric

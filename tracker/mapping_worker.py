@@ -74,6 +74,11 @@ class SynchronousMapping:
         self._updates: list[MapUpdate] = []
         self._failed = False
 
+    @property
+    def core(self) -> LocalMapping:
+        """The map maker itself (in this process)."""
+        return self._core
+
     def submit(self, message: KeyframeMessage) -> None:
         if self._failed:
             return

@@ -359,12 +359,23 @@ class Tracker:
             self._apply(u)
         self._updates_this_frame += len(updates)
 
+    def _stand_in_mapping(self) -> SynchronousMapping:
+        """The mapping after a mapper failure: triangulation only, started from the map as it is here (every keyframe
+        pose, the points being tracked, the unit of the last update and whether it is metric), so that tracking goes
+        on in the same frame and unit; DFF readings are not used any more."""
+        mapping = _no_optimisation(self.camera)
+        ids = self._tracks.track_id[self.map.is_point(self._tracks.track_id)]
+        kfs = self.map.keyframe_ids
+        mapping.core.seed(self.map.generation, self._version, dict(zip(kfs, self.map.poses(kfs))), ids,
+                          self.map.positions(ids), self.is_metric)
+        return mapping
+
     def _apply(self, u: MapUpdate) -> None:
         if u.status is not MapperStatus.OK:
             logger.error("%s; tracking goes on without optimisation", u.reason)
             self._mapper_status, self._mapper_reason = u.status, u.reason
             self._mapping.close()
-            self._mapping = _no_optimisation(self.camera)
+            self._mapping = self._stand_in_mapping()
             self._search_map_points = False
             return
         for r in u.dff:
