@@ -216,3 +216,34 @@ def test_a_seeded_stand_in_goes_on_in_the_map_it_was_given():
     assert sorted(got) == sorted(want)
     for k in want:
         np.testing.assert_allclose(got[k], want[k], atol=1e-9)
+
+
+class _Counts:
+    """A back end stand-in for the graph's observation counts (no frozen points)."""
+
+    def __init__(self, counts):
+        self.counts = np.asarray(counts)
+
+    def is_frozen(self, ids):
+        return np.zeros(len(ids), bool)
+
+    def observation_counts(self, ids):
+        return self.counts[np.asarray(ids)]
+
+
+@pytest.mark.parametrize("seen_by_fresh, full_taken", [(1, 80), (3, 0)])
+def test_a_keyframe_is_tied_to_points_other_keyframes_fix(seen_by_fresh, full_taken):
+    """150 points seen by fewer keyframes than the per-point cap, 150 seen by more: when the first are seen once
+    only (they fix nothing: the keyframe's baseline to the one other view is free in scale), the keyframe also
+    observes min_observations_per_keyframe of the others; when they are seen three times, they are enough."""
+    _, session = _messages()
+    cfg = LocalMappingConfig(max_observations_per_point=5, min_observations_per_keyframe=80,
+                             max_observations_per_keyframe=250)
+    mapping = LocalMapping(session.camera, cfg)
+    counts = np.r_[np.full(150, seen_by_fresh), np.full(150, 6)]
+    mapping.backend = _Counts(counts)
+    rng = np.random.default_rng(0)
+    px = rng.uniform([0, 0], [session.camera.width_px, session.camera.height_px], (300, 2))
+    take = mapping._graph_observations(np.arange(300), px, np.arange(300), 0)
+    assert np.sum(take < 150) == 150
+    assert np.sum(take >= 150) == full_taken
