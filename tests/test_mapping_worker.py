@@ -231,14 +231,14 @@ class _Counts:
         return self.counts[np.asarray(ids)]
 
 
-@pytest.mark.parametrize("seen_by_fresh, full_taken", [(1, 80), (3, 0)])
+@pytest.mark.parametrize("seen_by_fresh, full_taken", [(1, 30), (3, 0)])
 def test_a_keyframe_is_tied_to_points_other_keyframes_fix(seen_by_fresh, full_taken):
     """150 points seen by fewer keyframes than the per-point cap, 150 seen by more: when the first are seen once
     only (they fix nothing: the keyframe's baseline to the one other view is free in scale), the keyframe also
-    observes min_observations_per_keyframe of the others; when they are seen three times, they are enough."""
+    observes min_tied_observations_per_keyframe of the others; when they are seen three times, they are enough."""
     _, session = _messages()
     cfg = LocalMappingConfig(max_observations_per_point=5, min_observations_per_keyframe=80,
-                             max_observations_per_keyframe=250)
+                             min_tied_observations_per_keyframe=30, max_observations_per_keyframe=250)
     mapping = LocalMapping(session.camera, cfg)
     counts = np.r_[np.full(150, seen_by_fresh), np.full(150, 6)]
     mapping.backend = _Counts(counts)

@@ -71,8 +71,9 @@ class LocalMappingConfig:
     observations of one keyframe put into the graph (spread over an image grid; the tracker keeps tracking all of
     them); max_observations_per_point: keyframes whose observation of a point goes into the graph (the point's
     clique in the Bayes tree grows with their square), except to give a keyframe at least
-    min_observations_per_keyframe observations of points that other keyframes fix (frozen, or seen by two keyframes
-    or more: new points and points seen once leave its scale free); max_frozen_observations_per_keyframe: frozen points (``tracker.mapping``) the
+    min_observations_per_keyframe (with its new points) and min_tied_observations_per_keyframe of points that other
+    keyframes fix (frozen, or seen by two keyframes or more: new points and points seen once leave its scale free;
+    30: the tracker's min_map_points); max_frozen_observations_per_keyframe: frozen points (``tracker.mapping``) the
     keyframe sees again that go into the graph, held where the frozen map put them (0: a frozen point takes no new
     observation), before the other points; motion_tolerance: a pose or point moved by less than this
     fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
@@ -88,6 +89,7 @@ class LocalMappingConfig:
     max_observations_per_point: int = 5  # 0: no limit
     max_frozen_observations_per_keyframe: int = 50  # frozen points seen again that re-enter the graph, anchored
     min_observations_per_keyframe: int = 80
+    min_tied_observations_per_keyframe: int = 30
     grid_cols: int = 8
     grid_rows: int = 6
     motion_tolerance: float = 1e-4
@@ -312,8 +314,8 @@ class LocalMapping:
         fewer than ``max_observations_per_point`` keyframes so far (frozen points seen again first, up to
         ``max_frozen_observations_per_keyframe``), spread over the image, up to
         ``max_observations_per_keyframe`` with the new points; points seen enough only to reach
-        ``min_observations_per_keyframe`` observations of points other keyframes fix (frozen, or seen by two
-        keyframes or more). (A point's clique in the Bayes tree grows with the square of the number
+        ``min_observations_per_keyframe`` observations with the new points, and ``min_tied_observations_per_keyframe``
+        of points other keyframes fix (frozen, or seen by two keyframes or more). (A point's clique in the Bayes tree grows with the square of the number
         of keyframes that see it: this bounds the graph's memory and update time.)"""
         cfg = self.config
         w, h, cols, rows = self.camera.width_px, self.camera.height_px, cfg.grid_cols, cfg.grid_rows
@@ -329,12 +331,14 @@ class LocalMapping:
         fresh, full = old[is_fresh], old[~is_fresh]
         pick = _grid_pick(px[fresh], n_keep, w, h, cols, rows)
         take = np.concatenate([anchors, fresh[pick]])
-        # a keyframe's place and scale come from points that other keyframes have fixed already: frozen ones, or seen
-        # by two keyframes or more. A new point, or one seen by one other keyframe only, leaves the pair's baseline
-        # free in scale: a keyframe that saw only those, beside one that saw only its own new points (their first
+        # a keyframe's scale comes from points that other keyframes have fixed already: frozen ones, or seen by two
+        # keyframes or more. A new point, or one seen by one other keyframe only, leaves the pair's baseline free in
+        # scale: a keyframe that saw only those, beside one that saw only its own new points (their first
         # observations in a keyframe kept out of the graph as redundant), was an island of the graph that no prior
         # on the pose iSAM2 named could determine (300 s session, keyframe 1054)
-        missing = int(cfg.min_observations_per_keyframe) - len(anchors) - int(np.sum(seen[is_fresh][pick] >= 2))
+        tied = len(anchors) + int(np.sum(seen[is_fresh][pick] >= 2))
+        missing = max(min(n_keep + len(anchors), int(cfg.min_observations_per_keyframe)) - len(take) - n_new,
+                      int(cfg.min_tied_observations_per_keyframe) - tied)
         if missing > 0 and len(full):
             take = np.concatenate([take, full[_grid_pick(px[full], missing, w, h, cols, rows)]])
         return take
