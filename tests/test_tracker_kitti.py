@@ -28,7 +28,7 @@ def runs(curve):
 
 def test_keyframes_do_not_depend_on_where_the_mapper_runs(runs):
     """A worker returns a keyframe's new points some frames later; the tracked ratio of the next keyframe decision
-    must count them (counted at the keyframe only, the parallel run made 14 keyframes here and the in-process one 24)."""
+    must count them (counted at the keyframe only, the parallel run made 14 keyframes here, the in-process one 24)."""
     n = {mode: len(r.keyframes.timestamps_s) for mode, r in runs.items()}
     assert abs(n[MappingMode.PARALLEL] - n[MappingMode.DETERMINISTIC]) <= 2, n
     assert n[MappingMode.DETERMINISTIC] >= 20, n  # a curve at 10 Hz: KLT tracks leave the image within a few frames

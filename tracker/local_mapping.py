@@ -315,8 +315,9 @@ class LocalMapping:
         ``max_frozen_observations_per_keyframe``), spread over the image, up to
         ``max_observations_per_keyframe`` with the new points; points seen enough only to reach
         ``min_observations_per_keyframe`` observations with the new points, and ``min_tied_observations_per_keyframe``
-        of points other keyframes fix (frozen, or seen by two keyframes or more). (A point's clique in the Bayes tree grows with the square of the number
-        of keyframes that see it: this bounds the graph's memory and update time.)"""
+        of points other keyframes fix (frozen, or seen by two keyframes or more). (A point's clique in the Bayes tree
+        grows with the square of the number of keyframes that see it: this bounds the graph's memory and update
+        time.)"""
         cfg = self.config
         w, h, cols, rows = self.camera.width_px, self.camera.height_px, cfg.grid_cols, cfg.grid_rows
         n_keep = max(0, int(cfg.max_observations_per_keyframe) - n_new)

@@ -1022,7 +1022,8 @@ class NoOptimisationMapper(_MapperBase):
             self._estimate.insert(pose_key(int(kf)), pose3_from_cam_from_world(pose))
             self._keyframe_order.append(int(kf))
             self._keyframe_set.add(int(kf))
-        for pid, X in zip(np.asarray(point_ids, np.int64).tolist(), np.asarray(points_world, np.float64).reshape(-1, 3)):
+        points = np.asarray(points_world, np.float64).reshape(-1, 3)
+        for pid, X in zip(np.asarray(point_ids, np.int64).tolist(), points):
             self._estimate.insert(point_key(pid), gtsam.Point3(*X))
             self._points_in_graph.add(pid)
         self._metric = bool(is_metric)
