@@ -309,3 +309,32 @@ def test_batch_local_windows_stop_when_converged_not_at_their_cap(noisy_session)
     assert max(fast[0]) < BatchMapperConfig().local_max_iterations <= max(full[0])
     assert sum(fast[0]) < 0.6 * sum(full[0])
     assert abs(fast[1][0] - full[1][0]) < 0.01 and fast[1][1] < 0.01
+
+
+@pytest.mark.parametrize("mapper_cls", MAPPERS)
+def test_two_new_keyframes_that_share_only_their_own_points_do_not_fail_the_mapper(mapper_cls, clean_session):
+    """Two keyframes taken in by one update that observe nothing but 60 points seen by the two of them only: an island
+    of the graph, free in scale (a prior on the pose GTSAM names fixes 6 of its 7 degrees of freedom). The recovery
+    holds the other keyframe of the island; before, iSAM2 named the same pose 21 times and the mapper failed."""
+    from slamscale.geometry import transform_points
+    session, poses0, points0 = clean_session
+    mapper = mapper_cls(session.camera)
+    _run(mapper, session, poses0, points0)
+    a, b = 100, 101
+    pose_a = poses0[session.n_keyframes - 1].copy()
+    pose_b = pose_a.copy()
+    pose_b[:3, 3] += np.array([0.05, 0.0, 0.0])
+    rng = np.random.default_rng(1)
+    depth = np.median(transform_points(pose_a, points0)[:, 2])
+    cam_pts = np.c_[rng.uniform(-0.3, 0.3, (60, 2)) * depth, rng.uniform(0.8, 1.2, 60) * depth]
+    world = transform_points(np.linalg.inv(pose_a), cam_pts)
+    ids = list(range(10_000, 10_060))
+    px_a = session.camera.project(transform_points(pose_a, world))
+    px_b = session.camera.project(transform_points(pose_b, world))
+    mapper.ingest(KeyframeData(a, a, 10.0, pose_a, dict(zip(ids, map(tuple, px_a)))),
+                  [MapPointData(i, X) for i, X in zip(ids, world)])
+    mapper.ingest(KeyframeData(b, b, 10.1, pose_b, dict(zip(ids, map(tuple, px_b)))))
+    mapper.solve()
+    state = mapper.state()
+    assert a in state.cam_from_world and b in state.cam_from_world
+    np.testing.assert_allclose(state.cam_from_world[b][:3, 3], pose_b[:3, 3], atol=1e-3 * depth)

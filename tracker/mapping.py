@@ -274,6 +274,7 @@ class _MapperBase:
         self._recoveries_this_solve = 0
         self._scan_parallax_deg = 0.1
         self._constrained_this_solve: set[int] = set()
+        self._held_tight_this_solve: set[int] = set()  # poses named twice: held by a tight prior
         self._point_kfs: dict[int, list[int]] = {}  # point -> keyframes with a factor on it
         self._frozen = gtsam.Values()  # frozen variables that left the optimiser (their last estimate)
         self._frozen_kfs: set[int] = set()
@@ -739,8 +740,26 @@ class _MapperBase:
                     out.insert(key, values.atPose3(key) if gtsam.Symbol(key).chr() == _X else values.atPoint3(key))
             return out
         if kind == "x" and values.exists(pose_key(ident)):
+            if ident in self._held_tight_this_solve:
+                # named again with its pose held tight: the freedom is not its own but that of the keyframes it is
+                # tied to by its points (an island of the graph, free in scale): those are held instead
+                sharing = sorted(k for k in self._sharing_keyframes(ident)
+                                 if k not in self._constrained_this_solve and values.exists(pose_key(k)))
+                if not sharing:
+                    raise MappingError(f"indeterminate system near keyframe {ident}, which is held, and nothing it "
+                                       "shares points with is free") from None
+                logger.warning("indeterminate system near keyframe %d again: holding the %d keyframe(s) it shares "
+                               "points with (%s) with a weak prior", ident, len(sharing),
+                               ", ".join(map(str, sharing[:5])))
+                for k in sharing:
+                    self._constrained_this_solve.add(k)
+                    self._keep(gtsam.PriorFactorPose3(pose_key(k), values.atPose3(pose_key(k)), gtsam.noiseModel.
+                                                      Isotropic.Sigma(6, self._cfg.recovery_pose_sigma)), k, ())
+                return values
             again = ident in self._constrained_this_solve
             self._constrained_this_solve.add(ident)
+            if again:
+                self._held_tight_this_solve.add(ident)
             sigma = self._cfg.fixed_pose_sigma if again else self._cfg.recovery_pose_sigma
             logger.warning("indeterminate system near keyframe %d: holding its pose with a %s prior", ident,
                            "tight" if again else "weak")
@@ -753,6 +772,21 @@ class _MapperBase:
         self._recoveries_this_solve = 0
         self._scan_parallax_deg = 0.1
         self._constrained_this_solve = set()
+        self._held_tight_this_solve = set()
+
+    def _sharing_keyframes(self, kf: int) -> set[int]:
+        """The other keyframes with a factor on a point that keyframe ``kf`` observes."""
+        out: set[int] = set()
+        for i in self._pose_factors.get(int(kf), ()):
+            factor = self._factors[i]
+            if factor is None:
+                continue
+            for key in factor.keys():
+                symbol = gtsam.Symbol(key)
+                if symbol.chr() == _L:
+                    out.update(self._point_kfs.get(int(symbol.index()), ()))
+        out.discard(int(kf))
+        return out
 
     def _weak_points(self, values: gtsam.Values, min_parallax_deg: float = 0.1) -> list[int]:
         """Points of the graph it cannot determine: seen by fewer than two keyframes, or whose viewing rays meet at
