@@ -3,6 +3,7 @@ on rendered long sessions, through the real tracker and mapper.
 
     python -m benchmarks.map_search [--sessions-dir DIR] [--duration 60] [--seeds 0 1 2 3 4]
                                     [--mappers incremental batch] [--jobs 1] [--out benchmarks/results/map_search.json]
+                                    [--config FILE]
 
 Each run is ``tracker.pipeline.run_pipeline`` in deterministic mode with one DFF reading (``dff_readings
 until-metric``: after it the scale rests on the map alone, so it drifts as the map does). Per run: the map points the
@@ -12,6 +13,8 @@ scale over 1 m windows of ground-truth path against the distance travelled, % pe
 of seed 0 is ``long{D}`` (``benchmarks.long_session``'s), the others ``long{D}_s{seed}``; missing ones are rendered.
 Five sessions by default: a single session's drift changes by several times under small changes of the search (two
 commits differing only in the KLT trace back to the keyframe gave 0.15 and 1.54 %/m on session 1).
+``--config FILE``: the search of the "on" runs is the file's ``[tracker.map_search]`` (e.g.
+``benchmarks/configs/map_search_patch.toml``, the warped-patch matcher), enabled; the "off" runs are the defaults.
 Writes benchmarks/results/map_search.json (or ``--out``).
 """
 
@@ -28,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.long_session import _SLAMSCALE, DEFAULT_SESSIONS
+from slamscale.config import resolve_config
 from slamscale.evaluation import matched, scale_drift
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
@@ -49,11 +53,12 @@ def _session(sessions_dir: Path, duration_s: int, seed: int) -> Path:
     return path
 
 
-def run_once(session: Path, mapper: str, search: bool) -> dict:
+def run_once(session: Path, mapper: str, search: bool, config_file: str | None = None) -> dict:
     config = replace(PipelineConfig(mode=MappingMode.DETERMINISTIC).with_backend(BackendKind(mapper)),
                      dff_readings=DffReadingPolicy.UNTIL_METRIC)
-    config = replace(config, tracker=replace(config.tracker, map_search=replace(config.tracker.map_search,
-                                                                                 enabled=search)))
+    searched = resolve_config(PipelineConfig, "pipeline", config_file).tracker.map_search if search else \
+        config.tracker.map_search
+    config = replace(config, tracker=replace(config.tracker, map_search=replace(searched, enabled=search)))
     seq = read_session(session)
     t0 = time.perf_counter()
     result = run_pipeline(seq, config)
@@ -107,9 +112,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (deterministic runs: the numbers "
                                                         "do not depend on it, only the wall times)")
     ap.add_argument("--out", type=Path, default=OUT)
+    ap.add_argument("--config", default=None, metavar="FILE",
+                    help="pipeline configuration whose [tracker.map_search] the 'on' runs use")
     args = ap.parse_args(argv)
     sessions = [_session(args.sessions_dir, args.duration, s) for s in args.seeds]
-    plan = [(session, mapper, search) for session in sessions for mapper in args.mappers for search in (False, True)]
+    plan = [(session, mapper, search, args.config) for session in sessions for mapper in args.mappers
+            for search in (False, True)]
     rows = []
     with ProcessPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         for row in pool.map(run_once, *zip(*plan)):  # in the plan's order
@@ -119,7 +127,8 @@ def main(argv=None) -> dict:
                   f"{row['points_found_again']:6d}  merged {row['points_merged']:4d}  scale {_pct(row['scale_error'])}"
                   f"  drift {_fmt(row.get('drift_percent_per_m'))} %/m  ATE Sim(3) {_fmt(row['ate_sim3_mm'])} mm"
                   f"  ({row['wall_s']:.0f} s)", flush=True)
-            result = {"benchmark": "map_search", "duration_s": args.duration, "jobs": args.jobs, "runs": rows,
+            result = {"benchmark": "map_search", "duration_s": args.duration, "jobs": args.jobs,
+                      "config": args.config, "runs": rows,
                       "summary": _summary(rows)}
             write_json_atomic(args.out, result)
     for mapper, s in result["summary"].items():

@@ -23,11 +23,12 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial import cKDTree
 
 from slamscale.errors import InvalidInputError
 from tracker.features import box_around
 from tracker.id_arrays import IdArray
+from tracker.matching import nearest_descriptor, one_to_one, pairs_within
+from tracker.patch_search import patch_at
 
 
 @dataclass(frozen=True)
@@ -74,27 +75,6 @@ class _Entry:
     descriptors: np.ndarray  # (M, 32) uint8
 
 
-def one_to_one(rows: list[int], cols: list[int]) -> tuple[np.ndarray, np.ndarray]:
-    """The (row, col) match pairs whose col no other pair claims (a frame corner matched twice goes to neither)."""
-    rows, cols = np.array(rows, dtype=np.int64), np.array(cols, dtype=np.int64)
-    if len(cols):
-        unique, counts = np.unique(cols, return_counts=True)
-        single = np.isin(cols, unique[counts == 1])
-        rows, cols = rows[single], cols[single]
-    return rows, cols
-
-
-def pairs_within(a_px: np.ndarray, b_px: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray]:
-    """(rows into a, rows into b) of every pair of the (N, 2) and (M, 2) pixels at most ``radius_px`` apart (in
-    no particular order)."""
-    a_px = np.asarray(a_px, np.float64).reshape(-1, 2)
-    b_px = np.asarray(b_px, np.float64).reshape(-1, 2)
-    if len(a_px) == 0 or len(b_px) == 0:
-        return np.zeros(0, np.int64), np.zeros(0, np.int64)
-    pairs = cKDTree(a_px).sparse_distance_matrix(cKDTree(b_px), float(radius_px), output_type="ndarray")
-    return pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
-
-
 def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame_px: np.ndarray,
                         frame_descriptors: np.ndarray, radius_px: float, max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
     """Guided matching: each of K points projected at ``projected_px`` (K, 2) with ``descriptors`` (K, 32) takes the
@@ -105,17 +85,6 @@ def match_by_projection(projected_px: np.ndarray, descriptors: np.ndarray, frame
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     dist = np.unpackbits(frame_descriptors[feature] ^ descriptors[point], axis=1).sum(axis=1)
     return one_to_one(*(a.tolist() for a in nearest_descriptor(point, feature, dist, max_hamming)))
-
-
-def nearest_descriptor(point: np.ndarray, feature: np.ndarray, hamming: np.ndarray,
-                       max_hamming: int) -> tuple[np.ndarray, np.ndarray]:
-    """(points, features): of the candidate (point, feature) pairs with their Hamming distances, each point's nearest
-    feature, if within ``max_hamming`` (ties: the first pair)."""
-    order = np.lexsort((hamming, point))  # per point, nearest descriptor first
-    point, feature, hamming = point[order], feature[order], hamming[order]
-    first = np.r_[True, point[1:] != point[:-1]] if len(point) else np.zeros(0, bool)
-    best = first & (hamming <= max_hamming)
-    return point[best], feature[best]
 
 
 ORB_SCALE = 1.2  # OpenCV ORB's default scale factor between octaves (the index's ORB keeps it)
@@ -131,12 +100,16 @@ def thumbnail(image: np.ndarray, config: KeyframeIndexConfig = KeyframeIndexConf
 class KeyframeIndex:
     """The keyframes of one map (ids as the tracker's map gives them)."""
 
-    def __init__(self, config: KeyframeIndexConfig = KeyframeIndexConfig(), point_levels: int = 1) -> None:
+    def __init__(self, config: KeyframeIndexConfig = KeyframeIndexConfig(), point_levels: int = 1,
+                 point_patch_px: int = 0) -> None:
         """point_levels: each map point keeps its latest descriptor at this many ORB octaves (scale factor
         ``ORB_SCALE``: octave l describes the keyframe shrunk by ORB_SCALE ** l), so that the map search can match a
-        point seen from farther away than then."""
+        point seen from farther away than then; point_patch_px: and, if > 0, the patch of that side around it in
+        the same keyframe (``tracker.patch_search``; point_patch_px ** 2 bytes per point)."""
         if int(point_levels) < 1:
             raise InvalidInputError(f"KeyframeIndex point_levels must be >= 1, got {point_levels!r}")
+        if int(point_patch_px) < 0:
+            raise InvalidInputError(f"KeyframeIndex point_patch_px must be >= 0, got {point_patch_px!r}")
         self.config = config
         self.point_levels = int(point_levels)
         self._orb = cv2.ORB_create(patchSize=int(config.orb_patch_px), edgeThreshold=int(config.orb_edge_px))
@@ -147,6 +120,8 @@ class KeyframeIndex:
         # of the latest keyframe observation, at each octave
         self._point_descriptor = IdArray((self.point_levels, 32), fill=0, dtype=np.uint8)
         self._point_keyframe = IdArray((), fill=-1, dtype=np.int64)  # that keyframe (-1: never described)
+        self.point_patch_px = int(point_patch_px)
+        self._point_patch = IdArray((self.point_patch_px,) * 2, fill=0, dtype=np.uint8) if point_patch_px else None
 
     def __len__(self) -> int:
         return len(self._entries)
@@ -160,11 +135,21 @@ class KeyframeIndex:
         self._stacked = None
         self._point_descriptor.set(ids[rows], desc)
         self._point_keyframe.set(ids[rows], int(keyframe_id))
+        if self._point_patch is not None:
+            px = np.asarray(points_px, np.float64).reshape(-1, 2)[rows]
+            self._point_patch.set(ids[rows], patch_at(image, px, self.point_patch_px))
 
     def point_descriptors(self, point_ids) -> tuple[np.ndarray, np.ndarray]:
         """(descriptors (N, point_levels, 32) uint8, keyframe ids (N,)) of the points' latest keyframe
         observations, octave 0 first; keyframe -1 (and zero descriptors) for a point no keyframe has described."""
         return self._point_descriptor.get(point_ids), self._point_keyframe.get(point_ids)
+
+    def point_patches(self, point_ids) -> np.ndarray:
+        """(N, point_patch_px, point_patch_px) uint8: each point's patch in the keyframe of ``point_descriptors``
+        (zeros for a point no keyframe has described)."""
+        if self._point_patch is None:
+            raise InvalidInputError("this KeyframeIndex keeps no point patches (point_patch_px = 0)")
+        return self._point_patch.get(point_ids)
 
     def describe(self, image: np.ndarray, points_px: np.ndarray, octave: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """(rows of ``points_px`` (N, 2) that ORB could describe, their (K, 32) uint8 descriptors), upright, at ORB

@@ -26,6 +26,7 @@ and is merged into it (the tracker follows the older id from then on; the mapper
 
 from __future__ import annotations
 
+import enum
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -35,7 +36,14 @@ import numpy as np
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import camera_centres, transform_points
 from tracker.features import box_around, exclusion_mask
-from tracker.keyframe_index import nearest_descriptor, one_to_one, pairs_within
+from tracker.matching import nearest_descriptor, one_to_one, pairs_within
+
+
+class SearchMatcher(enum.Enum):
+    """How a map point is recognised near its projection."""
+
+    ORB = "orb"  # its upright ORB descriptor against the search corners' (within the view gates below)
+    PATCH = "patch"  # its keyframe patch warped into the frame, by correlation at every pixel (tracker.patch_search)
 
 
 @dataclass(frozen=True)
@@ -68,7 +76,11 @@ class MapSearchConfig:
     60 s session a frame with the whole search took ~36 ms, the others ~12 ms); max_points is shared between them;
     reserve_unfound: where a visible point was not found, the next keyframe starts no new candidate (the map
     already has a point there: it is either found later or culled by the rule before). Off by default: it made ~7 %
-    fewer points but left the map too sparse for the Metre's support (3 points within 25 px) on a 3 s session."""
+    fewer points but left the map too sparse for the Metre's support (3 points within 25 px) on a 3 s session.
+    matcher: ``SearchMatcher.ORB`` or ``PATCH`` (PTAM's warped patches, ``tracker.patch_search``: ``patch_px`` the
+    side of the compared patch, ``stored_patch_px`` of the one each point keeps; ``min_ncc``, ``min_margin``,
+    ``min_contrast`` of ``search_patches``); with the patch matcher the view gates above still apply (give them
+    wider limits: the warp follows the change of view)."""
 
     enabled: bool = False  # opt in: see the README (the drift not lowered; the 300 s p95 13.8 -> 15.9 ms, or 23 -> 45)
     radius_px: float = 6.0
@@ -88,6 +100,12 @@ class MapSearchConfig:
     reserve_unfound: bool = False
     scale_levels: int = 3
     bands: int = 3
+    matcher: SearchMatcher = SearchMatcher.ORB
+    patch_px: int = 8
+    stored_patch_px: int = 20
+    min_ncc: float = 0.8
+    min_margin: float = 0.05
+    min_contrast: float = 4.0
 
     def __post_init__(self) -> None:
         for name in ("radius_px", "merge_radius_px", "border_px", "search_min_distance_px"):
@@ -116,6 +134,15 @@ class MapSearchConfig:
         if int(self.search_corners) < 0 or not 0.0 < float(self.search_quality) < 1.0:
             raise InvalidInputError(f"MapSearchConfig.search_corners must be >= 0 and search_quality in (0, 1), got "
                                     f"{self.search_corners!r}, {self.search_quality!r}")
+        if not isinstance(self.matcher, SearchMatcher):
+            raise InvalidInputError(f"MapSearchConfig.matcher must be a SearchMatcher, got {self.matcher!r}")
+        if int(self.patch_px) < 3 or int(self.stored_patch_px) < int(self.patch_px):
+            raise InvalidInputError(f"MapSearchConfig.patch_px must be >= 3 and stored_patch_px >= patch_px, got "
+                                    f"{self.patch_px!r}, {self.stored_patch_px!r}")
+        if not -1.0 <= float(self.min_ncc) <= 1.0 or not float(self.min_margin) >= 0 \
+                or not float(self.min_contrast) >= 0:
+            raise InvalidInputError(f"MapSearchConfig.min_ncc must be in [-1, 1], min_margin and min_contrast >= 0, "
+                                    f"got {self.min_ncc!r}, {self.min_margin!r}, {self.min_contrast!r}")
         if not 0 < int(self.max_hamming) <= 256:
             raise InvalidInputError(f"MapSearchConfig.max_hamming must be in 1..256, got {self.max_hamming!r}")
 

@@ -43,14 +43,16 @@ from slamscale.geometry import camera_centre, invert_rigid, orthonormalised, sca
 from slamscale.online_dff import DffReading, skipped
 from tracker.features import FeatureConfig, box_around, detect_features
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig
+from tracker.matching import one_to_one, pairs_within
 from tracker.keyframes import KeyframeConfig, KeyframeReason, decide_keyframe
-from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image,
+from tracker.map_search import (MapSearchConfig, SearchMatcher, classify_matches, image_band, in_image,
                                 match_at_octaves, octave_shift, refine_corners, search_corners, seen_alike, spread)
 from tracker.klt import KltConfig, track
 from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.map import TrackerMap
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate
+from tracker.patch_search import affine_warps, search_patches, warp_patches
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose
 from tracker.triangulation import TriangulationConfig, parallax_deg
 from tracker.tracks import Tracks
@@ -221,7 +223,7 @@ class Tracker:
         self._search_map_points = config.map_search.enabled and getattr(self._mapping, "optimises", True)
         self._K = camera.K
         self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
-        self._index = KeyframeIndex(config.relocalisation, self._point_levels())  # every keyframe of the map
+        self._index = self._new_index()  # every keyframe of the map
         self._state = TrackerState.WAITING
         self._frame_index = -1
         self._last_input_ts: float | None = None
@@ -264,9 +266,14 @@ class Tracker:
         self._solve_times: list[float] = []
         self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
 
-    def _point_levels(self) -> int:
-        """ORB octaves each map point's descriptor is kept at (the map search's; 1 without it)."""
-        return int(self.config.map_search.scale_levels) if self._search_map_points else 1
+    def _new_index(self) -> KeyframeIndex:
+        """An empty keyframe index; each map point's descriptor is kept at the map search's ORB octaves (1 without
+        it), and its patch when the search matches patches."""
+        cfg = self.config.map_search
+        if not self._search_map_points:
+            return KeyframeIndex(self.config.relocalisation, 1)
+        patch = int(cfg.stored_patch_px) if cfg.matcher is SearchMatcher.PATCH else 0
+        return KeyframeIndex(self.config.relocalisation, int(cfg.scale_levels), patch)
 
     def request_keyframe(self, reading: DffReading | None = None) -> None:
         """Make the next successfully tracked frame a keyframe (the frame of an autofocus lock, so that its DFF
@@ -758,16 +765,20 @@ class Tracker:
         uv = uv[visible]
         if len(uv) == 0:
             return
-        shift = octave_shift(pose, X[visible], desc_pose[visible], self._index.point_levels, ORB_SCALE)
-        dense = search_corners(img, self._tracks.px, uv, cfg)
-        px = np.vstack([self._tracks.px, dense])
-        r, c = match_at_octaves(uv, point_desc[visible], shift, px, lambda p, o: self._index.describe(img, p, o),
-                                cfg.radius_px, cfg.max_hamming)
+        if cfg.matcher is SearchMatcher.PATCH:
+            r, c, dense = self._match_patches(img, pose, point_ids[visible], X[visible], desc_pose[visible], uv)
+        else:
+            dense = search_corners(img, self._tracks.px, uv, cfg)
+            shift = octave_shift(pose, X[visible], desc_pose[visible], self._index.point_levels, ORB_SCALE)
+            r, c = match_at_octaves(uv, point_desc[visible], shift, np.vstack([self._tracks.px, dense]),
+                                    lambda p, o: self._index.describe(img, p, o), cfg.radius_px, cfg.max_hamming)
         same_point = self._same_point(pose, X[visible]) if cfg.merge_duplicates else (lambda col, row: False)
         found = classify_matches(point_ids[visible], uv, r, c, self._tracks.track_id,
                                  self.map.is_point(self._tracks.track_id), self._tracks.px, cfg.merge_radius_px,
                                  same_point)
-        found_px = refine_corners(img, dense[found.search_rows])
+        found_px = dense[found.search_rows]
+        if cfg.matcher is SearchMatcher.ORB:
+            found_px = refine_corners(img, found_px)  # the patch search's pixels are sub-pixel already
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
             Tracks.new(found_px, found.search_ids))
         self._trace_to_keyframe(img, found.search_ids, found_px)
@@ -783,6 +794,35 @@ class Tracker:
             self._reserved_ids = np.concatenate([self._reserved_ids, point_ids[visible][~hit]])
         self._n_found += found.n_found
         self._n_merged += len(found.merged)
+
+    def _match_patches(self, img, pose: np.ndarray, point_ids: np.ndarray, X: np.ndarray, desc_pose: np.ndarray,
+                       uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The patch matcher (``SearchMatcher.PATCH``): each point's keyframe patch warped into this frame and
+        looked for at every pixel around its projection ``uv`` (``tracker.patch_search``). A find within
+        ``search_min_distance_px`` of a live track is that track: a candidate's (it was the point, made again), or
+        a map point's, where the find is dropped (two tracks would follow one corner); elsewhere it is a new feature.
+        Returns (rows into the points, their feature columns as ``classify_matches`` takes them: the live tracks,
+        then the new features), the new features' pixels)."""
+        cfg = self.config.map_search
+        predicted, ok = warp_patches(self._index.point_patches(point_ids), affine_warps(pose, desc_pose, X, self._K),
+                                     int(cfg.patch_px))
+        rows = np.flatnonzero(ok)
+        hit, px = search_patches(img, predicted[rows], uv[rows], cfg.radius_px, cfg.min_ncc, cfg.min_margin,
+                                 cfg.min_contrast)
+        rows = rows[hit]
+        n_tracks = len(self._tracks)
+        cols = np.full(len(rows), -1, np.int64)
+        gap = np.full(len(rows), np.inf)
+        for k, t in zip(*pairs_within(px, self._tracks.px, cfg.search_min_distance_px)):
+            d = float(np.linalg.norm(px[k] - self._tracks.px[t]))
+            if d < gap[k]:
+                cols[k], gap[k] = t, d
+        near = cols >= 0
+        keep = ~near | ~self.map.is_point(self._tracks.track_id[np.maximum(cols, 0)])
+        new = keep & ~near
+        cols[new] = n_tracks + np.arange(int(new.sum()))
+        r, c = one_to_one(rows[keep].tolist(), cols[keep].tolist())  # a candidate claimed twice goes to neither
+        return r, c, px[new]
 
     def _same_point(self, pose: np.ndarray, points_world: np.ndarray):
         """(track col, point row) -> whether the tracked map point and the searched point ``points_world[row]`` are
@@ -866,7 +906,7 @@ class Tracker:
             self._traj, self._unit_scale, self._kf_id, self._kf_track_ids = [], [1.0], -1, None
             self._recent.clear()
             self._unplaced = None
-            self._index = KeyframeIndex(self.config.relocalisation, self._point_levels())
+            self._index = self._new_index()
             self._pending_merges = []
             self._sent_keyframes.clear()
             self.is_metric = False
