@@ -350,6 +350,23 @@ class _MapperBase:
     def _current_values(self) -> gtsam.Values:
         return self._estimate
 
+    def reprojection_errors_px(self) -> np.ndarray:
+        """(N,) pixel distances between each projection factor's observation and its point projected with the
+        current estimate (the active window's factors; a diagnostic of the camera model, with no ground truth)."""
+        vals = self._current_values()
+        errors = []
+        for factor in self._factors:
+            if not isinstance(factor, gtsam.GenericProjectionFactorCal3_S2):
+                continue
+            pose_key, point_key_ = factor.keys()
+            if vals.exists(pose_key) and vals.exists(point_key_):
+                camera = gtsam.PinholeCameraCal3_S2(vals.atPose3(pose_key), self._cal)
+                try:
+                    errors.append(float(np.linalg.norm(camera.project(vals.atPoint3(point_key_)) - factor.measured())))
+                except RuntimeError:  # behind the camera (CheiralityException)
+                    errors.append(float("inf"))
+        return np.asarray(errors, np.float64)
+
     def point_position(self, pid: int) -> np.ndarray | None:
         """The current estimate of a point (active or frozen), None when it is not in the map."""
         for vals in (self._current_values(), self._frozen):

@@ -108,6 +108,17 @@ class TrackerConfig:
     tracking: TrackingConfig = TrackingConfig()
     relocalisation: KeyframeIndexConfig = KeyframeIndexConfig()
     map_search: MapSearchConfig = MapSearchConfig()
+    # rolling shutter: the time from the exposure of the first image row to the last one's (0: a global shutter).
+    # With a rolling shutter each row sees the camera at another moment, so a moving camera's frame is not one
+    # pinhole view; the pixels that go to PnP, the two-view initialisation and the mapper are moved to where they
+    # would be at the centre row's time, along their image velocity (first order; the KLT pixels stay as tracked;
+    # re-localisation uses the image pixels)
+    rolling_shutter_readout_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= float(self.rolling_shutter_readout_s) < 1.0:
+            raise InvalidInputError(f"TrackerConfig.rolling_shutter_readout_s must be in [0, 1) s, got "
+                                    f"{self.rolling_shutter_readout_s!r}")
 
 
 @dataclass(frozen=True)
@@ -481,35 +492,36 @@ class Tracker:
     def _initialise(self, img, ts) -> dict:
         klt = replace(self.config.klt, window_px=self.config.klt.init_window_px)
         r = track(self._prev_img, img, self._tracks.px, klt)
-        self._tracks = self._tracks.moved(r.points_px).select(r.ok)
+        self._tracks = self._tracks.moved(r.points_px, ts - self._prev_ts).select(r.ok)
         self._init_frames.append((self._frame_index, ts, self._tracks.track_id, self._tracks.px))
         cfg = self.config.two_view
         if len(self._tracks) < cfg.min_tracks:
             out = self._wait(img, ts)
             return dict(out, init_status=InitStatus.TOO_FEW_TRACKS, reason="tracks lost; new reference frame")
-        ref_px = self._tracks.origin_px
-        res = initialise_two_view(ref_px, self._tracks.px, self._K, cfg, seed=self._frame_index)
+        ref_px = self._geometric_px(self._tracks.origin_px, self._tracks.origin_velocity_px_s)
+        res = initialise_two_view(ref_px, self._geometric_px(), self._K, cfg, seed=self._frame_index)
         if res.status is not InitStatus.OK:
             if self._frame_index - self._ref[0] >= self.config.tracking.max_init_frames:
                 self._wait(img, ts)
             return dict(init_status=res.status, reason=res.reason, n_tracked=len(ref_px))
         ref_index, ref_ts, ref_img = self._ref
         self._tracks = self._tracks.select(res.good)
+        ref_px = ref_px[res.good]
         ids = self._tracks.track_id
         kf0 = self.map.add_keyframe(ref_index, ref_ts, np.eye(4), ref_img)
         kf1 = self.map.add_keyframe(self._frame_index, ts, res.cam2_from_cam1, img)
         points = res.points_world[res.good]
         self.map.set_points(ids, points)
-        self.map.set_keyframe_points(kf0, ids, self._tracks.origin_px)
+        self.map.set_keyframe_points(kf0, ids, self._tracks.origin_px)  # image pixels: re-localisation tracks them
         self._traj = [(ref_ts, kf0, np.eye(4), 0), (ts, kf1, np.eye(4), 0)]
         self.map.set_keyframe_points(kf1, ids, self._tracks.px)
         self._index.add(kf0, ref_img, ids, self._tracks.origin_px)
         self._index.add(kf1, img, ids, self._tracks.px)
-        self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, self._tracks.origin_px)
+        self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, ref_px)
         self._add_candidates(img)
         self.map.count_keyframe_observations(ids)  # kf0
         self.map.count_keyframe_observations(self._tracks.track_id)
-        self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._tracks.px,
+        self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._geometric_px(),
                    new_points=(ids.copy(), points.copy()))
         self._set_reference(kf1, ts)
         self._last_pose = self.map.pose(kf1)
@@ -576,14 +588,14 @@ class Tracker:
         backward = ~mapped if self.config.klt.backward_check == "candidates" else None
         r = track(self._prev_img, img, self._tracks.px, self.config.klt, self._predicted_px(pred_pose, mapped),
                   backward)
-        self._tracks = self._tracks.moved(r.points_px).select(r.ok)
+        self._tracks = self._tracks.moved(r.points_px, ts - self._prev_ts).select(r.ok)
         mapped = self.map.is_point(self._tracks.track_id)
         n_tracked = int(mapped.sum())
         if n_tracked < tcfg.min_map_points:
             return self._lose(img, ts, f"{n_tracked} map points tracked, need {tcfg.min_map_points}")
         ids = self._tracks.track_id[mapped]
         X = self.map.positions(ids)
-        est = estimate_pose(X, self._tracks.px[mapped], self._K, self.config.pnp, pred_pose)
+        est = estimate_pose(X, self._geometric_px()[mapped], self._K, self.config.pnp, pred_pose)
         if est.status is not PoseStatus.OK or est.n_inliers < tcfg.min_map_points:
             return self._lose(img, ts, f"pose: {est.reason}")
         culled = self.map.record_visibility(ids, est.inliers, tcfg.cull_min_inlier_ratio, tcfg.cull_min_visible)
@@ -669,7 +681,7 @@ class Tracker:
                     "another view")
                 reading = None
         rel = pose @ invert_rigid(self.map.pose(ref))
-        self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._tracks.px, dff=reading,
+        self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._geometric_px(), dff=reading,
                    hunt_from_keyframe=hunt, merged=merged, late=late)
         self._set_reference(kf, ts)
         self._last_pose = self.map.pose(kf)  # this frame is the keyframe (its pose may just have been optimised)
@@ -719,6 +731,23 @@ class Tracker:
         self._mapping.submit(msg)
         self._apply_updates(self._mapping.poll())
 
+    def _geometric_px(self, px: np.ndarray | None = None, velocity_px_s: np.ndarray | None = None) -> np.ndarray:
+        """The pixels (default: the tracks') where the camera would have seen them at the time of the image's centre
+        row (``TrackerConfig.rolling_shutter_readout_s``; unchanged for a global shutter): row v is exposed
+        (v - cy) / height x readout later than the centre row, and the point moved by its image velocity meanwhile."""
+        px = self._tracks.px if px is None else px
+        readout = float(self.config.rolling_shutter_readout_s)
+        if readout == 0.0 or len(px) == 0:
+            return px
+        v = self._tracks.velocity_px_s if velocity_px_s is None else velocity_px_s
+        dt_row = (px[:, 1:2] - self.camera.cy_px) / self.camera.height_px * readout
+        return px - v * dt_row
+
+    def _median_velocity(self) -> np.ndarray:
+        """The tracks' median image velocity (px/s): a new track's until its first KLT step measures its own."""
+        moving = self._tracks.steps > 0
+        return np.median(self._tracks.velocity_px_s[moving], axis=0) if moving.any() else np.zeros(2)
+
     def _add_candidates(self, img, pose: np.ndarray | None = None) -> None:
         """New corners of a keyframe become candidate tracks; with ``pose``, none starts where a map point the
         last search did not find projects (``MapSearchConfig.reserve_unfound``)."""
@@ -730,7 +759,7 @@ class Tracker:
             existing = np.vstack([existing, uv])
         self._reserved_ids = np.zeros(0, np.int64)
         new = detect_features(img, self.config.features, existing_px=existing)
-        self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new))))
+        self._tracks = self._tracks.concat(Tracks.new(new, self.map.new_ids(len(new)), self._median_velocity()))
 
     def _index_keyframe(self) -> None:
         """The last keyframe into the keyframe index (its ORB descriptors at every octave, ~4 ms), in the frame
@@ -780,7 +809,7 @@ class Tracker:
         if cfg.matcher is SearchMatcher.ORB:
             found_px = refine_corners(img, found_px)  # the patch search's pixels are sub-pixel already
         self._tracks = replace(self._tracks, track_id=found.track_ids).concat(
-            Tracks.new(found_px, found.search_ids))
+            Tracks.new(found_px, found.search_ids, self._median_velocity()))
         self._trace_to_keyframe(img, found.search_ids, found_px)
         self.map.kill(found.merged[:, 0])
         if len(found.merged):
@@ -852,6 +881,7 @@ class Tracker:
         x0, y0, x1, y1 = box_around(px, reach, (w, h))
         r = track(img[y0:y1, x0:x1], self._kf_image[y0:y1, x0:x1], px - (x0, y0), klt)
         ids, px = np.asarray(ids, np.int64)[r.ok], r.points_px[r.ok] + (x0, y0)
+        px = self._geometric_px(px, np.broadcast_to(self._median_velocity(), px.shape))  # as the keyframe's own
         self.map.count_keyframe_observations(ids)
         if self._late is not None and self._late[0] == self._kf_id:  # an earlier band's, of the same keyframe
             ids, px = np.concatenate([self._late[1], ids]), np.vstack([self._late[2], px])
