@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from benchmarks.map_search_accuracy import PATCH, find_errors
 from slamscale.camera import PinholeCamera
 from slamscale.errors import InvalidInputError
 from slamscale.sequences import read_session
@@ -20,8 +21,7 @@ from tracker.local_mapping import LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.keyframe_index import ORB_SCALE, KeyframeIndex, KeyframeIndexConfig, match_by_projection
 from tracker.map import TrackerMap
-import tracker.tracker as tracker_module
-from tracker.map_search import (MapSearchConfig, SearchMatcher, classify_matches, image_band, in_image, match_at_octaves,
+from tracker.map_search import (MapSearchConfig, classify_matches, image_band, in_image, match_at_octaves,
                                 octave_shift, search_corners, seen_alike, spread)
 from tracker.mapping import BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig, MapperConfig
 from tracker.tracker import Tracker, TrackerConfig
@@ -309,75 +309,14 @@ def test_the_tracker_merges_duplicates_when_asked(orbit):
     assert merging.points_merged > 0 and merging.points_found_again > 100
 
 
-def _find_errors(orbit, **search_config) -> np.ndarray:
-    """Pixel distance of each map-search find (a point matched to a track or a new feature) from where the point
-    really is in that frame: the pixel of the keyframe whose descriptor / patch the point carries, lifted by that
-    frame's rendered depth and moved by the true poses (points on a depth edge left out). Tracked points measured
-    this way lie within 0.2 px (median) of their tracks."""
-    gt = orbit.groundtruth
-    world_from_cam = np.asarray(gt.world_from_cam())[np.searchsorted(gt.timestamps_s, orbit.timestamps_s - 1e-6)]
-    K_inv = np.linalg.inv(orbit.camera.K)
-    centre: dict[int, tuple[int, np.ndarray]] = {}
-    errors: list[float] = []
-    add, search, classify = KeyframeIndex.add, Tracker._search_map, tracker_module.classify_matches
-    seen = {}
-
-    def indexed(self, kf, image, ids, px):
-        add(self, kf, image, ids, px)
-        ids = np.asarray(ids)
-        got = self.point_descriptors(ids)[1] == kf
-        centre.update(zip(ids[got].tolist(), np.asarray(px).reshape(-1, 2)[got]))
-        seen.setdefault("index", self)
-
-    def classified(point_ids, projected_px, rows, cols, track_ids, is_point, track_px, *args):
-        seen["matches"] = (np.asarray(point_ids)[rows], np.asarray(cols), len(track_ids), np.asarray(track_px))
-        return classify(point_ids, projected_px, rows, cols, track_ids, is_point, track_px, *args)
-
-    def searched(self, img, pose, band):
-        seen.pop("matches", None)
-        search(self, img, pose, band)
-        if "matches" not in seen:
-            return
-        ids, cols, n_tracks, track_px = seen["matches"]
-        new_px = self._tracks.px[-(len(self._tracks) - n_tracks):] if len(self._tracks) > n_tracks else None
-        for pid, col in zip(ids.tolist(), cols.tolist()):
-            if col >= n_tracks or pid not in centre:
-                continue  # new features: checked through the tracks they became, below
-            errors.append(_true_error(self, pid, track_px[col]))
-        new_ids = self._tracks.track_id[n_tracks:]
-        for pid, px in zip(new_ids.tolist(), [] if new_px is None else new_px):
-            if pid in centre:
-                errors.append(_true_error(self, pid, px))
-
-    def _true_error(self, pid, px) -> float:
-        kf = int(self._index.point_descriptors(np.array([pid]))[1][0])
-        frame_k = self.map.keyframe_time(kf)[0]
-        uk = centre[pid]
-        depth = orbit.depth_m(frame_k)
-        iu, iv = int(round(uk[0])), int(round(uk[1]))
-        z = float(depth[iv, iu])
-        if np.ptp(depth[max(iv - 1, 0):iv + 2, max(iu - 1, 0):iu + 2]) > 0.02 * z:
-            return np.nan
-        X = world_from_cam[frame_k] @ np.r_[K_inv @ np.r_[uk, 1.0] * z, 1.0]
-        pc = (np.linalg.inv(world_from_cam[self._frame_index]) @ X)[:3]
-        return float(np.hypot(*((orbit.camera.K @ pc)[:2] / pc[2] - px)))
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(KeyframeIndex, "add", indexed)
-        patch.setattr(Tracker, "_search_map", searched)
-        patch.setattr(tracker_module, "classify_matches", classified)
-        _track(orbit, True, **search_config)
-    errors = np.asarray(errors)
-    return errors[np.isfinite(errors)]
-
-
 def test_the_patch_matcher_finds_the_points_where_they_are(orbit):
-    """The warped-patch matcher puts a found point at its true pixel (rendered depth, true poses): on the 6 s
-    orbit most finds within 1.5 px, median under a pixel. The ORB matcher's finds lie several times farther from
-    it: the search corners are seldom at the point (a corner detected near its projection is most often a
+    """The warped-patch matcher puts a found point at its true pixel (``benchmarks.map_search_accuracy``: rendered
+    depth, true poses): on the 6 s orbit most finds within 1.5 px, median under a pixel. The ORB matcher's finds lie
+    several times farther from it: the search corners are seldom at the point (a corner detected near its projection is most often a
     neighbouring one), and a 31 px descriptor matches a corner a few pixels off as well as the point's own."""
-    patch = _find_errors(orbit, matcher=SearchMatcher.PATCH, max_view_angle_deg=60.0, max_depth_ratio=2.0)
-    orb = _find_errors(orbit)
+    patch, tracked = find_errors(orbit, PATCH)
+    orb, _ = find_errors(orbit, {})
+    assert np.median(tracked) < 0.3  # the measure itself: tracked points lie where it says they are
     assert len(patch) > 40 and len(orb) > 40, (len(patch), len(orb))
     # measured: patch 60 finds, median 0.61 px, 73 % within 1.5 px; ORB 761, median 2.77 px, 23 %
     assert np.median(patch) < 1.0 and np.mean(patch <= 1.5) > 0.65, np.percentile(patch, [50, 80, 90])
