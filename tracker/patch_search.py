@@ -107,48 +107,61 @@ def warp_patches(patches: np.ndarray, warps: np.ndarray, size: int) -> tuple[np.
     return out, ok
 
 
-def _parabola_peak(left: float, centre: float, right: float) -> float:
-    """Offset (-0.5 .. 0.5) of the peak of the parabola through three equally spaced samples."""
+def _parabola_peaks(left: np.ndarray, centre: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """Offsets (-0.5 .. 0.5) of the peaks of the parabolas through three equally spaced samples (0: no peak)."""
     denom = left - 2.0 * centre + right
-    return 0.0 if denom >= 0 else float(np.clip(0.5 * (left - right) / denom, -0.5, 0.5))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where(denom < 0, 0.5 * (left - right) / np.where(denom < 0, denom, -1.0), 0.0)
+    return np.clip(offset, -0.5, 0.5)
 
 
 def search_patches(image: np.ndarray, predicted: np.ndarray, projected_px: np.ndarray, radius_px: float,
                    min_ncc: float, min_margin: float, min_contrast: float) -> tuple[np.ndarray, np.ndarray]:
     """Each predicted (N, P, P) patch looked for at every pixel within ``radius_px`` of its (N, 2) projection in the
-    (H, W) uint8 ``image`` by zero-mean normalised cross-correlation (``cv2.matchTemplate``). A point is found where
-    the correlation peaks at ``min_ncc`` or more and beats the best score more than 2 px from the peak by
+    (H, W) uint8 ``image`` by zero-mean normalised cross-correlation (``cv2.matchTemplate``'s TM_CCOEFF_NORMED).
+    A point is found where the correlation peaks at ``min_ncc`` or more,
+    not on the window's edge (the peak may lie beyond it), and beats the best score more than 2 px from the peak by
     ``min_margin`` (on an edge or a repeated texture there is no single peak); the peak is refined to a sub-pixel
     position by a parabola through its neighbours in x and in y. A prediction with a standard deviation below
-    ``min_contrast`` grey levels is not looked for. Returns (rows of the points found (K,), their pixels (K, 2))."""
+    ``min_contrast`` grey levels, or a window not inside the image, is not looked for. Returns (rows of the points
+    found (K,), their pixels (K, 2))."""
     img = np.asarray(image)
     h, w = img.shape[:2]
     projected_px = np.asarray(projected_px, np.float64).reshape(-1, 2)
-    P = int(predicted.shape[-1]) if len(predicted) else 0
+    none = np.zeros(0, np.int64), np.zeros((0, 2))
+    if len(projected_px) == 0:
+        return none
+    P = int(predicted.shape[-1])
     r = int(np.ceil(radius_px))
     half = (P - 1) / 2.0
-    yy, xx = np.mgrid[:2 * r + 1, :2 * r + 1]
-    rows, found = [], []
-    for k in range(len(projected_px)):
-        template = np.asarray(predicted[k], np.float32)
-        if float(template.std()) < min_contrast:
-            continue
-        x0 = int(np.rint(projected_px[k, 0] - half)) - r
-        y0 = int(np.rint(projected_px[k, 1] - half)) - r
-        if x0 < 0 or y0 < 0 or x0 + 2 * r + P > w or y0 + 2 * r + P > h:
-            continue  # the window must lie inside the image (the view gates keep points away from the border)
-        window = img[y0:y0 + 2 * r + P, x0:x0 + 2 * r + P].astype(np.float32)
-        score = cv2.matchTemplate(window, template, cv2.TM_CCOEFF_NORMED)
-        by, bx = np.unravel_index(int(np.argmax(score)), score.shape)
-        best = float(score[by, bx])
-        if best < min_ncc or not (0 < bx < 2 * r and 0 < by < 2 * r):
-            continue  # too weak, or on the window's edge (the peak may lie beyond it)
-        far = (xx - bx) ** 2 + (yy - by) ** 2 > 4
-        if best - float(score[far].max()) < min_margin:
-            continue
-        p = np.array([x0 + bx + _parabola_peak(score[by, bx - 1], best, score[by, bx + 1]) + half,
-                      y0 + by + _parabola_peak(score[by - 1, bx], best, score[by + 1, bx]) + half])
-        if np.hypot(*(p - projected_px[k])) <= radius_px:
-            rows.append(k)
-            found.append(p)
-    return np.asarray(rows, np.int64), np.asarray(found, np.float64).reshape(-1, 2)
+    n_off = 2 * r + 1
+    x0 = np.rint(projected_px[:, 0] - half).astype(np.int64) - r
+    y0 = np.rint(projected_px[:, 1] - half).astype(np.int64) - r
+    template = np.asarray(predicted, np.float64).reshape(len(predicted), -1)
+    template = template - template.mean(axis=1, keepdims=True)
+    t_norm = np.sqrt(np.sum(template ** 2, axis=1))
+    rows = np.flatnonzero((t_norm / P >= float(min_contrast)) & (x0 >= 0) & (y0 >= 0)
+                          & (x0 + n_off + P - 1 <= w) & (y0 + n_off + P - 1 <= h))
+    if len(rows) == 0:
+        return none
+    score = np.empty((len(rows), n_off, n_off), np.float32)
+    predicted32 = np.asarray(predicted, np.float32)
+    for i, k in enumerate(rows.tolist()):
+        window = img[y0[k]:y0[k] + n_off + P - 1, x0[k]:x0[k] + n_off + P - 1]
+        score[i] = cv2.matchTemplate(window.astype(np.float32), predicted32[k], cv2.TM_CCOEFF_NORMED)
+    score = np.where(np.isfinite(score), score, -1.0)
+    flat = score.reshape(len(rows), -1)
+    peak = np.argmax(flat, axis=1)
+    by, bx = np.divmod(peak, n_off)
+    best = flat[np.arange(len(rows)), peak]
+    yy, xx = np.divmod(np.arange(n_off * n_off), n_off)
+    far = (xx[None] - bx[:, None]) ** 2 + (yy[None] - by[:, None]) ** 2 > 4
+    runner_up = np.where(far, flat, -np.inf).max(axis=1)
+    inner = (bx > 0) & (bx < n_off - 1) & (by > 0) & (by < n_off - 1)
+    ok = (best >= float(min_ncc)) & inner & (best - runner_up >= float(min_margin))
+    k, bx, by, best = np.flatnonzero(ok), bx[ok], by[ok], best[ok]
+    dx = _parabola_peaks(score[k, by, bx - 1], best, score[k, by, bx + 1])
+    dy = _parabola_peaks(score[k, by - 1, bx], best, score[k, by + 1, bx])
+    found = np.stack([x0[rows[k]] + bx + dx + half, y0[rows[k]] + by + dy + half], axis=1)
+    near = np.hypot(*(found - projected_px[rows[k]]).T) <= radius_px
+    return rows[k][near], found[near]
