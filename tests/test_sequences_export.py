@@ -253,3 +253,30 @@ def test_mars_malformed_side_files(exported, tmp_path, name, edit, message):
     (folder / name).write_text(edit((folder / name).read_text()))
     with pytest.raises(DataFormatError, match=message):
         open_sequence(folder)
+
+
+def test_phone_formats_keep_the_rolling_shutter_readout_and_the_pipeline_corrects_it(native, exported, tmp_path,
+                                                                                        monkeypatch):
+    """Camera2's SENSOR_ROLLING_SHUTTER_SKEW: MARS's ``Frame readout time`` column and VideoIMUCapture's
+    ``frame_readout_ns``. Written from the sequence's readout and read back as it; a recording without one says
+    None; ``run_pipeline`` corrects for it (and says so), unless the configuration gives its own or opts out."""
+    from dataclasses import replace
+
+    from tracker.mapping_worker import MappingMode
+    from tracker.pipeline import PipelineConfig, run_pipeline
+    from tracker.tracker import TrackerConfig
+
+    for fmt in PHONE_FORMATS:
+        assert exported[fmt].rolling_shutter_readout_s is None  # the simulator's global shutter
+    monkeypatch.setattr(type(native), "rolling_shutter_readout_s", property(lambda self: 0.0213))
+    base = PipelineConfig(mode=MappingMode.DETERMINISTIC, max_frames=20)
+    for fmt in PHONE_FORMATS:
+        export_recording(native.path, fmt, tmp_path / fmt)
+        seq = open_sequence(tmp_path / fmt)
+        assert seq.rolling_shutter_readout_s == pytest.approx(0.0213, abs=1e-9)
+        notes = run_pipeline(seq, base).notes
+        assert "rolling shutter corrected: readout 21.3 ms, from the recording" in notes
+        own = replace(base, tracker=TrackerConfig(rolling_shutter_readout_s=0.01))
+        assert not any("rolling shutter" in n for n in run_pipeline(seq, own).notes)
+        off = replace(base, rolling_shutter_from_recording=False)
+        assert not any("rolling shutter" in n for n in run_pipeline(seq, off).notes)

@@ -68,7 +68,10 @@ class PipelineConfig:
     mapper that time between frames; the frame's tracking latency does not include the wait, the wall time does;
     None: never wait, and the map may fall behind the camera); playback_catch_up_below_inliers: while the last
     frame kept fewer PnP inliers than this, the playback waits until the mapper has taken in every keyframe (the new
-    points are what keeps a thinning track alive; 0: no catch-up); synthetic_focus:
+    points are what keeps a thinning track alive; 0: no catch-up); rolling_shutter_from_recording: a recording that
+    records its rows' readout time (``Sequence.rolling_shutter_readout_s``: VideoIMUCapture's frame_readout_ns) is
+    corrected for it when ``tracker.rolling_shutter_readout_s`` is 0 (a readout given there wins; false: never);
+    synthetic_focus:
     for the code that opens the sequence (module docstring), run_pipeline refuses it enabled on a sequence that it
     was not applied to."""
 
@@ -84,6 +87,7 @@ class PipelineConfig:
     dff_readings: DffReadingPolicy = DffReadingPolicy.EVERY
     playback_max_keyframes_in_flight: int | None = 3
     playback_catch_up_below_inliers: int = 120
+    rolling_shutter_from_recording: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.mode, MappingMode):
@@ -196,7 +200,10 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
     locks, notes = _lock_readings(setup, calibration, config)
     dff = _dff_context(sequence, camera, lens, coc_mm, config)
     mapping = open_mapping(config.mode, MappingSpec(camera, config.mapping, dff))
-    tracker = Tracker(camera, config.tracker, mapping=mapping)
+    tracker_config, readout_note = _rolling_shutter(sequence, config)
+    if readout_note:
+        notes.append(readout_note)
+    tracker = Tracker(camera, tracker_config, mapping=mapping)
     readings = _Readings()
     loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings,
                          # in process the mapper is never behind: nothing to wait for
@@ -260,6 +267,16 @@ def _dff_context(sequence, camera: PinholeCamera, lens: ThinLens | None, coc_mm:
     if coc_mm is None and info is not None:
         coc_mm = 2.0 * info.pixel_pitch_um * 1e-3
     return DffContext(camera, _af_roi(setup.af_roi, camera), lens, coc_mm or 0.005, config.min_focused_points)
+
+
+def _rolling_shutter(sequence, config: PipelineConfig) -> tuple[TrackerConfig, str]:
+    """The tracker's configuration with the recording's rolling-shutter readout (``rolling_shutter_from_recording``),
+    and the note that says so ("" when nothing changed)."""
+    readout = getattr(sequence, "rolling_shutter_readout_s", None)
+    if not config.rolling_shutter_from_recording or config.tracker.rolling_shutter_readout_s > 0 or not readout:
+        return config.tracker, ""
+    return (replace(config.tracker, rolling_shutter_readout_s=float(readout)),
+            f"rolling shutter corrected: readout {1e3 * readout:.1f} ms, from the recording")
 
 
 def _run_notes(loop: "_TrackingLoop", tracker: Tracker) -> list[str]:

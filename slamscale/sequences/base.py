@@ -236,6 +236,12 @@ class Sequence(abc.ABC):
         return None
 
     @property
+    def rolling_shutter_readout_s(self) -> float | None:
+        """The time from the exposure of the image's first row to its last row's, when the recording says (Camera2's
+        SENSOR_ROLLING_SHUTTER_SKEW); None: it does not (a global shutter, or not recorded)."""
+        return None
+
+    @property
     def focus_setup(self) -> FocusSetup:
         """How this recording's focus readings become distances (calibration, its sigma, compensation, AF window)."""
         return FocusSetup()

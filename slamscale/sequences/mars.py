@@ -9,7 +9,8 @@
                              (newer: ``,Unix time[nanosec]``), one row per Camera2 capture result: SENSOR_TIMESTAMP,
                              the focal length in pixels (from LENS_INTRINSIC_CALIBRATION, or else from LENS_FOCAL_LENGTH
                              and the focus distance: focus breathing), LENS_FOCUS_DISTANCE (dioptres, 0 = infinity)
-                             and CONTROL_AF_MODE; a missing value is written ``null``
+                             and CONTROL_AF_MODE; the readout time is SENSOR_ROLLING_SHUTTER_SKEW
+                             (``rolling_shutter_readout_s``: the median); a missing value is written ``null``
       gyro_accel.csv         ``Timestamp[nanosec],gx[rad/s],gy[rad/s],gz[rad/s],ax[m/s^2],ay[m/s^2],az[m/s^2]``
                              (newer: ``,Unix time[nanosec]``), Android sensor frame; optional here
     slamscale sidecars (optional; the app writes none):
@@ -163,6 +164,9 @@ class MarsSequence(Camera2Sequence):
         fy: list[float | None] = [None] * n_frames
         dioptres: list[float | None] = [None] * n_frames
         af_modes: list[int | None] = [None] * n_frames
+        readouts = [_number(r[6], meta_path, n, "Frame readout time") for n, r in rows]
+        positive = [v for v in readouts if v is not None and v > 0]
+        self._readout_s = float(np.median(positive)) * 1e-9 if positive else None
         for i in np.flatnonzero(matched):
             n, row = rows[int(k[i])]
             fx_i, fy_i = (_number(row[c], meta_path, n, METADATA_HEADER[c]) for c in (1, 2))
@@ -185,6 +189,11 @@ class MarsSequence(Camera2Sequence):
         imu_path = self.path / "gyro_accel.csv"
         imu = read_imu_csv(imu_path) if imu_path.is_file() else None
         self._set_frames(t_ns, readings, fx, imu, camera2_focus_setup(level, sidecar, "MARS logger"))
+
+    @property
+    def rolling_shutter_readout_s(self) -> float | None:
+        """The median ``Frame readout time`` of the capture results (SENSOR_ROLLING_SHUTTER_SKEW), None when none."""
+        return self._readout_s
 
     def _camera(self, fx: list, fy: list) -> PinholeCamera:
         yaml_path = self.path / "camera.yaml"
@@ -215,8 +224,9 @@ def _f32(value: float) -> str:
 def write_mars(sequence: Sequence, out_dir: str | Path) -> Path:
     """Write ``sequence`` as a MARS logger folder (see :mod:`slamscale.sequences._camera2_export` for how focus,
     IMU and frames are expressed), with the sidecars focus_setup.json (the calibration level MARS cannot record,
-    the AF window), camera.yaml and groundtruth.txt. Exposure, frame duration, readout and ISO are written
-    ``null`` (not known). Whole or not at all."""
+    the AF window), camera.yaml and groundtruth.txt. Exposure, frame duration and ISO are written ``null`` (not
+    known), the readout time as the sequence's ``rolling_shutter_readout_s`` (``null`` when None). Whole or not at
+    all."""
     stream = camera2_stream(sequence)
     camera = sequence.camera
     lens = sequence.lens
@@ -225,11 +235,13 @@ def write_mars(sequence: Sequence, out_dir: str | Path) -> Path:
         frame_lines = [FRAME_TIMES_HEADER] + [str(t // 1000 * 1000) for t in stream.time_ns]
         (tmp / "frame_timestamps.txt").write_text("\n".join(frame_lines) + "\n")
         rows = [",".join(METADATA_HEADER)]
+        readout = "null" if sequence.rolling_shutter_readout_s is None else str(
+            int(round(sequence.rolling_shutter_readout_s * 1e9)))
         for i, t in enumerate(stream.time_ns):
             d = stream.dioptres[i]
             fx = stream.fx_px[i]
             rows.append(",".join([str(int(t)), _f32(fx), _f32(fx * camera.fy_px / camera.fx_px), str(i), "null",
-                                  "null", "null", "null", "null" if lens is None else _f32(lens.focal_length_mm),
+                                  "null", readout, "null", "null" if lens is None else _f32(lens.focal_length_mm),
                                   "null" if d is None else _f32(d), str(AF_MODE_CONTINUOUS_VIDEO)]))
         (tmp / "movie_metadata.csv").write_text("\n".join(rows) + "\n")
         if stream.imu is not None:

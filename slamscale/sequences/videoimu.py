@@ -9,7 +9,8 @@
                              ``resolution``), ``video_meta`` (one VideoFrameMetaData per frame: ``time_ns``
                              SENSOR_TIMESTAMP, ``frame_number`` the video frame it belongs to, ``focal_length_mm``,
                              ``est_focal_length_pix`` (focus breathing), ``focus_distance_diopters``
-                             LENS_FOCUS_DISTANCE, ``focus_locked`` = the AF state is not scanning) and ``imu``
+                             LENS_FOCUS_DISTANCE, ``focus_locked`` = the AF state is not scanning,
+                             ``frame_readout_ns`` SENSOR_ROLLING_SHUTTER_SKEW, 0 when not recorded) and ``imu``
                              (IMUData: ``time_ns``, ``gyro`` rad/s, ``accel`` m/s^2 in the Android sensor frame,
                              optional ``gyro_drift`` / ``accel_bias``)
     slamscale sidecars (optional): focus_setup.json (:mod:`slamscale.sequences.camera2`; a calibration_level there must
@@ -113,6 +114,13 @@ class VideoImuSequence(Camera2Sequence):
         fx = [float(f.est_focal_length_pix) if f.est_focal_length_pix > 1.0 else None for f in frames]
         self._set_frames(t_ns, readings, fx, self._imu(proto.imu, meta_path),
                          camera2_focus_setup(level, sidecar, "VideoIMUCapture"))
+        readout_ns = np.array([f.frame_readout_ns for f in frames], dtype=np.float64)
+        self._readout_s = float(np.median(readout_ns[readout_ns > 0])) * 1e-9 if np.any(readout_ns > 0) else None
+
+    @property
+    def rolling_shutter_readout_s(self) -> float | None:
+        """The median of the frames' ``frame_readout_ns`` (SENSOR_ROLLING_SHUTTER_SKEW), None when none is > 0."""
+        return self._readout_s
 
     def _camera(self, info, frames, path: Path) -> PinholeCamera:
         capture = cv2.VideoCapture(str(self.path / VIDEO_FILE))
@@ -192,9 +200,12 @@ def write_videoimu(sequence: Sequence, out_dir: str | Path) -> Path:
             sample.gyro.extend(g.tolist())
             sample.accel.extend(a.tolist())
             chunks.append(msg.SerializeToString())
+    readout = sequence.rolling_shutter_readout_s
+    readout_ns = 0 if readout is None else int(round(readout * 1e9))  # 0: not recorded (a global shutter)
     for i, t in enumerate(stream.time_ns):
         msg = m["VideoCaptureData"]()
         msg.video_meta.add(time_ns=int(t), frame_number=i, est_focal_length_pix=float(stream.fx_px[i]),
+                           frame_readout_ns=readout_ns,
                            focal_length_mm=0.0 if lens is None else lens.focal_length_mm,
                            focus_distance_diopters=float(stream.dioptres[i]),
                            focus_locked=stream.af_states[i] is not AfState.SCANNING)

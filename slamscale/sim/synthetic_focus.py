@@ -122,6 +122,10 @@ class SyntheticFocusSequence(Sequence):
     def lens(self):
         return self._inner.lens
 
+    @property
+    def rolling_shutter_readout_s(self):
+        return self._inner.rolling_shutter_readout_s
+
     def focal_length_px(self, index: int):
         return self._inner.focal_length_px(index)
 
