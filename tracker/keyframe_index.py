@@ -26,7 +26,7 @@ import numpy as np
 
 from slamscale.errors import InvalidInputError
 from tracker.features import box_around
-from tracker.id_arrays import IdArray
+from tracker.id_arrays import IdArray, IdRows
 from tracker.matching import nearest_descriptor, one_to_one, pairs_within
 from tracker.patch_search import patch_at
 
@@ -121,7 +121,7 @@ class KeyframeIndex:
         self._point_descriptor = IdArray((self.point_levels, 32), fill=0, dtype=np.uint8)
         self._point_keyframe = IdArray((), fill=-1, dtype=np.int64)  # that keyframe (-1: never described)
         self.point_patch_px = int(point_patch_px)
-        self._point_patch = IdArray((self.point_patch_px,) * 2, fill=0, dtype=np.uint8) if point_patch_px else None
+        self._point_patch = IdRows((self.point_patch_px,) * 2) if point_patch_px else None  # only map points'
 
     def __len__(self) -> int:
         return len(self._entries)
