@@ -25,10 +25,12 @@ import argparse
 import json
 import math
 import os
+import platform
 import subprocess
 import sys
 import tempfile
 import time
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -218,8 +220,8 @@ def main(argv=None) -> dict:
                           f"{t.get('tracking_max_ms', math.nan):.1f} ms  RSS {row['peak_rss_mb']:.0f} MB  scale "
                           f"{_pct(row.get('scale_error'))} local |.| median {_pct(row.get('median_abs_local_scale_error'))}",
                           flush=True)
-                    write_json_atomic(args.out, {"machine": _machine(), "config": args.config, "runs": rows})
-    result = {"machine": _machine(), "config": args.config, "runs": rows}
+                    write_json_atomic(args.out, {"machine": machine(), "config": args.config, "runs": rows})
+    result = {"machine": machine(), "config": args.config, "runs": rows}
     write_json_atomic(args.out, result)
     _plots(rows, args.out)
     return result
@@ -229,9 +231,42 @@ def _pct(x) -> str:
     return "n/a" if x is None else f"{100 * x:+.2f} %"
 
 
-def _machine() -> dict:
+PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "gtsam", "pycolmap")
+
+
+def machine() -> dict:
+    """Where a result was measured: cores, Python, the numerical packages' versions (a "deterministic" run need
+    not repeat exactly with other versions or on another CPU: OpenCV and numpy pick SIMD paths by CPU and release),
+    the CPU, the commit of this tree (with "+dirty" when it has uncommitted changes; None outside a git checkout)
+    and the load average when the result was written."""
+    versions = {}
+    for name in PACKAGES:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
     return {"cpus": os.cpu_count(), "python": sys.version.split()[0],
+            "cpu": _cpu_model() or platform.processor() or None, "packages": versions, "commit": _commit(),
             "load_average_at_end": os.getloadavg()}
+
+
+def _cpu_model() -> str | None:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return None
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), None)
+
+
+def _commit() -> str | None:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
 
 
 if __name__ == "__main__":

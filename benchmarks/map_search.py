@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.long_session import _SLAMSCALE, DEFAULT_SESSIONS
+from benchmarks.long_session import _SLAMSCALE, DEFAULT_SESSIONS, machine
 from slamscale.config import resolve_config
 from slamscale.evaluation import matched, scale_drift
 from slamscale.io_utils import write_json_atomic
@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
                   f"{row['points_found_again']:6d}  merged {row['points_merged']:4d}  scale {_pct(row['scale_error'])}"
                   f"  drift {_fmt(row.get('drift_percent_per_m'))} %/m  ATE Sim(3) {_fmt(row['ate_sim3_mm'])} mm"
                   f"  ({row['wall_s']:.0f} s)", flush=True)
-            result = {"benchmark": "map_search", "duration_s": args.duration, "jobs": args.jobs,
+            result = {"benchmark": "map_search", "machine": machine(), "duration_s": args.duration, "jobs": args.jobs,
                       "config": args.config, "runs": rows,
                       "summary": _summary(rows)}
             write_json_atomic(args.out, result)

@@ -21,7 +21,7 @@ from unittest import mock
 import numpy as np
 
 import tracker.tracker as tracker_module
-from benchmarks.long_session import DEFAULT_SESSIONS
+from benchmarks.long_session import DEFAULT_SESSIONS, machine
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
 from tracker.keyframe_index import KeyframeIndex
@@ -114,7 +114,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--out", type=Path, default=OUT)
     args = ap.parse_args(argv)
     seq = read_session(args.session)
-    result = {"benchmark": "map_search_accuracy", "session": args.session.name, "frames": args.frames}
+    result = {"benchmark": "map_search_accuracy", "machine": machine(), "session": args.session.name,
+              "frames": args.frames}
     for name, search in (("orb", {}), ("patch", PATCH)):
         finds, tracked = find_errors(seq, search, args.frames)
         result[name] = {"finds": _summary(finds), "tracked_control": _summary(tracked)}

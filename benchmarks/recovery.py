@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.long_session import DEFAULT_SESSIONS, RESULTS, ensure_session
+from benchmarks.long_session import DEFAULT_SESSIONS, RESULTS, ensure_session, machine
 from slamscale.config import resolve_config
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
@@ -131,7 +131,8 @@ def main(argv=None) -> list[dict]:
                   f"{pct(row['scale_error_after_1s'])} (change {pct(row['scale_change'])}, unperturbed "
                   f"{pct(row['scale_change_unperturbed'])}), final "
                   f"{pct(row['final_scale_error'])}, ATE {row['ate_sim3_mm']:.1f} mm", flush=True)
-            write_json_atomic(args.out, {"benchmark": "recovery", "config": args.config, "runs": rows})
+            write_json_atomic(args.out, {"benchmark": "recovery", "machine": machine(), "config": args.config,
+                                             "runs": rows})
     return rows
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from benchmarks.long_session import machine
 from benchmarks.tracking_speed import DATA, ate_sim3, load_frames
 from slamscale.focus import Roi
 from slamscale.io_utils import write_json_atomic
@@ -70,7 +71,8 @@ def main(argv=None) -> dict:
         for backend in (BackendKind.BATCH, BackendKind.NONE):
             rows.append(run_once(ms / 1e3, backend))
             print(f"readout {ms:5.1f} ms  {backend.value:5s}  ATE {rows[-1]['ate_sim3_mm']:.2f} mm", flush=True)
-    result = {"benchmark": "rolling_shutter", "data": str(DATA.name), "self_calibrated_readout_ms": chosen,
+    result = {"benchmark": "rolling_shutter", "machine": machine(), "data": str(DATA.name),
+              "self_calibrated_readout_ms": chosen,
               "runs": rows}
     write_json_atomic(args.out, result)
     print(f"self-calibrated readout (smallest median reprojection error): {chosen:.1f} ms")
