@@ -237,7 +237,8 @@ PACKAGES = ("numpy", "scipy", "opencv-contrib-python-headless", "gtsam", "pycolm
 def machine() -> dict:
     """Where a result was measured: cores, Python, the numerical packages' versions (a "deterministic" run need
     not repeat exactly with other versions or on another CPU: OpenCV and numpy pick SIMD paths by CPU and release),
-    the CPU, the commit of this tree (with "+dirty" when it has uncommitted changes; None outside a git checkout)
+    the CPU, the commit of this tree (with "+dirty" when it has changed or new files outside benchmarks/results;
+    None outside a git checkout)
     and the load average when the result was written."""
     versions = {}
     for name in PACKAGES:
@@ -262,11 +263,13 @@ def _commit() -> str | None:
     root = Path(__file__).resolve().parent.parent
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True, check=True)
+        status = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True,
+                                check=True)
     except (OSError, subprocess.CalledProcessError):
         return None
-    return head.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+    changed = [line[3:] for line in status.stdout.splitlines() if line.strip()]
+    dirty = any(not path.strip('"').startswith("benchmarks/results/") for path in changed)  # results being written
+    return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
 if __name__ == "__main__":
