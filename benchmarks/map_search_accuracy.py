@@ -34,15 +34,33 @@ OUT = Path(__file__).resolve().parent / "results" / "map_search_accuracy.json"
 PATCH = dict(matcher=SearchMatcher.PATCH, max_view_angle_deg=60.0, max_depth_ratio=2.0)
 
 
+def true_world_from_cam(seq) -> np.ndarray:
+    """(len(seq), 4, 4): each frame's true world_from_cam (the ground-truth pose at or after its timestamp)."""
+    gt = seq.groundtruth
+    return np.asarray(gt.world_from_cam())[
+        np.clip(np.searchsorted(gt.timestamps_s, seq.timestamps_s - 1e-6), 0, len(gt.timestamps_s) - 1)]
+
+
+def lifted(depth_m: np.ndarray, world_from_cam: np.ndarray, K: np.ndarray, px) -> np.ndarray | None:
+    """The world point (3,) a frame sees at pixel ``px`` by its rendered depth and true pose; None off the image,
+    without a depth, or on a depth edge (the 3 x 3 depths around it differ by more than 2 %: ambiguous)."""
+    h, w = depth_m.shape[:2]
+    iu, iv = int(round(float(px[0]))), int(round(float(px[1])))
+    if not (0 <= iu < w and 0 <= iv < h):
+        return None
+    z = float(depth_m[iv, iu])
+    if not np.isfinite(z) or z <= 0 or np.ptp(depth_m[max(iv - 1, 0):iv + 2, max(iu - 1, 0):iu + 2]) > 0.02 * z:
+        return None
+    return (world_from_cam @ np.r_[np.linalg.solve(K, np.r_[px[0], px[1], 1.0]) * z, 1.0])[:3]
+
+
 def find_errors(seq, search: dict, max_frames: int | None = None,
                 tracked_per_search: int = 30) -> tuple[np.ndarray, np.ndarray]:
     """(errors of the finds (px), errors of up to ``tracked_per_search`` tracked map points at each search, the
     control) of the tracker with the map search on (``MapSearchConfig`` fields ``search``) and iSAM2 mapping over
     ``seq`` (a rendered session: depth maps and ground truth)."""
-    gt = seq.groundtruth
-    world_from_cam = np.asarray(gt.world_from_cam())[
-        np.clip(np.searchsorted(gt.timestamps_s, seq.timestamps_s - 1e-6), 0, len(gt.timestamps_s) - 1)]
-    K, K_inv = seq.camera.K, np.linalg.inv(seq.camera.K)
+    world_from_cam = true_world_from_cam(seq)
+    K = seq.camera.K
     centre: dict[int, np.ndarray] = {}
     finds: list[float] = []
     tracked: list[float] = []
@@ -64,13 +82,10 @@ def find_errors(seq, search: dict, max_frames: int | None = None,
             return np.nan
         kf = int(tracker._index.point_descriptors(np.array([pid]))[1][0])
         frame_k = tracker.map.keyframe_time(kf)[0]
-        depth = seq.depth_m(frame_k)
-        iu, iv = (int(round(v)) for v in centre[pid])
-        z = float(depth[iv, iu])
-        if np.ptp(depth[max(iv - 1, 0):iv + 2, max(iu - 1, 0):iu + 2]) > 0.02 * z:
+        X = lifted(seq.depth_m(frame_k), world_from_cam[frame_k], K, centre[pid])
+        if X is None:
             return np.nan
-        X = world_from_cam[frame_k] @ np.r_[K_inv @ np.r_[centre[pid], 1.0] * z, 1.0]
-        pc = (np.linalg.inv(world_from_cam[tracker._frame_index]) @ X)[:3]
+        pc = (np.linalg.inv(world_from_cam[tracker._frame_index]) @ np.r_[X, 1.0])[:3]
         return float(np.hypot(*((K @ pc)[:2] / pc[2] - np.asarray(px))))
 
     def searched(self, img, pose, band):

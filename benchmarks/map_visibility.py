@@ -26,7 +26,7 @@ from unittest import mock
 import numpy as np
 
 from benchmarks.long_session import DEFAULT_SESSIONS, machine
-from benchmarks.map_search_accuracy import PATCH
+from benchmarks.map_search_accuracy import PATCH, lifted, true_world_from_cam
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
 from tracker.local_mapping import LocalMappingConfig
@@ -70,10 +70,8 @@ def keyframe_observations(seq, search: dict | None, max_frames: int | None = Non
 
 def visibility(seq, observed: dict, points: set) -> dict:
     """Per map point: keyframes observing it, keyframes that can see it (all, within the gates), and the control."""
-    gt = seq.groundtruth
-    world_from_cam = np.asarray(gt.world_from_cam())[
-        np.clip(np.searchsorted(gt.timestamps_s, seq.timestamps_s - 1e-6), 0, len(gt.timestamps_s) - 1)]
-    K, K_inv = seq.camera.K, np.linalg.inv(seq.camera.K)
+    world_from_cam = true_world_from_cam(seq)
+    K = seq.camera.K
     w, h = seq.camera.width_px, seq.camera.height_px
     kfs = sorted(observed)
     frames = np.array([observed[k][0] for k in kfs])
@@ -88,15 +86,11 @@ def visibility(seq, observed: dict, points: set) -> dict:
                 n_observed[pid] = n_observed.get(pid, 0) + 1
     pids, X, origin, first_frame = [], [], [], []
     for pid, (f, p) in first.items():
-        iu, iv = int(round(p[0])), int(round(p[1]))
-        if not (0 <= iu < w and 0 <= iv < h):
-            continue
-        d = depths[f]
-        z = float(d[iv, iu])
-        if not np.isfinite(z) or z <= 0 or np.ptp(d[max(iv - 1, 0):iv + 2, max(iu - 1, 0):iu + 2]) > 0.02 * z:
+        x = lifted(depths[f], world_from_cam[f], K, p)
+        if x is None:
             continue
         pids.append(pid)
-        X.append((world_from_cam[f] @ np.r_[K_inv @ np.r_[p, 1.0] * z, 1.0])[:3])
+        X.append(x)
         origin.append(world_from_cam[f][:3, 3])
         first_frame.append(f)
     pids_a, X_a, origin_a = np.array(pids), np.array(X).reshape(-1, 3), np.array(origin).reshape(-1, 3)
