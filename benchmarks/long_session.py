@@ -238,8 +238,7 @@ def machine() -> dict:
     """Where a result was measured: cores, Python, the numerical packages' versions (a "deterministic" run need
     not repeat exactly with other versions or on another CPU: OpenCV and numpy pick SIMD paths by CPU and release),
     the CPU, the commit of this tree (with "+dirty" when it has changed or new files outside benchmarks/results;
-    None outside a git checkout)
-    and the load average when the result was written."""
+    None outside a git checkout) and the load average when the result was written."""
     versions = {}
     for name in PACKAGES:
         try:

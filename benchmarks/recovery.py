@@ -132,7 +132,7 @@ def main(argv=None) -> list[dict]:
                   f"{pct(row['scale_change_unperturbed'])}), final "
                   f"{pct(row['final_scale_error'])}, ATE {row['ate_sim3_mm']:.1f} mm", flush=True)
             write_json_atomic(args.out, {"benchmark": "recovery", "machine": machine(), "config": args.config,
-                                             "runs": rows})
+                                         "runs": rows})
     return rows
 
 
