@@ -82,7 +82,9 @@ class MapSearchConfig:
     ``min_contrast`` of ``search_patches``); with the patch matcher the view gates above still apply (give them
     wider limits: the warp follows the change of view)."""
 
-    enabled: bool = False  # opt in: see the README (the drift not lowered; the 300 s p95 13.8 -> 15.9 ms, or 23 -> 45)
+    # opt in (README): on 60 s sessions the drift halved in 5 of 10 runs and worsened in 3; with ORB the 300 s p95 is
+    # over 25 ms in parallel mode; with patches KITTI b is 0.54 % of its path (0.40 without)
+    enabled: bool = False
     radius_px: float = 6.0
     max_hamming: int = 50
     merge_duplicates: bool = False
