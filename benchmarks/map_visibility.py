@@ -63,9 +63,8 @@ def keyframe_observations(seq, search: dict | None, max_frames: int | None = Non
         for i in range(len(seq) if max_frames is None else min(len(seq), max_frames)):
             tracker.process(seq.image(i), float(seq.timestamps_s[i]))
         tracker.finish()
-    ids = np.concatenate([o[1] for o in observed.values()]) if observed else np.zeros(0, np.int64)
-    was_point = np.unique(ids)[tracker.map._was_point.get(np.unique(ids))]
-    return {kf: (int(f), i, p) for kf, (f, i, p) in observed.items()}, set(was_point.tolist())
+    ids = np.unique(np.concatenate([o[1] for o in observed.values()])) if observed else np.zeros(0, np.int64)
+    return {kf: (int(f), i, p) for kf, (f, i, p) in observed.items()}, set(ids[tracker.map.was_point(ids)].tolist())
 
 
 def visibility(seq, observed: dict, points: set) -> dict:

@@ -135,3 +135,12 @@ def test_tracker_map_points_cull_and_updates():
     pids, pos = m.points_array()
     assert pids.tolist() == [0] and pos.shape == (1, 3)
     assert k0 == 0 and m.keyframe_time(k1) == (3, 0.1)
+
+
+def test_tracker_map_remembers_which_ids_were_points():
+    m = TrackerMap()
+    ids = m.new_ids(3)
+    m.set_points(ids[:2], np.zeros((2, 3)))
+    m.kill(ids[:1])
+    assert m.was_point(ids).tolist() == [True, True, False]  # a culled point was one; a candidate never was
+    assert not m.is_point(ids[:1]).any()

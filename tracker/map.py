@@ -65,6 +65,10 @@ class TrackerMap:
     def is_dead(self, ids) -> np.ndarray:
         return self._state.get(ids) == -1
 
+    def was_point(self, ids) -> np.ndarray:
+        """Whether each id is or was a map point of this map (live, or since culled or merged)."""
+        return self._was_point.get(ids)
+
     def positions(self, ids) -> np.ndarray:
         """(N, 3) positions (NaN for ids that are not points)."""
         return self._positions.get(ids)
