@@ -272,7 +272,7 @@ def _dff_context(sequence, camera: PinholeCamera, lens: ThinLens | None, coc_mm:
 def _rolling_shutter(sequence, config: PipelineConfig) -> tuple[TrackerConfig, str]:
     """The tracker's configuration with the recording's rolling-shutter readout (``rolling_shutter_from_recording``),
     and the note that says so ("" when nothing changed)."""
-    readout = getattr(sequence, "rolling_shutter_readout_s", None)
+    readout = sequence.rolling_shutter_readout_s
     if not config.rolling_shutter_from_recording or config.tracker.rolling_shutter_readout_s > 0 or not readout:
         return config.tracker, ""
     return (replace(config.tracker, rolling_shutter_readout_s=float(readout)),
