@@ -13,8 +13,9 @@ scale over 1 m windows of ground-truth path against the distance travelled, % pe
 of seed 0 is ``long{D}`` (``benchmarks.long_session``'s), the others ``long{D}_s{seed}``; missing ones are rendered.
 Five sessions by default: a single session's drift changes by several times under small changes of the search (two
 commits differing only in the KLT trace back to the keyframe gave 0.15 and 1.54 %/m on session 1).
-``--config FILE``: the search of the "on" runs is the file's ``[tracker.map_search]`` (e.g.
-``benchmarks/configs/map_search_patch.toml``, the warped-patch matcher), enabled; the "off" runs are the defaults.
+``--config FILE``: the "on" runs take the file's ``[tracker.map_search]`` and ``[mapping.refind]`` (e.g.
+``benchmarks/configs/map_search_patch.toml``, the warped-patch matcher; ``benchmarks/configs/refind.toml``, the
+mapper's re-find alone, ``tracker.refind``); without it they are the ORB search; the "off" runs are the defaults.
 Writes benchmarks/results/map_search.json (or ``--out``).
 """
 
@@ -56,9 +57,13 @@ def _session(sessions_dir: Path, duration_s: int, seed: int) -> Path:
 def run_once(session: Path, mapper: str, search: bool, config_file: str | None = None) -> dict:
     config = replace(PipelineConfig(mode=MappingMode.DETERMINISTIC).with_backend(BackendKind(mapper)),
                      dff_readings=DffReadingPolicy.UNTIL_METRIC)
-    searched = resolve_config(PipelineConfig, "pipeline", config_file).tracker.map_search if search else \
-        config.tracker.map_search
-    config = replace(config, tracker=replace(config.tracker, map_search=replace(searched, enabled=search)))
+    if search and config_file is not None:  # the file's search and re-find, as it sets them
+        on = resolve_config(PipelineConfig, "pipeline", config_file)
+        config = replace(config, tracker=replace(config.tracker, map_search=on.tracker.map_search),
+                         mapping=replace(config.mapping, refind=on.mapping.refind))
+    elif search:
+        config = replace(config, tracker=replace(config.tracker, map_search=replace(config.tracker.map_search,
+                                                                                    enabled=True)))
     seq = read_session(session)
     t0 = time.perf_counter()
     result = run_pipeline(seq, config)
@@ -113,7 +118,7 @@ def main(argv=None) -> dict:
                                                         "do not depend on it, only the wall times)")
     ap.add_argument("--out", type=Path, default=OUT)
     ap.add_argument("--config", default=None, metavar="FILE",
-                    help="pipeline configuration whose [tracker.map_search] the 'on' runs use")
+                    help="pipeline configuration whose [tracker.map_search] and [mapping.refind] the 'on' runs use")
     args = ap.parse_args(argv)
     sessions = [_session(args.sessions_dir, args.duration, s) for s in args.seeds]
     plan = [(session, mapper, search, args.config) for session in sessions for mapper in args.mappers

@@ -49,6 +49,7 @@ from tracker.interfaces import KeyframeData, MapPointData
 from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig,
                              NoOptimisationMapper, MapperConfig)
 from tracker.messages import KeyframeMessage, MapUpdate, empty_ids
+from tracker.refind import KeyframeRing, RefindConfig, find_pairs
 from tracker.triangulation import TriangulationConfig, triangulate
 
 logger = logging.getLogger(__name__)
@@ -77,7 +78,8 @@ class LocalMappingConfig:
     keyframe sees again that go into the graph, held where the frozen map put them (0: a frozen point takes no new
     observation), before the other points; motion_tolerance: a pose or point moved by less than this
     fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
-    this is not a change of unit."""
+    this is not a change of unit; refind: the re-find of each new point in the older keyframes (``tracker.refind``,
+    PTAM's ReFindNewlyMade; the tracker then sends each keyframe's image)."""
 
     backend: BackendKind = BackendKind.INCREMENTAL
     incremental: IncrementalMapperConfig = field(default_factory=lambda: IncrementalMapperConfig(
@@ -98,6 +100,7 @@ class LocalMappingConfig:
     redundant_observed_by: int = 3
     redundant_fraction: float = 0.9
     redundant_baseline: float = 0.05
+    refind: RefindConfig = field(default_factory=RefindConfig)
 
 
 @dataclass(frozen=True)
@@ -165,6 +168,10 @@ class LocalMapping:
         self._sent_points = IdArray((3,))
         self._scene_depth = 1.0
         self._last_keyframe = -1
+        self._ring = KeyframeRing(self.config.refind.keyframes)  # the newest graph keyframes' images, for the re-find
+        self._refound: list[np.ndarray] = []  # one point id per re-found observation, for the next update
+        self._latest_points = (np.zeros(0, np.int64), np.zeros((0, 3)))  # the last solve's points
+        self._forward_done = -1  # the last keyframe the map's points were looked for in
 
     @property
     def version(self) -> int:
@@ -214,7 +221,9 @@ class LocalMapping:
         ids, pos, bad = np.concatenate(new_ids), np.concatenate(new_pos).reshape(-1, 3), np.concatenate(rejected)
         if len(ids) or len(bad):
             self._sent_points.set(ids, pos)
-            yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad)  # before the solve
+            refound, self._refound = np.concatenate([np.zeros(0, np.int64)] + self._refound), []
+            yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad,
+                               refound_point_ids=refound)  # before the solve
         start = time.perf_counter()
         self.backend.solve()
         yield self._state_update(time.perf_counter() - start, len(messages))
@@ -267,11 +276,22 @@ class LocalMapping:
         old = np.flatnonzero(is_point)
         use = np.concatenate([self._graph_observations(ids, px, old, int(is_new.sum())), np.flatnonzero(is_new)])
         observations = {int(ids[j]): (float(px[j, 0]), float(px[j, 1])) for j in use}
+        # the late observations are of an earlier keyframe: taken in even when this one stays out of the graph
+        self._add_late_observations(msg)
+        refind = self.config.refind.enabled and msg.image is not None
+        if refind and self.config.refind.forward and self._ring.ids() and self._ring.ids()[-1] > self._forward_done:
+            # the map's points in the previous graph keyframe: now, with its late observations in and the points
+            # as the solve after it placed them
+            self._forward_done = self._ring.ids()[-1]
+            self._refind_forward(self._forward_done)
         if self._redundant(msg, ids[old], new_points):
             self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
             return np.zeros(0, np.int64), np.zeros((0, 3)), bad
+        if refind:
+            self._ring.add(kf, msg.image, ids[is_point | is_new], px[is_point | is_new])
+            if new_points:
+                new_points = self._refind_backward(kf, new_points)
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
-        self._add_late_observations(msg)
         merged = {int(b): int(a) for b, a in np.asarray(msg.merged_point_ids, np.int64).reshape(-1, 2).tolist()
                   if b in self._points and a in self._points}
         self.backend.ingest(KeyframeData(kf, msg.frame_index, msg.timestamp_s, pose, observations, merged),
@@ -292,10 +312,18 @@ class LocalMapping:
         kf, ids, px = msg.late_observations
         if int(kf) in self._culled or not self.backend.has_keyframe(int(kf)):
             return
-        obs = {int(i): (float(x), float(y)) for i, (x, y) in zip(np.asarray(ids).tolist(), np.asarray(px).tolist())
-               if int(i) in self._points and int(i) not in self._dead}
-        # the graph's caps as for any keyframe: frozen points up to max_frozen_observations_per_keyframe, the others
-        # only while fewer than max_observations_per_point keyframes see them (a point's clique grows with them)
+        self._ring.add_observations(int(kf), ids, px)  # the re-find does not look for them there again
+        obs = self._capped({int(i): (float(x), float(y)) for i, (x, y) in
+                            zip(np.asarray(ids).tolist(), np.asarray(px).tolist())})
+        if obs:
+            self.backend.add_observations(int(kf), obs)
+
+    def _capped(self, obs: dict[int, tuple[float, float]]) -> dict[int, tuple[float, float]]:
+        """Observations found after their keyframe was taken in (the tracker's late ones, the re-find's) as the graph
+        takes them, with its caps as for any keyframe: of live points, frozen ones up to
+        max_frozen_observations_per_keyframe, the others only while fewer than max_observations_per_point keyframes
+        see them (a point's clique grows with them)."""
+        obs = {i: xy for i, xy in obs.items() if i in self._points and i not in self._dead}
         cfg = self.config
         keys = np.fromiter(obs, dtype=np.int64, count=len(obs))
         frozen = self.backend.is_frozen(keys)
@@ -305,9 +333,63 @@ class LocalMapping:
             keep |= set(keys[~frozen & (seen < cfg.max_observations_per_point)].tolist())
         else:
             keep |= set(keys[~frozen].tolist())
-        obs = {i: xy for i, xy in obs.items() if i in keep}
+        return {i: xy for i, xy in obs.items() if i in keep}
+
+    def _refind_backward(self, kf: int, new_points: dict[int, MapPointData]) -> dict[int, MapPointData]:
+        """The new points of keyframe ``kf``, each with the observations the re-find made of it in the older kept
+        keyframes, looked for from its earliest kept observation (``tracker.refind``; at most
+        ``RefindConfig.max_in_graph`` finds into the graph, the oldest first; every find is counted for the
+        tracker)."""
+        cfg = self.config.refind
+        pids = np.fromiter(new_points, np.int64, len(new_points))
+        X = np.stack([new_points[int(p)].position_world for p in pids])
+        for pid in pids.tolist():  # the candidate's pixels in the keyframes that followed it: its sources
+            for k, xy in new_points[pid].observations.items():
+                self._ring.add_observations(k, [pid], [xy])
+        source, source_px = self._ring.sources(pids)
+        point_l, target_l = [], []
+        for k in self._ring.ids():
+            if k != kf and self.backend.has_keyframe(k):
+                todo = np.flatnonzero((source >= 0) & ~self._ring.observes(k, pids))
+                point_l.append(todo)
+                target_l.append(np.full(len(todo), k, np.int64))
+        if not point_l:
+            return new_points
+        point, target = np.concatenate(point_l), np.concatenate(target_l)
+        rows, px = find_pairs(self._ring, self._poses, self._K, X[point], target, source[point], source_px[point], cfg)
+        finds: dict[int, dict[int, tuple[float, float]]] = {}
+        for r, xy in zip(rows.tolist(), px.tolist()):
+            finds.setdefault(int(pids[point[r]]), {})[int(target[r])] = (float(xy[0]), float(xy[1]))
+        for k in np.unique(target[rows]).tolist():
+            self._ring.add_finds(k, pids[point[rows[target[rows] == k]]])
+        self._refound.append(pids[point[rows]])
+        out = dict(new_points)
+        for pid, found in finds.items():
+            take = dict(sorted(found.items())[:int(cfg.max_in_graph)])
+            out[pid] = replace(new_points[pid], observations={**new_points[pid].observations, **take})
+        return out
+
+    def _refind_forward(self, kf: int) -> None:
+        """The map's points (as the last solve placed them) that keyframe ``kf`` does not observe, looked for in it
+        from their earliest kept observation (``tracker.refind``); the finds are observations of ``kf``, into the
+        graph within its caps (``_capped``)."""
+        ids, X = self._latest_points
+        z = transform_points(self._poses[kf], X)[:, 2]
+        ids, X = ids[z > 0], X[z > 0]  # (cheap, before the per-point checks)
+        alive = ~self._ring.observes(kf, ids) & np.array([i in self._points for i in ids.tolist()], dtype=bool)
+        ids, X = ids[alive], X[alive]
+        source, source_px = self._ring.sources(ids)
+        has = source >= 0
+        ids, X, source, source_px = ids[has], X[has], source[has], source_px[has]
+        rows, px = find_pairs(self._ring, self._poses, self._K, X, np.full(len(ids), kf, np.int64), source, source_px,
+                              self.config.refind)
+        if len(rows) == 0:
+            return
+        self._ring.add_finds(kf, ids[rows])
+        self._refound.append(ids[rows])
+        obs = self._capped({int(i): (float(x), float(y)) for i, (x, y) in zip(ids[rows].tolist(), px.tolist())})
         if obs:
-            self.backend.add_observations(int(kf), obs)
+            self.backend.add_observations(kf, obs)
 
     def _graph_observations(self, ids: np.ndarray, px: np.ndarray, old: np.ndarray, n_new: int) -> np.ndarray:
         """Which existing points this keyframe observes in the graph (indices into ids / px): the points seen by
@@ -450,6 +532,7 @@ class LocalMapping:
     def _state_update(self, solve_time_s: float, merged: int, complete: bool = False) -> MapUpdate:
         state = self.backend.state()
         kf_ids, poses, pt_ids, points = state.keyframe_ids, state.poses, state.point_ids, state.positions
+        self._latest_points = (pt_ids, points)
         self._poses.update(zip(kf_ids.tolist(), poses))
         if self._culled:  # the redundant keyframes follow their references (in id order: a reference comes first)
             culled = sorted(self._culled)

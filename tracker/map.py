@@ -122,6 +122,13 @@ class TrackerMap:
         ids = np.asarray(track_ids, dtype=np.int64).reshape(-1)
         self._keyframes_seen.set(ids, self._keyframes_seen.get(ids) + 1)
 
+    def count_observations(self, point_ids) -> None:
+        """Observations of map points added to keyframes after they were made (the mapper's re-find,
+        ``tracker.refind``): one id per observation, an id repeated once per keyframe."""
+        ids, n = np.unique(np.asarray(point_ids, dtype=np.int64).reshape(-1), return_counts=True)
+        if len(ids):
+            self._keyframes_seen.set(ids, self._keyframes_seen.get(ids) + n)
+
     def observation_stats(self) -> tuple[int, float]:
         """(map points this map has had, live or not; the mean number of keyframes that observed each)."""
         ids = np.flatnonzero(self._was_point.prefix(self._next_id))

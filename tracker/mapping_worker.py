@@ -59,6 +59,12 @@ class MappingSpec:
         """Whether the map is optimised (a GTSAM back end), not only triangulated."""
         return self.config.backend is not BackendKind.NONE
 
+    @property
+    def refinds(self) -> bool:
+        """Whether the mapper re-finds its new points in older keyframes (``tracker.refind``): the tracker then sends
+        each keyframe's image with it."""
+        return self.optimises and self.config.refind.enabled
+
 
 def _short(exc: BaseException) -> str:
     first = (str(exc).strip().splitlines() or [""])[0]
@@ -69,7 +75,7 @@ class SynchronousMapping:
     """The deterministic transport: ``submit`` maps the keyframe at once."""
 
     def __init__(self, spec: MappingSpec) -> None:
-        self.optimises = spec.optimises
+        self.optimises, self.refinds = spec.optimises, spec.refinds
         self._core = spec.build()
         self._updates: list[MapUpdate] = []
         self._failed = False
@@ -147,7 +153,7 @@ class ProcessMapping:
     thread, so it never blocks even while the worker is busy inside GTSAM."""
 
     def __init__(self, spec: MappingSpec, start_timeout_s: float = 120.0, finish_timeout_s: float = 3600.0) -> None:
-        self.optimises = spec.optimises
+        self.optimises, self.refinds = spec.optimises, spec.refinds
         parent, child = socket.socketpair()
         self._process = subprocess.Popen([sys.executable, "-m", "tracker.mapping_worker", str(child.fileno())],
                                          pass_fds=[child.fileno()], stdin=subprocess.DEVNULL)

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slamscale.online_dff import DffReading
+from tracker.refind import KeyframeImage
 
 
 class MapperStatus(enum.Enum):
@@ -42,7 +43,9 @@ class KeyframeMessage:
     hunt_from_keyframe: (3, 4, 4) the hunt frames' cameras (first, reference, last) from this keyframe's camera
     (None when unknown); merged_point_ids (M, 2): (duplicate, kept) map points the tracker found to be one point
     (``tracker.map_search``): it follows the kept id from this keyframe on; late_observations: (keyframe id, point
-    ids (L,), pixels (L, 2)) of map points an earlier keyframe saw that the search found only after it was sent.
+    ids (L,), pixels (L, 2)) of map points an earlier keyframe saw that the search found only after it was sent;
+    image: the keyframe's image, for the mapper's re-find of its new points in older keyframes (``tracker.refind``;
+    None when the mapper does not re-find).
     """
 
     generation: int
@@ -60,6 +63,7 @@ class KeyframeMessage:
     hunt_from_keyframe: np.ndarray | None = None
     merged_point_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
     late_observations: tuple[int, np.ndarray, np.ndarray] | None = None
+    image: KeyframeImage | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -73,7 +77,9 @@ class MapUpdate:
     unit_change: new map units per old (the whole map was rescaled by it: the tracker rescales what it holds
     itself); complete: every pose and point of the map is in this update; is_metric: the scale comes from DFF;
     dff: readings the mapper resolved (USED / REJECTED) in this update; solve_time_s: its optimisation time;
-    n_keyframes_merged: how many queued keyframes this update took in at once.
+    n_keyframes_merged: how many queued keyframes this update took in at once; refound_point_ids: one id per
+    observation the mapper's re-find added to an older keyframe (``tracker.refind``; the tracker counts them as the
+    keyframes' observations of those points).
     """
 
     version: int
@@ -91,6 +97,7 @@ class MapUpdate:
     dff: tuple[DffReading, ...] = ()
     solve_time_s: float = 0.0
     n_keyframes_merged: int = 0
+    refound_point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     graph_keyframes: int = 0
     graph_points: int = 0
     status: MapperStatus = MapperStatus.OK

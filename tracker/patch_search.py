@@ -24,21 +24,26 @@ import numpy as np
 from slamscale.geometry import transform_points
 
 
-def patch_at(image: np.ndarray, px: np.ndarray, size: int) -> np.ndarray:
+def patch_at(image: np.ndarray, px: np.ndarray, size: int, warps: np.ndarray | None = None) -> np.ndarray:
     """(N, size, size) uint8 patches of the (H, W) uint8 image centred at the (N, 2) sub-pixel positions (bilinear;
-    outside the image: the border pixel repeated)."""
+    outside the image: the border pixel repeated). ``warps`` (N, 2, 2): patch pixel offset o samples the image at
+    px + warps[n] o (default: the identity)."""
     px = np.asarray(px, np.float64).reshape(-1, 2)
     if len(px) == 0:
         return np.zeros((0, size, size), np.uint8)
-    o = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
+    o = np.arange(size, dtype=np.float32) - np.float32((size - 1) / 2.0)
+    ox, oy = np.meshgrid(o, o)  # (size, size): x along columns, y along rows
     out = np.empty((len(px), size, size), np.uint8)
     step = max(1, 30000 // size)  # cv2.remap's maps have fewer than 32767 rows
     for a in range(0, len(px), step):
-        p = px[a:a + step]
-        map_x = (p[:, 0, None, None] + o[None, None, :]) * np.ones((1, size, 1))
-        map_y = (p[:, 1, None, None] + o[None, :, None]) * np.ones((1, 1, size))
-        out[a:a + step] = cv2.remap(image, map_x.reshape(-1, size).astype(np.float32),
-                                    map_y.reshape(-1, size).astype(np.float32), cv2.INTER_LINEAR,
+        p = px[a:a + step].astype(np.float32)[:, :, None, None]
+        if warps is None:
+            map_x, map_y = p[:, 0] + ox, p[:, 1] + oy
+        else:
+            w = np.asarray(warps[a:a + step], np.float32)[:, :, :, None, None]
+            map_x = p[:, 0] + w[:, 0, 0] * ox + w[:, 0, 1] * oy
+            map_y = p[:, 1] + w[:, 1, 0] * ox + w[:, 1, 1] * oy
+        out[a:a + step] = cv2.remap(image, map_x.reshape(-1, size), map_y.reshape(-1, size), cv2.INTER_LINEAR,
                                     borderMode=cv2.BORDER_REPLICATE).reshape(len(p), size, size)
     return out
 

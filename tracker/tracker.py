@@ -53,6 +53,7 @@ from tracker.map import TrackerMap
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate
 from tracker.patch_search import affine_warps, search_patches, warp_patches
+from tracker.refind import KeyframeImage
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose
 from tracker.triangulation import TriangulationConfig, parallax_deg
 from tracker.tracks import Tracks
@@ -231,7 +232,8 @@ class Tracker:
         self._mapping = mapping if mapping is not None else _no_optimisation(camera)
         # the search needs a back end: without one, nothing reconciles an old point's drifted position with the
         # view that finds it again (its residual would stay on every later keyframe)
-        self._search_map_points = config.map_search.enabled and getattr(self._mapping, "optimises", True)
+        self._search_map_points = config.map_search.enabled and self._mapping.optimises
+        self._send_images = self._mapping.refinds
         self._K = camera.K
         self.map = TrackerMap(keep_images=config.tracking.relocalisation_keyframes)
         self._index = self._new_index()  # every keyframe of the map
@@ -394,13 +396,14 @@ class Tracker:
             self._mapper_status, self._mapper_reason = u.status, u.reason
             self._mapping.close()
             self._mapping = self._stand_in_mapping()
-            self._search_map_points = False
+            self._search_map_points = self._send_images = False
             return
         for r in u.dff:
             self.dff_records[r.frame_index] = r
         if u.generation != self.map.generation:
             return
         self._n_applied += 1
+        self.map.count_observations(u.refound_point_ids)
         self._graph_size = (u.graph_keyframes, u.graph_points)
         self._max_merged = max(self._max_merged, u.n_keyframes_merged)
         if u.n_keyframes_merged:
@@ -517,12 +520,12 @@ class Tracker:
         self.map.set_keyframe_points(kf1, ids, self._tracks.px)
         self._index.add(kf0, ref_img, ids, self._tracks.origin_px)
         self._index.add(kf1, img, ids, self._tracks.px)
-        self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, ref_px)
+        self._send(kf0, ref_index, ref_ts, -1, np.eye(4), ids, ref_px, image=self._keyframe_image(ref_img))
         self._add_candidates(img)
         self.map.count_keyframe_observations(ids)  # kf0
         self.map.count_keyframe_observations(self._tracks.track_id)
         self._send(kf1, self._frame_index, ts, kf0, res.cam2_from_cam1, self._tracks.track_id, self._geometric_px(),
-                   new_points=(ids.copy(), points.copy()))
+                   new_points=(ids.copy(), points.copy()), image=self._keyframe_image(img))
         self._set_reference(kf1, ts)
         self._last_pose = self.map.pose(kf1)
         self._velocity = None
@@ -682,7 +685,7 @@ class Tracker:
                 reading = None
         rel = pose @ invert_rigid(self.map.pose(ref))
         self._send(kf, self._frame_index, ts, ref, rel, self._tracks.track_id, self._geometric_px(), dff=reading,
-                   hunt_from_keyframe=hunt, merged=merged, late=late)
+                   hunt_from_keyframe=hunt, merged=merged, late=late, image=self._keyframe_image(img))
         self._set_reference(kf, ts)
         self._last_pose = self.map.pose(kf)  # this frame is the keyframe (its pose may just have been optimised)
 
@@ -719,13 +722,14 @@ class Tracker:
     def _send(self, kf: int, frame_index: int, ts: float, ref: int, cam_from_reference: np.ndarray,
               track_ids: np.ndarray, points_px: np.ndarray, new_points=None, dff: DffReading | None = None,
               hunt_from_keyframe: np.ndarray | None = None, merged: np.ndarray | None = None,
-              late: tuple[int, np.ndarray, np.ndarray] | None = None) -> None:
+              late: tuple[int, np.ndarray, np.ndarray] | None = None, image: KeyframeImage | None = None) -> None:
         culled = np.concatenate(self._culled) if self._culled else np.zeros(0, np.int64)
         self._culled = []
         msg = KeyframeMessage(self.map.generation, kf, frame_index, ts, ref, np.asarray(cam_from_reference).copy(),
                               self._version, np.asarray(track_ids, np.int64).copy(),
                               np.asarray(points_px, np.float64).copy(), new_points, culled, dff, hunt_from_keyframe,
-                              np.zeros((0, 2), np.int64) if merged is None else np.asarray(merged, np.int64), late)
+                              np.zeros((0, 2), np.int64) if merged is None else np.asarray(merged, np.int64), late,
+                              image)
         self._sent_keyframes.append(kf)
         self._n_sent += 1
         self._mapping.submit(msg)
@@ -742,6 +746,15 @@ class Tracker:
         v = self._tracks.velocity_px_s if velocity_px_s is None else velocity_px_s
         dt_row = (px[:, 1:2] - self.camera.cy_px) / self.camera.height_px * readout
         return px - v * dt_row
+
+    def _keyframe_image(self, img) -> KeyframeImage | None:
+        """The keyframe's image for the mapper's re-find (``tracker.refind``), with its readout and the tracks' median
+        velocity (which relate its raw pixels to the geometric ones of the message); None when the mapper does not
+        re-find."""
+        if not self._send_images:
+            return None
+        return KeyframeImage(np.array(img, np.uint8, copy=True), float(self.config.rolling_shutter_readout_s),
+                             self._median_velocity())
 
     def _median_velocity(self) -> np.ndarray:
         """The tracks' median image velocity (px/s): a new track's until its first KLT step measures its own."""
