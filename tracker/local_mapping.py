@@ -46,6 +46,7 @@ from slamscale.lens import ThinLens
 from slamscale.online_dff import DffReading, DffReadingStatus, attach_reading
 from tracker.id_arrays import IdArray
 from tracker.interfaces import KeyframeData, MapPointData
+from tracker.matching import one_to_one, pairs_within
 from tracker.mapping import (BatchMapper, BatchMapperConfig, IncrementalMapper, IncrementalMapperConfig,
                              NoOptimisationMapper, MapperConfig)
 from tracker.messages import KeyframeMessage, MapUpdate, empty_ids
@@ -172,6 +173,8 @@ class LocalMapping:
         self._refound: list[np.ndarray] = []  # one point id per re-found observation, for the next update
         self._latest_points = (np.zeros(0, np.int64), np.zeros((0, 3)))  # the last solve's points
         self._forward_done = -1  # the last keyframe the map's points were looked for in
+        self._alias: dict[int, int] = {}  # relabelled candidate track -> the map point it is
+        self._relabelled: list[tuple[int, int]] = []  # (candidate, point) for the next update
 
     @property
     def version(self) -> int:
@@ -219,11 +222,12 @@ class LocalMapping:
             new_pos.append(pos)
             rejected.append(bad)
         ids, pos, bad = np.concatenate(new_ids), np.concatenate(new_pos).reshape(-1, 3), np.concatenate(rejected)
-        if len(ids) or len(bad):
+        refound, self._refound = np.concatenate([np.zeros(0, np.int64)] + self._refound), []
+        relabelled, self._relabelled = np.asarray(self._relabelled, np.int64).reshape(-1, 2), []
+        if len(ids) or len(bad) or len(refound) or len(relabelled):
             self._sent_points.set(ids, pos)
-            refound, self._refound = np.concatenate([np.zeros(0, np.int64)] + self._refound), []
-            yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad,
-                               refound_point_ids=refound)  # before the solve
+            yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad, refound_point_ids=refound,
+                               relabelled_track_ids=relabelled)  # before the solve
         start = time.perf_counter()
         self.backend.solve()
         yield self._state_update(time.perf_counter() - start, len(messages))
@@ -249,8 +253,16 @@ class LocalMapping:
         self._poses[kf] = pose
         self._last_keyframe = kf
         self._dead.update(int(i) for i in msg.culled_point_ids)
-        ids = np.asarray(msg.track_ids, dtype=np.int64)
-        px = np.asarray(msg.points_px, dtype=np.float64).reshape(-1, 2)
+        # the late observations are of an earlier keyframe: taken in even when this one stays out of the graph
+        self._add_late_observations(msg)
+        refind = self.config.refind.enabled and msg.image is not None
+        if refind and self.config.refind.forward and self._ring.ids() and self._ring.ids()[-1] > self._forward_done:
+            # the map's points in the previous graph keyframe: now, with its late observations in and the points
+            # as the solve after it placed them (a candidate found to be an old point is relabelled: below)
+            self._forward_done = self._ring.ids()[-1]
+            self._refind_forward(self._forward_done)
+        ids, px = self._aliased(np.asarray(msg.track_ids, dtype=np.int64),
+                                np.asarray(msg.points_px, dtype=np.float64).reshape(-1, 2))
         alive = np.array([i not in self._dead for i in ids.tolist()], dtype=bool)
         ids, px = ids[alive], px[alive]
         is_point = np.array([i in self._points for i in ids.tolist()], dtype=bool)
@@ -276,14 +288,6 @@ class LocalMapping:
         old = np.flatnonzero(is_point)
         use = np.concatenate([self._graph_observations(ids, px, old, int(is_new.sum())), np.flatnonzero(is_new)])
         observations = {int(ids[j]): (float(px[j, 0]), float(px[j, 1])) for j in use}
-        # the late observations are of an earlier keyframe: taken in even when this one stays out of the graph
-        self._add_late_observations(msg)
-        refind = self.config.refind.enabled and msg.image is not None
-        if refind and self.config.refind.forward and self._ring.ids() and self._ring.ids()[-1] > self._forward_done:
-            # the map's points in the previous graph keyframe: now, with its late observations in and the points
-            # as the solve after it placed them
-            self._forward_done = self._ring.ids()[-1]
-            self._refind_forward(self._forward_done)
         if self._redundant(msg, ids[old], new_points):
             self._culled[kf] = (msg.reference_keyframe_id, pose @ invert_rigid(self._poses[msg.reference_keyframe_id]))
             return np.zeros(0, np.int64), np.zeros((0, 3)), bad
@@ -312,6 +316,7 @@ class LocalMapping:
         kf, ids, px = msg.late_observations
         if int(kf) in self._culled or not self.backend.has_keyframe(int(kf)):
             return
+        ids, px = self._aliased(np.asarray(ids, np.int64), np.asarray(px, np.float64).reshape(-1, 2))
         self._ring.add_observations(int(kf), ids, px)  # the re-find does not look for them there again
         obs = self._capped({int(i): (float(x), float(y)) for i, (x, y) in
                             zip(np.asarray(ids).tolist(), np.asarray(px).tolist())})
@@ -390,6 +395,57 @@ class LocalMapping:
         obs = self._capped({int(i): (float(x), float(y)) for i, (x, y) in zip(ids[rows].tolist(), px.tolist())})
         if obs:
             self.backend.add_observations(kf, obs)
+        self._relabel_candidates(kf, ids[rows], X[rows], px)
+
+    def _relabel_candidates(self, kf: int, point_ids: np.ndarray, points_world: np.ndarray,
+                            found_px: np.ndarray) -> None:
+        """A candidate track of keyframe ``kf`` within ``RefindConfig.relabel_px`` of where the re-find found an old
+        point there (the nearest, one to one) is that point, detected again: if every pixel of its track reprojects
+        within ``relabel_reprojection_px`` of the point, its pixels become the point's observations, the tracker is
+        told to follow it as the point (``MapUpdate.relabelled_track_ids``), and the mapper reads its id as the
+        point's from then on (``_aliased``): the point gains views, and is not made a second time."""
+        cfg = self.config.refind
+        cands = [(c, obs[-1][1:]) for c, obs in self._candidates.items() if obs and obs[-1][0] == kf]
+        if not cands or len(point_ids) == 0:
+            return
+        cand_ids = np.array([c for c, _ in cands], np.int64)
+        cand_px = np.array([xy for _, xy in cands], np.float64)
+        a, b = pairs_within(found_px, cand_px, float(cfg.relabel_px))
+        order = np.argsort(np.hypot(*(found_px[a] - cand_px[b]).T), kind="stable")
+        rows, cols = one_to_one(a[order].tolist(), b[order].tolist())
+        for r, c in zip(rows.tolist(), cols.tolist()):
+            cid, pid = int(cand_ids[c]), int(point_ids[r])
+            track = [(k, x, y) for k, x, y in self._candidates[cid] if k in self._poses and k not in self._culled]
+            uv = np.array([self._project(k, points_world[r]) for k, _, _ in track])
+            if len(track) == 0 or np.max(np.hypot(*(uv - np.array([(x, y) for _, x, y in track])).T)) > \
+                    float(cfg.relabel_reprojection_px):
+                continue
+            del self._candidates[cid]
+            self._alias[cid] = pid
+            self._relabelled.append((cid, pid))
+            for k, x, y in track:
+                if self._ring.observes(k, [pid])[0] and k != kf:
+                    continue
+                self._ring.add_observations(k, [pid], [(x, y)])
+                if k != kf:  # in kf, the find is the point's observation already
+                    self._refound.append(np.array([pid], np.int64))
+                    obs = self._capped({pid: (float(x), float(y))})
+                    if obs and self.backend.has_keyframe(k):
+                        self.backend.add_observations(k, obs)
+
+    def _project(self, kf: int, X: np.ndarray) -> np.ndarray:
+        pc = transform_points(self._poses[kf], X)[0]
+        return (self._K @ pc)[:2] / pc[2]
+
+    def _aliased(self, ids: np.ndarray, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Track ids as the mapper reads them (a relabelled candidate's id is its point's), one pixel per id (the
+        first: a point the tracker follows itself and as the relabelled candidate keeps the tracker's own)."""
+        if not self._alias:
+            return ids, px
+        ids = np.array([self._alias.get(i, i) for i in ids.tolist()], np.int64)
+        _, first = np.unique(ids, return_index=True)
+        keep = np.sort(first)
+        return ids[keep], px[keep]
 
     def _graph_observations(self, ids: np.ndarray, px: np.ndarray, old: np.ndarray, n_new: int) -> np.ndarray:
         """Which existing points this keyframe observes in the graph (indices into ids / px): the points seen by

@@ -56,7 +56,9 @@ class RefindConfig:
     border_px: the projection's distance from the image border at least;
     max_in_graph: backward finds of a new point that go into the factor graph (the oldest first: they tie the point
     to the oldest part of the active map; a point's clique in the Bayes tree grows with the square of the keyframes
-    that observe it); forward finds go in as the tracker's observations do
+    that observe it); relabel_px / relabel_reprojection_px: a candidate track this close to a forward find, whose
+    every pixel reprojects this close to the point, is the point (``LocalMapping._relabel_candidates``); forward
+    finds go in as the tracker's observations do
     (``LocalMappingConfig.max_observations_per_point``). Finds beyond these are counted as observations (as the
     tracker's beyond the cap are), not optimised."""
 
@@ -74,6 +76,8 @@ class RefindConfig:
     max_depth_ratio: float = 2.0
     border_px: float = 16.0
     max_in_graph: int = 2
+    relabel_px: float = 1.5
+    relabel_reprojection_px: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ("keyframes", "tile_px", "window_px", "max_level", "patch_px", "max_in_graph"):
@@ -82,7 +86,7 @@ class RefindConfig:
                 raise InvalidInputError(f"RefindConfig.{name} must be an integer >= 0, got {v!r}")
         if self.keyframes < 1:
             raise InvalidInputError(f"RefindConfig.keyframes must be >= 1, got {self.keyframes!r}")
-        for name in ("radius_px", "border_px", "max_back_px"):
+        for name in ("radius_px", "border_px", "max_back_px", "relabel_px", "relabel_reprojection_px"):
             if not float(getattr(self, name)) > 0:
                 raise InvalidInputError(f"RefindConfig.{name} must be > 0, got {getattr(self, name)!r}")
         if self.window_px < 3 or self.patch_px < 3 or self.tile_px < max(self.window_px, self.patch_px) + 2 * float(

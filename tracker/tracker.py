@@ -433,11 +433,33 @@ class Tracker:
         self.map.kill(u.removed_point_ids)
         self.map.kill(u.rejected_track_ids)
         self.map.set_points(u.point_ids, u.points_world)
+        self._relabel(u.relabelled_track_ids)
         self._recount_reference()
         if rel is not None:
             self._last_pose = orthonormalised(rel @ self.map.pose(self._kf_id))
         self._version = u.version
         self.is_metric = u.is_metric
+
+    def _relabel(self, pairs: np.ndarray) -> None:
+        """(candidate track, map point) pairs the mapper's re-find found to be one point (``tracker.refind``): the
+        candidate's track follows the point from now on (PnP uses it); where the point is tracked already, or is no
+        live point here, the candidate's track is dropped."""
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        if len(pairs) == 0:
+            return
+        ids = self._tracks.track_id.copy()
+        tracked = set(ids.tolist())
+        row = {int(i): r for r, i in enumerate(ids.tolist())}
+        for c, p in pairs.tolist():
+            if c not in row:
+                continue
+            if p in tracked or not self.map.is_point([p])[0]:
+                ids[row[c]] = -1
+            else:
+                ids[row[c]] = p
+                tracked.add(p)
+        self._tracks = replace(self._tracks, track_id=ids).select(ids >= 0)
+        self.map.kill(pairs[:, 0])
 
     # ---- input --------------------------------------------------------------------------------------------------
     def _check_input(self, image, timestamp_s) -> tuple[np.ndarray | None, FrameStatus, str]:
