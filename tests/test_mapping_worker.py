@@ -247,3 +247,23 @@ def test_a_keyframe_is_tied_to_points_other_keyframes_fix(seen_by_fresh, full_ta
     take = mapping._graph_observations(np.arange(300), px, np.arange(300), 0)
     assert np.sum(take < 150) == 150
     assert np.sum(take >= 150) == full_taken
+
+
+def test_late_observations_are_taken_in_when_the_keyframe_carrying_them_is_redundant(monkeypatch):
+    """Late observations are of an earlier keyframe: a redundant keyframe (kept out of the graph) that carries them
+    still delivers them (they were dropped with it before)."""
+    messages, session = _messages(8)
+    mapping = LocalMapping(session.camera, LocalMappingConfig(max_observations_per_point=0))  # no cap on views
+    for m in messages[:5]:
+        list(mapping.process([m]))
+    kf = 5
+    ids = messages[kf].track_ids
+    pid = next(int(i) for i in ids.tolist() if mapping.backend.has_point(int(i)))
+    keep = ids != pid  # keyframe 5 does not track it: the search finds it there later
+    list(mapping.process([replace(messages[kf], track_ids=ids[keep], points_px=messages[kf].points_px[keep])]))
+    before = int(mapping.backend.observation_counts([pid])[0])
+    px = messages[kf].points_px[~keep]
+    monkeypatch.setattr(LocalMapping, "_redundant", lambda self, *a: True)
+    list(mapping.process([replace(messages[6], late_observations=(kf, np.array([pid]), px))]))
+    assert 6 in mapping._culled  # the carrier itself stayed out of the graph
+    assert int(mapping.backend.observation_counts([pid])[0]) == before + 1

@@ -7,12 +7,12 @@ import cv2
 import numpy as np
 import pytest
 
-from benchmarks.map_search_accuracy import lifted, true_world_from_cam
+from benchmarks import refind_accuracy
 from slamscale.errors import InvalidInputError
 from slamscale.geometry import invert_rigid
 from slamscale.sequences import read_session
 from slamscale.session_sim import simulate_session
-from tracker.local_mapping import BackendKind, LocalMapping, LocalMappingConfig
+from tracker.local_mapping import BackendKind, LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, ProcessMapping, SynchronousMapping
 from tracker.refind import KeyframeImage, KeyframeRing, RefindConfig, find_pairs, track_tiles
 from tracker.tracker import Tracker, TrackerConfig
@@ -183,54 +183,57 @@ def orbit(tmp_path_factory):
     return read_session(out)
 
 
-def _run(orbit, refind: bool, parallel: bool = False):
-    """The tracker over the orbit with iSAM2; the mapper's re-find on or off. Returns (tracker, the finds:
-    [(target keyframe, source keyframe, source pixel, found pixel)], keyframe id -> frame index)."""
+def _run(orbit, refind: bool, parallel: bool = False) -> Tracker:
+    """The tracker over the orbit with iSAM2, the mapper's re-find on or off."""
     camera = orbit.camera.without_distortion()
-    config = LocalMappingConfig(refind=RefindConfig(enabled=refind))
-    finds, frames = [], {}
-    original = LocalMapping._ingest
-
-    def ingest(self, msg):
-        frames[int(msg.keyframe_id)] = int(msg.frame_index)
-        return original(self, msg)
-
-    import tracker.local_mapping as local_mapping
-    original_find = local_mapping.find_pairs
-
-    def find(ring, poses, K_, X, target, source, source_px, cfg):
-        rows, px = original_find(ring, poses, K_, X, target, source, source_px, cfg)
-        finds.extend(zip(np.asarray(target)[rows].tolist(), np.asarray(source)[rows].tolist(),
-                         np.asarray(source_px)[rows], px))
-        return rows, px
-
-    spec = MappingSpec(camera, config)
-    with pytest.MonkeyPatch.context() as patch:
-        if not parallel:
-            patch.setattr(LocalMapping, "_ingest", ingest)
-            patch.setattr(local_mapping, "find_pairs", find)
-        tracker = Tracker(camera, TrackerConfig(), ProcessMapping(spec) if parallel else SynchronousMapping(spec))
-        for i in range(len(orbit)):
-            tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
-        tracker.finish()
-        tracker.close()
-    return tracker, finds, frames
+    spec = MappingSpec(camera, LocalMappingConfig(refind=RefindConfig(enabled=refind)))
+    tracker = Tracker(camera, TrackerConfig(), ProcessMapping(spec) if parallel else SynchronousMapping(spec))
+    for i in range(len(orbit)):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    tracker.finish()
+    tracker.close()
+    return tracker
 
 
 @pytest.fixture(scope="module")
 def runs(orbit):
-    return _run(orbit, False), _run(orbit, True)
+    """Without the re-find, and with it (``benchmarks.refind_accuracy.run``: its finds recorded)."""
+    return _run(orbit, False), refind_accuracy.run(orbit)
 
 
 def test_the_mapper_refinds_points_in_its_keyframes(runs):
     """On a 5 s rendered orbit (iSAM2): with the re-find each map point is observed by more keyframes. (The points
     made: 1015 without, 1101 with; on the rendered 60 s sessions fewer: ``benchmarks.map_search``.)"""
-    (off, _, _), (on, finds, _) = runs
-    a, b = off.mapping_stats, on.mapping_stats
-    assert len(finds) > 500
+    off, on = runs
+    a, b = off.mapping_stats, on["stats"]
+    assert len(on["finds"]) > 500
     # measured: 6.25 -> 11.09 views per point
     assert b.observations_per_point > 1.3 * a.observations_per_point, (a.observations_per_point,
                                                                        b.observations_per_point)
+
+
+def test_the_refound_points_are_where_they_really_are(orbit, runs):
+    """Each find against the point's true pixel (``benchmarks.refind_accuracy``: its source pixel, or its first
+    observation, lifted by the rendered depth and moved by the true poses); the tracker's own observations measured
+    against the first observation are the control."""
+    errors = refind_accuracy._errors(orbit, runs[1])
+    source = np.concatenate([errors["forward_vs_source"], errors["backward_vs_source"]])
+    # measured: forward 1480 finds, median 0.40 px, 96.0 % within 1.5 px; backward 3932, 0.28 px, 98.7 %; against
+    # the first observation 0.41 / 0.28 px, the tracker's own observations 0.56 px
+    assert len(source) > 400 and np.median(source) < 0.4 and np.mean(source <= 1.5) > 0.9, \
+        np.percentile(source, [50, 90, 99])
+    for where in ("forward", "backward"):  # no worse than the tracker's own tracks, where the point is
+        e = errors[f"{where}_vs_first"]
+        assert len(e) > 100 and np.median(e) < np.median(errors["tracker_vs_first"]) + 0.2, \
+            (where, np.median(e), np.median(errors["tracker_vs_first"]))
+
+
+def test_the_refind_runs_in_the_mapping_worker(orbit, runs):
+    """In parallel mode the keyframes' images go to the worker process with their messages."""
+    off, _ = runs
+    parallel = _run(orbit, True, parallel=True)
+    # measured: 11.62 views per point (6.25 without the re-find)
+    assert parallel.mapping_stats.observations_per_point > 1.3 * off.mapping_stats.observations_per_point
 
 
 def test_a_candidate_found_to_be_an_old_point_is_followed_as_that_point(orbit):
@@ -258,32 +261,6 @@ def test_a_candidate_found_to_be_an_old_point_is_followed_as_that_point(orbit):
     assert not tracker.map.was_point(c).any()
     assert tracker.map.was_point(p).all()
     assert np.mean(following[tracked]) > 0.9  # the tracked candidates are followed as their points
-
-
-def test_the_refound_points_are_where_they_really_are(orbit, runs):
-    """Each find against the point's true pixel in its keyframe (its source pixel lifted by the rendered depth and
-    moved by the true poses, ``benchmarks.map_search_accuracy``)."""
-    _, (_, finds, frames) = runs
-    world_from_cam = true_world_from_cam(orbit)
-    err = []
-    for target, source, source_px, px in finds:
-        fs, ft = frames[source], frames[target]
-        X = lifted(orbit.depth_m(fs), world_from_cam[fs], orbit.camera.K, source_px)
-        if X is None:
-            continue
-        pc = invert_rigid(world_from_cam[ft]) @ np.append(X, 1.0)
-        err.append(np.hypot(*((orbit.camera.K @ pc[:3])[:2] / pc[2] - px)))
-    err = np.array(err)
-    # measured: median 0.29 px, 98.1 % within 1.5 px, 99 % within 1.9 px
-    assert len(err) > 400 and np.median(err) < 0.4 and np.mean(err <= 1.5) > 0.9, np.percentile(err, [50, 90, 99])
-
-
-def test_the_refind_runs_in_the_mapping_worker(orbit, runs):
-    """In parallel mode the keyframes' images go to the worker process with their messages."""
-    (off, _, _), _ = runs
-    parallel, _, _ = _run(orbit, True, parallel=True)
-    # measured: 11.62 views per point (6.25 without the re-find)
-    assert parallel.mapping_stats.observations_per_point > 1.3 * off.mapping_stats.observations_per_point
 
 
 def test_no_image_is_sent_when_the_mapper_does_not_refind(orbit):

@@ -12,7 +12,10 @@ Per batch of queued keyframes (``LocalMapping.process``):
 3. the DFF readings tied to the keyframe are attached (``slamscale.online_dff.attach_reading``: motion correction,
    the points on the focused plane) and go to the back end with its observations (at most
    ``max_observations_per_keyframe``, spread over the image);
-4. an update with the new points goes out at once (the tracker needs them to keep tracking), then the back end
+4. with ``LocalMappingConfig.refind`` (``tracker.refind``, PTAM's re-finding in the mapping thread): the new
+   points are looked for in the older kept keyframes, and the map's points in the previous keyframe (a candidate
+   track found to be an old point is relabelled as it, and the tracker told); the finds are observations;
+5. an update with the new points goes out at once (the tracker needs them to keep tracking), then the back end
    optimises (iSAM2 or LM) and an update with what moved follows.
 
 A graph that stays small: a keyframe is *redundant* (ORB-SLAM's local-mapping criterion, applied when the keyframe
@@ -361,7 +364,7 @@ class LocalMapping:
         if not point_l:
             return new_points
         point, target = np.concatenate(point_l), np.concatenate(target_l)
-        rows, px = find_pairs(self._ring, self._poses, self._K, X[point], target, source[point], source_px[point], cfg)
+        rows, px = self._find(pids[point], X[point], target, source[point], source_px[point])
         finds: dict[int, dict[int, tuple[float, float]]] = {}
         for r, xy in zip(rows.tolist(), px.tolist()):
             finds.setdefault(int(pids[point[r]]), {})[int(target[r])] = (float(xy[0]), float(xy[1]))
@@ -386,8 +389,7 @@ class LocalMapping:
         source, source_px = self._ring.sources(ids)
         has = source >= 0
         ids, X, source, source_px = ids[has], X[has], source[has], source_px[has]
-        rows, px = find_pairs(self._ring, self._poses, self._K, X, np.full(len(ids), kf, np.int64), source, source_px,
-                              self.config.refind)
+        rows, px = self._find(ids, X, np.full(len(ids), kf, np.int64), source, source_px)
         if len(rows) == 0:
             return
         self._ring.add_finds(kf, ids[rows])
@@ -396,6 +398,12 @@ class LocalMapping:
         if obs:
             self.backend.add_observations(kf, obs)
         self._relabel_candidates(kf, ids[rows], X[rows], px)
+
+    def _find(self, point_ids: np.ndarray, points_world: np.ndarray, target: np.ndarray, source: np.ndarray,
+              source_px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``tracker.refind.find_pairs`` on the kept keyframes (the points' ids: what a benchmark records)."""
+        return find_pairs(self._ring, self._poses, self._K, points_world, target, source, source_px,
+                          self.config.refind)
 
     def _relabel_candidates(self, kf: int, point_ids: np.ndarray, points_world: np.ndarray,
                             found_px: np.ndarray) -> None:
