@@ -4,14 +4,15 @@
     python -m benchmarks.map_visibility [--session DIR] [--frames N] [--out ...]
 
 The tracker (iSAM2, deterministic, one DFF reading) runs over the session without the map search, with ORB and with
-warped patches (``benchmarks.map_search_accuracy.PATCH``); its keyframe messages say which points each keyframe
-observes (late observations of the search's trace back included). A point's true position: its pixel in the first
+warped patches (``benchmarks.map_search_accuracy.PATCH``), and without the search but with the mapper's re-find
+(``tracker.refind``); its keyframe messages say which points each keyframe observes (late observations of the
+search's trace back included; the re-find's finds, and the pixels of the candidates it relabelled, added). A point's true position: its pixel in the first
 keyframe that observes it, lifted by that frame's rendered depth with the true pose (points on a depth edge are left
 out). A keyframe can see it when, with its true pose, the point projects at least ``BORDER_PX`` inside the image, in
 front of the camera, and the rendered depth there is within 2 % of the point's (not occluded); "within the gates"
 adds the map search's own limits: at most 60 degrees between the two viewing rays, depth ratio at most 2; "from its
 first observation on" counts only the keyframes from the one that first observes it (the search does not add
-observations to older keyframes; PTAM's mapper does). The
+observations to older keyframes; PTAM's mapper, and the re-find, do). The
 control: the share of observations whose keyframe the test says can see the point (should be ~1). Writes
 benchmarks/results/map_visibility.json.
 """
@@ -29,8 +30,9 @@ from benchmarks.long_session import DEFAULT_SESSIONS, machine
 from benchmarks.map_search_accuracy import PATCH, lifted, true_world_from_cam
 from slamscale.io_utils import write_json_atomic
 from slamscale.sequences import read_session
-from tracker.local_mapping import LocalMappingConfig
+from tracker.local_mapping import LocalMapping, LocalMappingConfig
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
+from tracker.refind import RefindConfig
 from tracker.tracker import Tracker, TrackerConfig
 
 OUT = Path(__file__).resolve().parent / "results" / "map_visibility.json"
@@ -40,11 +42,37 @@ MAX_VIEW_ANGLE_DEG = 60.0
 MAX_DEPTH_RATIO = 2.0
 
 
-def keyframe_observations(seq, search: dict | None, max_frames: int | None = None) -> tuple[dict, set]:
+def keyframe_observations(seq, search: dict | None, max_frames: int | None = None,
+                          refind: bool = False) -> tuple[dict, set]:
     """({keyframe id: (frame index, point ids (N,), pixels (N, 2))}, the ids that became map points) of the tracker
-    over ``seq`` with the map search off (``search`` None) or on with ``MapSearchConfig`` fields ``search``."""
+    over ``seq`` with the map search off (``search`` None) or on with ``MapSearchConfig`` fields ``search``; with
+    ``refind``, the mapper's re-find on (``tracker.refind``), its finds and the pixels of the candidates it relabelled
+    as old points added to the keyframes' observations."""
     observed: dict[int, list] = {}
     send = Tracker._send
+    find, relabel = LocalMapping._find, LocalMapping._relabel_candidates
+
+    def add(kf, ids, px):
+        if kf in observed and len(ids):
+            entry = observed[kf]
+            new = ~np.isin(ids, entry[1])
+            entry[1] = np.concatenate([entry[1], np.asarray(ids, np.int64)[new]])
+            entry[2] = np.vstack([entry[2], np.asarray(px, float).reshape(-1, 2)[new]])
+
+    def found(self, ids, X, target, source, source_px):
+        rows, px = find(self, ids, X, target, source, source_px)
+        for k in np.unique(np.asarray(target)[rows]).tolist():
+            sel = np.asarray(target)[rows] == k
+            add(k, np.asarray(ids)[rows][sel], px[sel])
+        return rows, px
+
+    def relabelled(self, kf, *args):
+        before = {c: list(obs) for c, obs in self._candidates.items()}
+        relabel(self, kf, *args)
+        for c, obs in before.items():
+            if c not in self._candidates and c in self._alias:
+                for k, x, y in obs:
+                    add(k, np.array([self._alias[c]]), np.array([[x, y]]))
 
     def sent(self, kf, frame_index, ts, ref, rel, track_ids, points_px, *args, late=None, **kwargs):
         observed[kf] = [frame_index, np.asarray(track_ids, np.int64).copy(), np.asarray(points_px, float).copy()]
@@ -58,8 +86,10 @@ def keyframe_observations(seq, search: dict | None, max_frames: int | None = Non
     if search is not None:
         config = replace(config, map_search=replace(config.map_search, enabled=True, **search))
     camera = seq.camera.without_distortion()
-    with mock.patch.object(Tracker, "_send", sent):
-        tracker = Tracker(camera, config, SynchronousMapping(MappingSpec(camera, LocalMappingConfig())))
+    mapping = LocalMappingConfig(refind=RefindConfig(enabled=refind))
+    with mock.patch.object(Tracker, "_send", sent), mock.patch.object(LocalMapping, "_find", found), \
+            mock.patch.object(LocalMapping, "_relabel_candidates", relabelled):
+        tracker = Tracker(camera, config, SynchronousMapping(MappingSpec(camera, mapping)))
         for i in range(len(seq) if max_frames is None else min(len(seq), max_frames)):
             tracker.process(seq.image(i), float(seq.timestamps_s[i]))
         tracker.finish()
@@ -148,8 +178,9 @@ def main(argv=None) -> dict:
     result = {"benchmark": "map_visibility", "machine": machine(), "session": args.session.name,
               "frames": args.frames, "border_px": BORDER_PX, "depth_tolerance": DEPTH_TOLERANCE,
               "max_view_angle_deg": MAX_VIEW_ANGLE_DEG, "max_depth_ratio": MAX_DEPTH_RATIO, "runs": {}}
-    for name, search in (("off", None), ("orb", {}), ("patch", PATCH)):
-        r = visibility(seq, *keyframe_observations(seq, search, args.frames))
+    for name, search, refind in (("off", None, False), ("orb", {}, False), ("patch", PATCH, False),
+                                 ("refind", None, True)):
+        r = visibility(seq, *keyframe_observations(seq, search, args.frames, refind))
         result["runs"][name] = r
         print(f"{name:5s} {r['keyframes']} keyframes, {r['map_points']} points: observed in "
               f"{r['observed_per_point']:.2f} keyframes, could be seen in {r['can_see_per_point']:.2f} "
