@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import replace
+from dataclasses import asdict
 from pathlib import Path
 from unittest import mock
 
@@ -151,8 +151,7 @@ def main(argv=None) -> dict:
     stats = recorded["stats"]
     keyframes = len(recorded["frames"])
     result = {"benchmark": "refind_accuracy", "machine": machine(), "session": args.session.name,
-              "frames": args.frames, "config": {k: (v if not isinstance(v, bool) else bool(v)) for k, v in
-                                                vars(RefindConfig(enabled=True)).items()},
+              "frames": args.frames, "config": asdict(RefindConfig(enabled=True)),
               "keyframes": keyframes, "finds": len(recorded["finds"]), "points_made": stats.points_made,
               "observations_per_point": stats.observations_per_point, "wall_s": recorded["wall_s"],
               "refind_s": recorded["refind_s"], "refind_ms_per_keyframe": 1000 * recorded["refind_s"] / max(keyframes, 1),

@@ -35,6 +35,7 @@ def test_presets_say_what_they_change():
     assert to_mapping(load_preset(pipeline, "pipeline", "af-lock"))["dff"]["method"] == "af-lock"
     assert load_preset(pipeline, "pipeline", "tum-n900").synthetic_focus.enabled
     assert load_preset(pipeline, "pipeline", "tum-kinect").tracker.rolling_shutter_readout_s == 0.025
+    assert load_preset(pipeline, "pipeline", "refind").mapping.refind.enabled
     study = config_class("study")
     assert study.full() == study() and study.quick().n_phones == 2
 

@@ -82,8 +82,9 @@ class LocalMappingConfig:
     keyframe sees again that go into the graph, held where the frozen map put them (0: a frozen point takes no new
     observation), before the other points; motion_tolerance: a pose or point moved by less than this
     fraction of the scene depth is not sent again; unit_change_tolerance: a relative scale change of the map below
-    this is not a change of unit; refind: the re-find of each new point in the older keyframes (``tracker.refind``,
-    PTAM's ReFindNewlyMade; the tracker then sends each keyframe's image)."""
+    this is not a change of unit; refind: the mapper's re-find of its points in its kept keyframes (``tracker.refind``:
+    new points in the older keyframes, the map's points in each new one, candidates found to be old points
+    relabelled; the tracker then sends each keyframe's image)."""
 
     backend: BackendKind = BackendKind.INCREMENTAL
     incremental: IncrementalMapperConfig = field(default_factory=lambda: IncrementalMapperConfig(
@@ -424,9 +425,10 @@ class LocalMapping:
         for r, c in zip(rows.tolist(), cols.tolist()):
             cid, pid = int(cand_ids[c]), int(point_ids[r])
             track = [(k, x, y) for k, x, y in self._candidates[cid] if k in self._poses and k not in self._culled]
+            if not track:
+                continue
             uv = np.array([self._project(k, points_world[r]) for k, _, _ in track])
-            if len(track) == 0 or np.max(np.hypot(*(uv - np.array([(x, y) for _, x, y in track])).T)) > \
-                    float(cfg.relabel_reprojection_px):
+            if np.max(np.hypot(*(uv - np.array([(x, y) for _, x, y in track])).T)) > float(cfg.relabel_reprojection_px):
                 continue
             del self._candidates[cid]
             self._alias[cid] = pid

@@ -61,7 +61,7 @@ class MappingSpec:
 
     @property
     def refinds(self) -> bool:
-        """Whether the mapper re-finds its new points in older keyframes (``tracker.refind``): the tracker then sends
+        """Whether the mapper re-finds its points in its kept keyframes (``tracker.refind``): the tracker then sends
         each keyframe's image with it."""
         return self.optimises and self.config.refind.enabled
 

@@ -53,8 +53,8 @@ from tracker.map import TrackerMap
 from tracker.mapping_worker import MappingSpec, SynchronousMapping
 from tracker.messages import KeyframeMessage, MapperStatus, MapUpdate
 from tracker.patch_search import affine_warps, search_patches, warp_patches
-from tracker.refind import KeyframeImage
 from tracker.pnp import PnpConfig, PoseStatus, estimate_pose
+from tracker.refind import KeyframeImage
 from tracker.triangulation import TriangulationConfig, parallax_deg
 from tracker.tracks import Tracks
 from tracker.two_view import InitStatus, TwoViewConfig, TwoViewModel, initialise_two_view
