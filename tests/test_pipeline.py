@@ -197,7 +197,7 @@ class _FailsOnceMetric:
     def __init__(self, spec) -> None:
         from tracker.mapping_worker import SynchronousMapping
         self._inner = SynchronousMapping(spec)
-        self.optimises = self._inner.optimises
+        self.optimises, self.refinds = self._inner.optimises, self._inner.refinds
         self.failed_at: int | None = None
         self._metric = False
 
