@@ -239,10 +239,11 @@ def in_image(cam_from_world: np.ndarray, points_world: np.ndarray, K: np.ndarray
 
 
 def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_from_world: np.ndarray,
-               config: MapSearchConfig) -> np.ndarray:
+               config) -> np.ndarray:
     """(N,) bool: each point is seen from the camera as from the keyframe its descriptor comes from
-    (``described_from_world`` (N, 4, 4), NaN: none): depth ratio within ``max_depth_ratio``, rays within
-    ``max_view_angle_deg``."""
+    (``described_from_world`` (N, 4, 4), NaN: none): in front of both, depth ratio within ``max_depth_ratio``, rays
+    within ``max_view_angle_deg`` (``config``: a ``MapSearchConfig``, or ``tracker.refind.RefindConfig``: the
+    mapper's re-find applies the same gates)."""
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
     ok = np.isfinite(described[:, 3, 3])

@@ -38,7 +38,7 @@ import cv2
 import numpy as np
 
 from slamscale.errors import InvalidInputError
-from slamscale.geometry import camera_centres, transform_points
+from tracker.map_search import in_image, seen_alike
 from tracker.patch_search import affine_warps, patch_at
 
 
@@ -267,21 +267,6 @@ def ncc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return np.sum(a * b, axis=1) / np.sqrt(np.sum(a * a, axis=1) * np.sum(b * b, axis=1))
 
 
-def within_gates(target_from_world: np.ndarray, source_from_world: np.ndarray, X: np.ndarray,
-                 config: RefindConfig) -> np.ndarray:
-    """(N,) bool: each of the (N, 3) points is seen from the target camera as from its (N, 4, 4) source keyframe:
-    in front of both, depth ratio within ``max_depth_ratio`` and rays within ``max_view_angle_deg``."""
-    z_t = transform_points(target_from_world, X)[:, 2]
-    z_s = np.einsum("nij,nj->ni", source_from_world[:, :3, :3], X)[:, 2] + source_from_world[:, 2, 3]
-    ray_t = X - camera_centres(np.asarray(target_from_world)[None])[0]
-    ray_s = X - camera_centres(source_from_world)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = z_t / z_s
-        cos = np.sum(ray_t * ray_s, axis=1) / (np.linalg.norm(ray_t, axis=1) * np.linalg.norm(ray_s, axis=1))
-        return (z_s > 0) & (z_t > 0) & (ratio <= config.max_depth_ratio) & (ratio >= 1.0 / config.max_depth_ratio) \
-            & (cos >= np.cos(np.radians(config.max_view_angle_deg)))
-
-
 def find_pairs(ring: KeyframeRing, poses: Mapping[int, np.ndarray], K: np.ndarray, points_world: np.ndarray,
                target: np.ndarray, source: np.ndarray, source_px: np.ndarray,
                config: RefindConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -298,7 +283,6 @@ def find_pairs(ring: KeyframeRing, poses: Mapping[int, np.ndarray], K: np.ndarra
         return none
     K = np.asarray(K, np.float64)
     cy = float(K[1, 2])
-    b = float(config.border_px)
     source_pose = np.stack([poses[s] for s in np.unique(source).tolist()])[np.unique(source, return_inverse=True)[1]]
     rows_l, uv_l, warp_l = [], [], []
     for t in np.unique(target).tolist():  # per target keyframe: projection, view gates, the change of view's warp
@@ -307,13 +291,9 @@ def find_pairs(ring: KeyframeRing, poses: Mapping[int, np.ndarray], K: np.ndarra
         if im is None or len(sel) == 0:
             continue
         pose = np.asarray(poses[t], np.float64)
-        sel = sel[within_gates(pose, source_pose[sel], X[sel], config)]
-        pc = transform_points(pose, X[sel])
-        uv = (pc @ K.T)[:, :2] / pc[:, 2:3]
-        h, w = im.pixels.shape[:2]
-        inside = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= b) & (uv[:, 0] < w - b) & (uv[:, 1] >= b) & \
-            (uv[:, 1] < h - b)
-        sel, uv = sel[inside], uv[inside]
+        sel = sel[seen_alike(pose, X[sel], source_pose[sel], config)]
+        inside, uv = in_image(pose, X[sel], K, im.pixels.shape[1::-1], config.border_px)
+        sel = sel[inside]
         warps = affine_warps(pose, source_pose[sel], X[sel], K)  # d(target pixel) / d(source pixel)
         with np.errstate(invalid="ignore"):
             det = np.linalg.det(warps)
