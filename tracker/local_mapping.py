@@ -352,9 +352,12 @@ class LocalMapping:
         cfg = self.config.refind
         pids = np.fromiter(new_points, np.int64, len(new_points))
         X = np.stack([new_points[int(p)].position_world for p in pids])
+        by_keyframe: dict[int, list[tuple[int, tuple[float, float]]]] = {}
         for pid in pids.tolist():  # the candidate's pixels in the keyframes that followed it: its sources
             for k, xy in new_points[pid].observations.items():
-                self._ring.add_observations(k, [pid], [xy])
+                by_keyframe.setdefault(int(k), []).append((pid, xy))
+        for k, obs in by_keyframe.items():
+            self._ring.add_observations(k, [pid for pid, _ in obs], [xy for _, xy in obs])
         source, source_px = self._ring.sources(pids)
         point_l, target_l = [], []
         for k in self._ring.ids():

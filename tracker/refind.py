@@ -144,10 +144,6 @@ def _isin_sorted(sorted_ids: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, n
     return sorted_ids[at] == ids, at
 
 
-def _merged(sorted_ids: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    return np.union1d(sorted_ids, np.asarray(ids, np.int64).reshape(-1))
-
-
 class KeyframeRing:
     """The newest ``capacity`` keyframes' images and the map points each observes (the oldest is dropped first): the
     tracker's observations, which are the re-find's sources, and the re-find's finds, which are not."""
@@ -178,7 +174,7 @@ class KeyframeRing:
         """Points the re-find found in a kept keyframe (not looked for there again; not sources)."""
         kept = self._kept.get(int(keyframe_id))
         if kept is not None:
-            kept.found_ids = _merged(kept.found_ids, point_ids)
+            kept.found_ids = np.union1d(kept.found_ids, np.asarray(point_ids, np.int64).reshape(-1))
 
     def image(self, keyframe_id: int) -> KeyframeImage | None:
         kept = self._kept.get(int(keyframe_id))
@@ -210,14 +206,6 @@ class KeyframeRing:
             source[todo[hit]] = k
             px[todo[hit]] = kept.px[at[hit]]
         return source, px
-
-    @property
-    def nbytes(self) -> int:
-        return sum(k.image.pixels.nbytes + k.point_ids.nbytes + k.px.nbytes + k.found_ids.nbytes
-                   for k in self._kept.values())
-
-    def __len__(self) -> int:
-        return len(self._kept)
 
 
 def _mosaic(tiles: np.ndarray, cols: int) -> np.ndarray:
@@ -283,7 +271,8 @@ def find_pairs(ring: KeyframeRing, poses: Mapping[int, np.ndarray], K: np.ndarra
         return none
     K = np.asarray(K, np.float64)
     cy = float(K[1, 2])
-    source_pose = np.stack([poses[s] for s in np.unique(source).tolist()])[np.unique(source, return_inverse=True)[1]]
+    sources, which = np.unique(source, return_inverse=True)
+    source_pose = np.stack([poses[s] for s in sources.tolist()])[which]
     rows_l, uv_l, warp_l = [], [], []
     for t in np.unique(target).tolist():  # per target keyframe: projection, view gates, the change of view's warp
         im = ring.image(t)
