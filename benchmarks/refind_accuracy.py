@@ -55,7 +55,7 @@ def run(seq, max_frames: int | None = None, refind: RefindConfig = RefindConfig(
                          np.asarray(ids)[rows].tolist(), np.asarray(source_px)[rows], px))
         return rows, px
 
-    def taken_in(self, msg):
+    def taken_in(self, msg, *args):
         kf = int(msg.keyframe_id)
         frames[kf] = int(msg.frame_index)
         for i, p in zip(np.asarray(msg.track_ids).tolist(), np.asarray(msg.points_px)):
@@ -63,7 +63,7 @@ def run(seq, max_frames: int | None = None, refind: RefindConfig = RefindConfig(
                 first[i] = (kf, p.copy())
             else:
                 tracked.append((kf, i, p.copy()))
-        return ingest(self, msg)
+        return ingest(self, msg, *args)
 
     def timed(method):
         def wrapped(*args, **kwargs):

@@ -277,3 +277,36 @@ def test_no_image_is_sent_when_the_mapper_does_not_refind(orbit):
     assert refinding.refinds and not mapping.refinds
     unoptimised = LocalMappingConfig(backend=BackendKind.NONE, refind=RefindConfig(enabled=True))
     assert not SynchronousMapping(MappingSpec(camera, unoptimised)).refinds  # nothing to add the finds to
+
+
+def test_a_waiting_keyframe_comes_before_the_refind(orbit):
+    """PTAM's priority: a re-find step runs only for the last keyframe of a batch and only while no other keyframe
+    waits; skipped steps are counted, never silently lost. The keyframe messages of a deterministic run, replayed
+    into fresh mappers: one at a time with nothing waiting (every step runs, the same updates as the run), with a
+    keyframe always waiting (no step runs, nothing is re-found), and two at a time."""
+    camera = orbit.camera.without_distortion()
+    spec = MappingSpec(camera, LocalMappingConfig(refind=RefindConfig(enabled=True)))
+    mapping = SynchronousMapping(spec)
+    messages = []
+    original = mapping.submit
+    mapping.submit = lambda msg: (messages.append(msg), original(msg))[1]
+    refound = []
+    poll = mapping.poll
+    mapping.poll = lambda: [refound.append(len(u.refound_point_ids)) or u for u in poll()]
+    tracker = Tracker(camera, TrackerConfig(), mapping)
+    for i in range(len(orbit)):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    tracker.finish()
+    done, skipped = tracker.mapping_stats.refind_steps
+    assert done > len(messages) and skipped == 0, (done, skipped, len(messages))  # measured: 36 steps, 25 keyframes
+
+    def replay(batches, waiting):
+        core = spec.build()
+        updates = [u for batch in batches for u in core.process(batch, keyframe_waiting=waiting)]
+        return updates[-1].refind_steps, sum(len(u.refound_point_ids) for u in updates)
+
+    assert replay([[m] for m in messages], lambda: False) == ((done, 0), sum(refound))
+    (d, s), refound = replay([[m] for m in messages], lambda: True)
+    assert d == 0 and s > len(messages) and refound == 0
+    (d, s), refound = replay([messages[i:i + 2] for i in range(0, len(messages), 2)], lambda: False)
+    assert 0 < d < done and s > 0.3 * len(messages) and refound > 0, (d, s, refound)

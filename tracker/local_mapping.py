@@ -14,7 +14,11 @@ Per batch of queued keyframes (``LocalMapping.process``):
    ``max_observations_per_keyframe``, spread over the image);
 4. with ``LocalMappingConfig.refind`` (``tracker.refind``, PTAM's re-finding in the mapping thread): the new
    points are looked for in the older kept keyframes, and the map's points in the previous keyframe (a candidate
-   track found to be an old point is relabelled as it, and the tracker told); the finds are observations;
+   track found to be an old point is relabelled as it, and the tracker told); the finds are observations. As in
+   PTAM's map maker, new keyframes come first: a re-find step (forward or backward) is skipped while another
+   keyframe waits (``process``'s ``keyframe_waiting``; the worker process asks its socket, the deterministic mode
+   never waits), so the mapper's cost adapts to the time it has instead of falling behind the camera (counted in
+   ``MapUpdate.refind_steps``);
 5. an update with the new points goes out at once (the tracker needs them to keep tracking), then the back end
    optimises (iSAM2 or LM) and an update with what moved follows.
 
@@ -36,7 +40,7 @@ import enum
 import logging
 import math
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -179,6 +183,7 @@ class LocalMapping:
         self._forward_done = -1  # the last keyframe the map's points were looked for in
         self._alias: dict[int, int] = {}  # relabelled candidate track -> the map point it is
         self._relabelled: list[tuple[int, int]] = []  # (candidate, point) for the next update
+        self._refind_steps = [0, 0]  # re-find steps (forward or backward): done, skipped because a keyframe waited
 
     @property
     def version(self) -> int:
@@ -208,9 +213,12 @@ class LocalMapping:
         return self._unit_at_version[self._version] / self._unit_at_version.get(map_version, 1.0)
 
     # ---- one batch --------------------------------------------------------------------------------------------
-    def process(self, messages: list[KeyframeMessage]) -> Iterator[MapUpdate]:
+    def process(self, messages: list[KeyframeMessage],
+                keyframe_waiting: Callable[[], bool] = lambda: False) -> Iterator[MapUpdate]:
         """Take in the queued keyframes; yields the updates to send, in order: the new points first, before the
-        solve, so that the transport sends them while the solve runs."""
+        solve, so that the transport sends them while the solve runs. keyframe_waiting: whether another keyframe
+        has arrived meanwhile (asked before each re-find step: the re-find is done only for the last keyframe of
+        the batch, and only while nothing waits)."""
         if not messages:
             return
         if messages[-1].generation != self.generation:
@@ -220,8 +228,9 @@ class LocalMapping:
         new_ids: list[np.ndarray] = []
         new_pos: list[np.ndarray] = []
         rejected: list[np.ndarray] = []
-        for msg in messages:
-            ids, pos, bad = self._ingest(msg)
+        for i, msg in enumerate(messages):
+            last = i == len(messages) - 1
+            ids, pos, bad = self._ingest(msg, lambda last=last: last and not keyframe_waiting())
             new_ids.append(ids)
             new_pos.append(pos)
             rejected.append(bad)
@@ -249,8 +258,16 @@ class LocalMapping:
         rel = scale_translation(msg.cam_from_reference, self._unit_ratio(msg.map_version))
         return orthonormalised(rel @ self._poses[msg.reference_keyframe_id])
 
-    def _ingest(self, msg: KeyframeMessage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """One keyframe into the back end; returns (new point ids, their positions, rejected track ids)."""
+    def _may_refind(self, has_time: Callable[[], bool]) -> bool:
+        """Whether a re-find step runs now (counted either way)."""
+        run = bool(has_time())
+        self._refind_steps[0 if run else 1] += 1
+        return run
+
+    def _ingest(self, msg: KeyframeMessage, has_time: Callable[[], bool] = lambda: True
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """One keyframe into the back end; returns (new point ids, their positions, rejected track ids).
+        has_time: asked before each re-find step (False: skipped, a keyframe waits)."""
         kf = int(msg.keyframe_id)
         self.current_keyframe = kf
         pose = self._initial_pose(msg)
@@ -264,7 +281,8 @@ class LocalMapping:
             # the map's points in the previous graph keyframe: now, with its late observations in and the points
             # as the solve after it placed them (a candidate found to be an old point is relabelled: below)
             self._forward_done = self._ring.ids()[-1]
-            self._refind_forward(self._forward_done)
+            if self._may_refind(has_time):
+                self._refind_forward(self._forward_done)
         ids, px = self._aliased(np.asarray(msg.track_ids, dtype=np.int64),
                                 np.asarray(msg.points_px, dtype=np.float64).reshape(-1, 2))
         alive = np.array([i not in self._dead for i in ids.tolist()], dtype=bool)
@@ -297,7 +315,7 @@ class LocalMapping:
             return np.zeros(0, np.int64), np.zeros((0, 3)), bad
         if refind:
             self._ring.add(kf, msg.image, ids[is_point | is_new], px[is_point | is_new])
-            if new_points:
+            if new_points and self._may_refind(has_time):
                 new_points = self._refind_backward(kf, new_points)
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
         merged = {int(b): int(a) for b, a in np.asarray(msg.merged_point_ids, np.int64).reshape(-1, 2).tolist()
@@ -595,7 +613,8 @@ class LocalMapping:
         return MapUpdate(self._version, self.generation, self._last_keyframe, np.asarray(kf_ids, np.int64), poses,
                          np.asarray(pt_ids, np.int64), points, kw.pop("removed", empty_ids()),
                          np.asarray(rejected, np.int64), unit_change=unit, is_metric=self.backend.is_metric,
-                         n_keyframes_merged=merged, graph_keyframes=self.backend.n_keyframes,
+                         n_keyframes_merged=merged, refind_steps=tuple(self._refind_steps),
+                         graph_keyframes=self.backend.n_keyframes,
                          graph_points=self.backend.n_points, **kw)
 
     def _state_update(self, solve_time_s: float, merged: int, complete: bool = False) -> MapUpdate:

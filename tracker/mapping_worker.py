@@ -132,7 +132,7 @@ def _worker_main(conn) -> None:
             finishing = batch[-1] == _FINISH
             messages = [m for m in batch if m != _FINISH]
             if messages:
-                for update in core.process(messages):
+                for update in core.process(messages, keyframe_waiting=conn.poll):
                     conn.send(update)
             if finishing:
                 conn.send(core.finish())

@@ -80,7 +80,8 @@ class MapUpdate:
     n_keyframes_merged: how many queued keyframes this update took in at once; refound_point_ids: one id per
     observation the mapper's re-find added to an older keyframe (``tracker.refind``; the tracker counts them as the
     keyframes' observations of those points); relabelled_track_ids (R, 2): (candidate track, map point) pairs, a
-    candidate the re-find found to be an old point (the tracker follows it as the point from then on).
+    candidate the re-find found to be an old point (the tracker follows it as the point from then on);
+    refind_steps: (done, skipped) re-find steps of this map so far (a step is skipped while a keyframe waits).
     """
 
     version: int
@@ -100,6 +101,7 @@ class MapUpdate:
     n_keyframes_merged: int = 0
     refound_point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     relabelled_track_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))
+    refind_steps: tuple[int, int] = (0, 0)
     graph_keyframes: int = 0
     graph_points: int = 0
     status: MapperStatus = MapperStatus.OK

@@ -121,6 +121,7 @@ def _mapper_summary(result: PipelineResult) -> dict:
             "graph_points": s.graph_points, "points_made": s.points_made,
             "observations_per_point": s.observations_per_point, "points_found_again": s.points_found_again,
             "points_merged": s.points_merged,
+            "refind_steps_done": s.refind_steps[0], "refind_steps_skipped": s.refind_steps[1],
             "solve_median_s": float(np.median(solves)) if solves.size else None,
             "solve_max_s": float(np.max(solves)) if solves.size else None}
 

@@ -161,6 +161,7 @@ class MappingStats:
     observations_per_point: float = 0.0  # keyframes that observed each of them, mean (tracker.map.TrackerMap)
     points_found_again: int = 0  # by the search of the map after keyframes (tracker.map_search)
     points_merged: int = 0
+    refind_steps: tuple[int, int] = (0, 0)  # the mapper's re-find steps (done, skipped: a keyframe waited)
 
 
 @dataclass(frozen=True, eq=False)
@@ -276,6 +277,7 @@ class Tracker:
         self._late: tuple[int, np.ndarray, np.ndarray] | None = None  # (keyframe, ids, px) for the next message
         self._updates_this_frame = 0
         self._graph_size = (0, 0)
+        self._refind_steps = (0, 0)
         self._solve_times: list[float] = []
         self._mapper_status, self._mapper_reason = MapperStatus.OK, ""
 
@@ -316,7 +318,7 @@ class Tracker:
         made, per_point = self.map.observation_stats()
         return MappingStats(self._n_sent, self._n_applied, self._max_merged, self._n_deferred, self._mapper_status,
                             self._mapper_reason, tuple(self._solve_times), self._graph_size[0], self._graph_size[1],
-                            made, per_point, self._n_found, self._n_merged)
+                            made, per_point, self._n_found, self._n_merged, self._refind_steps)
 
     # ---- public -----------------------------------------------------------------------------------------------
     def process(self, image_grey: np.ndarray, timestamp_s: float) -> FrameResult:
@@ -405,6 +407,7 @@ class Tracker:
         self._n_applied += 1
         self.map.count_observations(u.refound_point_ids)
         self._graph_size = (u.graph_keyframes, u.graph_points)
+        self._refind_steps = tuple(u.refind_steps)
         self._max_merged = max(self._max_merged, u.n_keyframes_merged)
         if u.n_keyframes_merged:
             self._solve_times.append(u.solve_time_s)
