@@ -2,6 +2,7 @@
 
     python -m benchmarks.long_session [--durations 30 60 120 300] [--mappers incremental batch]
                                       [--modes parallel deterministic] [--dff every until-metric] [--config FILE|PRESET]
+                                      [--real-time]
 
 Sessions are rendered once with ``slamscale simulate --trajectory long --duration-s D`` into ``--sessions-dir``
 (default ``~/.cache/slamscale-benchmarks/long``: outside the repository, 300 s is about 1.2 GB). Each run is the
@@ -74,12 +75,15 @@ def _tree_rss_bytes(pid: int) -> int:
     return total
 
 
-def run_once(session: Path, mapper: str, mode: str, dff: str, duration_s: float, config: str | None = None) -> dict:
-    """One ``slamscale run`` (with ``--config config`` if given) under the memory sampler; the report's numbers."""
+def run_once(session: Path, mapper: str, mode: str, dff: str, duration_s: float, config: str | None = None,
+             real_time: bool = False) -> dict:
+    """One ``slamscale run`` (with ``--config config`` if given, ``--real-time`` if asked) under the memory sampler;
+    the report's numbers."""
     with tempfile.TemporaryDirectory(prefix="slamscale-long-") as tmp:
         out = Path(tmp) / "report"
         cmd = _SLAMSCALE + ["run", str(session), "--out", str(out), "--mapping", mapper, "--mapping-mode", mode,
-                            "--dff-readings", dff, "--no-progress"] + (["--config", config] if config else [])
+                            "--dff-readings", dff, "--no-progress"] + (["--config", config] if config else []) + (
+                               ["--real-time"] if real_time else [])
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         rss = []
@@ -88,7 +92,7 @@ def run_once(session: Path, mapper: str, mode: str, dff: str, duration_s: float,
             time.sleep(0.2)
         wall = time.perf_counter() - t0
         stdout, stderr = proc.communicate()
-        row = {"duration_s": duration_s, "mapper": mapper, "mode": mode, "dff_readings": dff,
+        row = {"duration_s": duration_s, "mapper": mapper, "mode": mode, "dff_readings": dff, "real_time": real_time,
                "exit_code": proc.returncode, "wall_s": wall, "realtime_factor": wall / duration_s,
                "peak_rss_mb": max((r for _, r in rss), default=0) / 2 ** 20,
                "rss_timeline_mb": [(round(t, 1), round(r / 2 ** 20, 1)) for t, r in rss[::5]],
@@ -204,6 +208,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", type=Path, default=RESULTS / "long_session.json")
     parser.add_argument("--config", default=None, metavar="FILE|PRESET",
                         help="pipeline configuration of every run (e.g. benchmarks/configs/map_search.toml)")
+    parser.add_argument("--real-time", action="store_true",
+                        help="play each session at its camera's rate (slamscale run --real-time: a live session's "
+                             "time for the parallel mapper; the wall time is then the session's at least)")
     args = parser.parse_args(argv)
     rows = []
     for duration in args.durations:
@@ -211,7 +218,7 @@ def main(argv=None) -> dict:
         for mapper in args.mappers:
             for mode in args.modes:
                 for dff in args.dff:
-                    row = run_once(session, mapper, mode, dff, float(duration), args.config)
+                    row = run_once(session, mapper, mode, dff, float(duration), args.config, args.real_time)
                     rows.append(row)
                     t = row.get("timing", {})
                     print(f"{duration:4d} s {mapper:11s} {mode:13s} dff {dff:12s} exit {row['exit_code']} "

@@ -68,7 +68,11 @@ class PipelineConfig:
     mapper that time between frames; the frame's tracking latency does not include the wait, the wall time does;
     None: never wait, and the map may fall behind the camera); playback_catch_up_below_inliers: while the last
     frame kept fewer PnP inliers than this, the playback waits until the mapper has taken in every keyframe (the new
-    points are what keeps a thinning track alive; 0: no catch-up); rolling_shutter_from_recording: a recording that
+    points are what keeps a thinning track alive; 0: no catch-up); playback_real_time: a recording is instead
+    played at the rate its camera ran, as a live camera gives its frames (each frame handed to the tracker no earlier
+    than its timestamp after the first one's; the playback never waits for the mapper, so the parallel mapper has
+    the time a live session gives it and no more; a tracker slower than the camera falls behind, no frame is
+    dropped: the results give the lateness); rolling_shutter_from_recording: a recording that
     records its rows' readout time (``Sequence.rolling_shutter_readout_s``: VideoIMUCapture's frame_readout_ns) is
     corrected for it when ``tracker.rolling_shutter_readout_s`` is 0 (a readout given there wins; false: never);
     synthetic_focus:
@@ -87,6 +91,7 @@ class PipelineConfig:
     dff_readings: DffReadingPolicy = DffReadingPolicy.EVERY
     playback_max_keyframes_in_flight: int | None = 3
     playback_catch_up_below_inliers: int = 120
+    playback_real_time: bool = False
     rolling_shutter_from_recording: bool = True
 
     def __post_init__(self) -> None:
@@ -102,6 +107,8 @@ class PipelineConfig:
                 self.playback_catch_up_below_inliers, int) or self.playback_catch_up_below_inliers < 0:
             raise InvalidInputError(f"playback_catch_up_below_inliers must be an integer >= 0, got "
                                     f"{self.playback_catch_up_below_inliers!r}")
+        if not isinstance(self.playback_real_time, bool):
+            raise InvalidInputError(f"playback_real_time must be true or false, got {self.playback_real_time!r}")
         lag = self.playback_max_keyframes_in_flight
         if lag is not None and (isinstance(lag, bool) or not isinstance(lag, int) or lag < 0):
             raise InvalidInputError(f"playback_max_keyframes_in_flight must be an integer >= 0 or None, got {lag!r}")
@@ -127,7 +134,9 @@ class PipelineResult:
     tracking thread's CPU time for it (the latency without the waits for a core); io_times_ms: reading each frame;
     mapping_stats: what the tracker saw of the mapper (status FAILED with the reason when the mapper failed: the
     trajectory is then tracked without optimisation from there on); mapper_waits_s: each wait of the playback for
-    the mapper (``PipelineConfig.playback_max_keyframes_in_flight``)."""
+    the mapper (``PipelineConfig.playback_max_keyframes_in_flight``); lateness_s: with real-time playback
+    (``PipelineConfig.playback_real_time``), how late each frame reached the tracker (None: not played in real
+    time)."""
 
     camera: PinholeCamera
     trajectory: Trajectory | None  # every tracked frame, world_from_cam; metric when ``is_metric``
@@ -150,6 +159,7 @@ class PipelineResult:
     notes: tuple[str, ...] = ()
     earlier_maps: tuple[EarlierMap, ...] = ()  # maps set aside by re-initialisations (trajectory is the last map's)
     mapper_waits_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    lateness_s: np.ndarray | None = None
 
 
 def _af_roi(roi: Roi | None, camera: PinholeCamera) -> Roi:
@@ -205,10 +215,11 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         notes.append(readout_note)
     tracker = Tracker(camera, tracker_config, mapping=mapping)
     readings = _Readings()
+    waits = config.mode is not MappingMode.DETERMINISTIC and not config.playback_real_time  # (in process the mapper
+    # is never behind: nothing to wait for; a live camera does not wait)
     loop = _TrackingLoop(sequence, tracker, readings, locks, config.history_interval_s, config.dff_readings,
-                         # in process the mapper is never behind: nothing to wait for
-                         None if config.mode is MappingMode.DETERMINISTIC else config.playback_max_keyframes_in_flight,
-                         config.playback_catch_up_below_inliers)
+                         config.playback_max_keyframes_in_flight if waits else None,
+                         config.playback_catch_up_below_inliers if waits else 0, config.playback_real_time)
     threads = cv2.getNumThreads()
     host_froze = gc.get_freeze_count() > 0  # a host's own gc.freeze is left as it was
     gc.freeze()  # what is alive now (modules, the libraries' objects) stays out of the collector's full passes: one
@@ -235,7 +246,8 @@ def run_pipeline(sequence, config: PipelineConfig = PipelineConfig(), *, calibra
         mapping=config.mapping.backend, mode=config.mode, elapsed_s=time.perf_counter() - t_start,
         mapping_stats=tracker.mapping_stats, io_times_ms=np.asarray(loop.io_times),
         frame_cpu_ms=np.asarray(loop.cpu_times), skipped_frames=tuple(loop.skipped_frames), notes=tuple(notes),
-        earlier_maps=tracker.earlier_maps, mapper_waits_s=np.asarray(loop.waits_s))
+        earlier_maps=tracker.earlier_maps, mapper_waits_s=np.asarray(loop.waits_s),
+        lateness_s=np.asarray(loop.lateness_s) if config.playback_real_time else None)
 
 
 def _lock_readings(setup, calibration, config: PipelineConfig) -> tuple[LockReadings | None, list[str]]:
@@ -316,10 +328,13 @@ class _TrackingLoop:
 
     def __init__(self, sequence, tracker: Tracker, readings: _Readings, locks: LockReadings | None,
                  history_interval_s: float, policy: DffReadingPolicy = DffReadingPolicy.EVERY,
-                 max_in_flight: int | None = None, catch_up_below_inliers: int = 0) -> None:
+                 max_in_flight: int | None = None, catch_up_below_inliers: int = 0, real_time: bool = False) -> None:
         self.sequence, self.tracker, self.readings, self.locks = sequence, tracker, readings, locks
         self.policy, self.history_interval_s, self.max_in_flight = policy, history_interval_s, max_in_flight
         self.catch_up_below_inliers = catch_up_below_inliers
+        self.real_time = real_time
+        self._clock: tuple[float, float] | None = None  # (wall clock, timestamp) of the first frame: real-time playback
+        self.lateness_s: list[float] = []  # per frame, how late the tracker got it (real-time playback)
         self._weak = False  # the last frame was tracked on few inliers
         self.pacing_stopped = ""
         self.waits_s: list[float] = []
@@ -346,6 +361,8 @@ class _TrackingLoop:
             self.io_times.append((time.perf_counter() - t_io) * 1e3)
             self._t = t = float(self.sequence.timestamps_s[i])
             self._feed_focus(i, t)
+            if self.real_time:
+                self._at_camera_time(t)
             self._pace()
             result = self.tracker.process(image, t)
             self._weak = result.state is TrackerState.TRACKING and result.n_inliers < self.catch_up_below_inliers
@@ -362,6 +379,17 @@ class _TrackingLoop:
                 self.sample()
             if progress is not None:
                 progress(i + 1, n)
+
+    def _at_camera_time(self, t: float) -> None:
+        """Real-time playback: wait until the frame's time comes (its timestamp after the first frame's, on the
+        wall clock); a frame already late is handed over at once and its lateness recorded."""
+        now = time.perf_counter()
+        if self._clock is None:
+            self._clock = (now, t)
+        due = self._clock[0] + (t - self._clock[1])
+        if due > now:
+            time.sleep(due - now)
+        self.lateness_s.append(max(0.0, now - due))
 
     def _pace(self) -> None:
         if self.max_in_flight is None:

@@ -169,6 +169,8 @@ def summary_dict(result: PipelineResult, evaluation: dict | None, scale_history:
             **_percentiles("frame_read", result.io_times_ms),
             "playback_waits_for_mapper": int(len(result.mapper_waits_s)),
             "playback_wait_for_mapper_s": float(np.sum(result.mapper_waits_s)),
+            "playback": "fast" if result.lateness_s is None else "real-time",
+            **({} if result.lateness_s is None else _percentiles("real_time_lateness", 1e3 * result.lateness_s)),
         },
         "mapper": _mapper_summary(result),
         "earlier_maps": [

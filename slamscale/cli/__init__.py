@@ -223,6 +223,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--mapping-mode", choices=MAPPING_MODES, metavar="MODE", default=None,
                    help="%(choices)s: parallel (the default): mapping in a worker process beside tracking (real time); "
                         "deterministic: each keyframe mapped before tracking goes on (reproducible); overrides --config")
+    p.add_argument("--real-time", action="store_true",
+                   help="play the recording at the rate its camera ran, as a live camera gives its frames (parallel "
+                        "mode: the mapper gets the time a live session gives it; by default a recording is read as "
+                        "fast as the tracker goes and the playback waits for the mapper)")
     p.add_argument("--no-progress", action="store_true")
     _add_common(p)
 

@@ -28,6 +28,7 @@ def _pipeline_config(args):
         "dff_readings": getattr(args, "dff_readings", None),
         "dff.method": getattr(args, "dff_method", None),
         "max_frames": getattr(args, "max_frames", None),
+        "playback_real_time": True if getattr(args, "real_time", False) else None,
         "synthetic_focus.enabled": None if synthetic is None else True,
         "synthetic_focus.module": synthetic,
     })
