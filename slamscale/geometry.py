@@ -8,12 +8,23 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["camera_centre", "camera_centres", "invert_rigid", "orthonormalised", "scale_translation", "transform_points"]
+__all__ = ["camera_centre", "camera_centres", "invert_rigid", "orthonormalised", "scale_translation", "transform_points",
+           "transform_points_each"]
 
 
 def transform_points(b_from_a: np.ndarray, points_a: np.ndarray) -> np.ndarray:
     """(N, 3) points of frame a -> frame b, with b_from_a (4, 4)."""
     return np.asarray(points_a, dtype=np.float64).reshape(-1, 3) @ b_from_a[:3, :3].T + b_from_a[:3, 3]
+
+
+def transform_points_each(b_from_a: np.ndarray, points_a: np.ndarray) -> np.ndarray:
+    """(N, 3) points of frame a -> frame b: with one (4, 4) b_from_a for all (``transform_points``), or each point
+    with its own of a stack (N, 4, 4)."""
+    T = np.asarray(b_from_a, dtype=np.float64)
+    if T.ndim == 2:
+        return transform_points(T, points_a)
+    X = np.asarray(points_a, dtype=np.float64).reshape(-1, 3)
+    return np.einsum("nij,nj->ni", T[:, :3, :3], X) + T[:, :3, 3]
 
 
 def camera_centre(cam_from_world: np.ndarray) -> np.ndarray:

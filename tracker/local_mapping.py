@@ -184,6 +184,7 @@ class LocalMapping:
         self._alias: dict[int, int] = {}  # relabelled candidate track -> the map point it is
         self._relabelled: list[tuple[int, int]] = []  # (candidate, point) for the next update
         self._refind_steps = [0, 0]  # re-find steps (forward or backward): done, skipped because a keyframe waited
+        self._refind_s = 0.0  # time in the re-find during the current batch
 
     @property
     def version(self) -> int:
@@ -228,6 +229,7 @@ class LocalMapping:
         new_ids: list[np.ndarray] = []
         new_pos: list[np.ndarray] = []
         rejected: list[np.ndarray] = []
+        t_ingest, self._refind_s = time.perf_counter(), 0.0
         for i, msg in enumerate(messages):
             last = i == len(messages) - 1
             ids, pos, bad = self._ingest(msg, lambda last=last: last and not keyframe_waiting())
@@ -242,8 +244,10 @@ class LocalMapping:
             yield self._update(empty_ids(), np.zeros((0, 4, 4)), ids, pos, bad, refound_point_ids=refound,
                                relabelled_track_ids=relabelled)  # before the solve
         start = time.perf_counter()
+        ingest_s = start - t_ingest
         self.backend.solve()
-        yield self._state_update(time.perf_counter() - start, len(messages))
+        yield self._state_update(time.perf_counter() - start, len(messages), ingest_time_s=ingest_s,
+                                 refind_time_s=self._refind_s)
 
     def finish(self) -> MapUpdate:
         """The final update (batch: after the global solve), with every pose and point."""
@@ -282,7 +286,9 @@ class LocalMapping:
             # as the solve after it placed them (a candidate found to be an old point is relabelled: below)
             self._forward_done = self._ring.ids()[-1]
             if self._may_refind(has_time):
+                t0 = time.perf_counter()
                 self._refind_forward(self._forward_done)
+                self._refind_s += time.perf_counter() - t0
         ids, px = self._aliased(np.asarray(msg.track_ids, dtype=np.int64),
                                 np.asarray(msg.points_px, dtype=np.float64).reshape(-1, 2))
         alive = np.array([i not in self._dead for i in ids.tolist()], dtype=bool)
@@ -316,7 +322,9 @@ class LocalMapping:
         if refind:
             self._ring.add(kf, msg.image, ids[is_point | is_new], px[is_point | is_new])
             if new_points and self._may_refind(has_time):
+                t0 = time.perf_counter()
                 new_points = self._refind_backward(kf, new_points)
+                self._refind_s += time.perf_counter() - t0
         metric = self._attach_dff(msg, kf, pose, ids[is_point | is_new], new_points)
         merged = {int(b): int(a) for b, a in np.asarray(msg.merged_point_ids, np.int64).reshape(-1, 2).tolist()
                   if b in self._points and a in self._points}
@@ -617,7 +625,7 @@ class LocalMapping:
                          graph_keyframes=self.backend.n_keyframes,
                          graph_points=self.backend.n_points, **kw)
 
-    def _state_update(self, solve_time_s: float, merged: int, complete: bool = False) -> MapUpdate:
+    def _state_update(self, solve_time_s: float, merged: int, complete: bool = False, **times) -> MapUpdate:
         state = self.backend.state()
         kf_ids, poses, pt_ids, points = state.keyframe_ids, state.poses, state.point_ids, state.positions
         self._latest_points = (pt_ids, points)
@@ -645,7 +653,7 @@ class LocalMapping:
         self._sent_poses.set(kf_ids, poses)
         self._sent_points.set(pt_ids, points)
         return self._update(kf_ids, poses, pt_ids, points, empty_ids(), merged, unit_change=unit, complete=complete,
-                            removed=removed, dff=self._changed_readings(), solve_time_s=solve_time_s)
+                            removed=removed, dff=self._changed_readings(), solve_time_s=solve_time_s, **times)
 
     def _changed_readings(self) -> tuple[DffReading, ...]:
         out = []

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from slamscale.errors import InvalidInputError
-from slamscale.geometry import camera_centres, transform_points
+from slamscale.geometry import camera_centres, transform_points, transform_points_each
 from tracker.features import box_around, exclusion_mask
 from tracker.matching import nearest_descriptor, one_to_one, pairs_within
 
@@ -225,9 +225,10 @@ def spread(px: np.ndarray, n: int, size: tuple[int, int], cols: int = 8, rows: i
 def in_image(cam_from_world: np.ndarray, points_world: np.ndarray, K: np.ndarray, size: tuple[int, int],
              border_px: float) -> tuple[np.ndarray, np.ndarray]:
     """(mask (N,), projected pixels (M, 2) of the kept points): the (N, 3) points in front of the camera and
-    projected at least ``border_px`` inside the (width, height) image."""
+    projected at least ``border_px`` inside the (width, height) image (``cam_from_world`` (4, 4), or (N, 4, 4): a
+    camera per point)."""
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
-    pc = transform_points(cam_from_world, X)
+    pc = transform_points_each(cam_from_world, X)
     z = pc[:, 2]
     keep = np.isfinite(pc).all(axis=1) & (z > 1e-9)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -243,16 +244,17 @@ def seen_alike(cam_from_world: np.ndarray, points_world: np.ndarray, described_f
     """(N,) bool: each point is seen from the camera as from the keyframe its descriptor comes from
     (``described_from_world`` (N, 4, 4), NaN: none): in front of both, depth ratio within ``max_depth_ratio``, rays
     within ``max_view_angle_deg`` (``config``: a ``MapSearchConfig``, or ``tracker.refind.RefindConfig``: the
-    mapper's re-find applies the same gates)."""
+    mapper's re-find applies the same gates; ``cam_from_world`` (4, 4), or (N, 4, 4): a camera per point)."""
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
     ok = np.isfinite(described[:, 3, 3])
-    z_now = transform_points(cam_from_world, X)[:, 2]
+    z_now = transform_points_each(cam_from_world, X)[:, 2]
     with np.errstate(invalid="ignore"):
         z_then = np.einsum("nij,nj->ni", described[:, :3, :3], X)[:, 2] + described[:, 2, 3]
         ratio = z_now / np.where(z_then > 0, z_then, np.nan)
         ok &= (z_then > 0) & (ratio <= config.max_depth_ratio) & (ratio >= 1.0 / config.max_depth_ratio)
-        ray_now = X - camera_centres(np.asarray(cam_from_world)[None])[0]
+        now = np.asarray(cam_from_world, np.float64)
+        ray_now = X - (camera_centres(now[None])[0] if now.ndim == 2 else camera_centres(now))
         ray_then = X - camera_centres(np.where(np.isfinite(described), described, 0.0))
         cos = np.sum(ray_now * ray_then, axis=1) / np.maximum(
             np.linalg.norm(ray_now, axis=1) * np.linalg.norm(ray_then, axis=1), 1e-300)

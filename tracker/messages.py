@@ -77,6 +77,7 @@ class MapUpdate:
     unit_change: new map units per old (the whole map was rescaled by it: the tracker rescales what it holds
     itself); complete: every pose and point of the map is in this update; is_metric: the scale comes from DFF;
     dff: readings the mapper resolved (USED / REJECTED) in this update; solve_time_s: its optimisation time;
+    ingest_time_s / refind_time_s: the time the batch took to take in before it (the re-find's part of it);
     n_keyframes_merged: how many queued keyframes this update took in at once; refound_point_ids: one id per
     observation the mapper's re-find added to an older keyframe (``tracker.refind``; the tracker counts them as the
     keyframes' observations of those points); relabelled_track_ids (R, 2): (candidate track, map point) pairs, a
@@ -98,6 +99,8 @@ class MapUpdate:
     is_metric: bool = False
     dff: tuple[DffReading, ...] = ()
     solve_time_s: float = 0.0
+    ingest_time_s: float = 0.0
+    refind_time_s: float = 0.0
     n_keyframes_merged: int = 0
     refound_point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     relabelled_track_ids: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))

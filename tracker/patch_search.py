@@ -21,7 +21,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from slamscale.geometry import transform_points
+from slamscale.geometry import transform_points_each
 
 
 def patch_at(image: np.ndarray, px: np.ndarray, size: int, warps: np.ndarray | None = None) -> np.ndarray:
@@ -54,20 +54,21 @@ def affine_warps(cam_from_world: np.ndarray, described_from_world: np.ndarray, p
     through the point parallel to the keyframe's image plane (PTAM's assumption: a surface facing the camera that
     made the point). ``described_from_world`` (N, 4, 4): each point's keyframe. A keyframe pixel offset (du, dv)
     at depth z_k is the camera offset (du z_k / fx, dv z_k / fy, 0) there; it moves the frame's pixel by the
-    projection's Jacobian times that offset rotated into the frame."""
+    projection's Jacobian times that offset rotated into the frame. ``cam_from_world``: the frame (4, 4), or a
+    frame per point (N, 4, 4)."""
     X = np.asarray(points_world, np.float64).reshape(-1, 3)
     described = np.asarray(described_from_world, np.float64).reshape(-1, 4, 4)
     K = np.asarray(K, np.float64)
     fx, fy = K[0, 0], K[1, 1]
     z_k = np.einsum("nij,nj->ni", described[:, :3, :3], X)[:, 2] + described[:, 2, 3]
-    pc = transform_points(cam_from_world, X)
+    pc = transform_points_each(cam_from_world, X)
     x, y, z = pc[:, 0], pc[:, 1], pc[:, 2]
     J = np.zeros((len(X), 2, 3))
     J[:, 0, 0] = fx / z
     J[:, 0, 2] = -fx * x / z ** 2
     J[:, 1, 1] = fy / z
     J[:, 1, 2] = -fy * y / z ** 2
-    R_ck = np.asarray(cam_from_world, np.float64)[:3, :3] @ np.transpose(described[:, :3, :3], (0, 2, 1))
+    R_ck = np.asarray(cam_from_world, np.float64)[..., :3, :3] @ np.transpose(described[:, :3, :3], (0, 2, 1))
     offsets = R_ck[:, :, :2] * np.stack([z_k / fx, z_k / fy], axis=1)[:, None, :]
     return J @ offsets
 

@@ -101,6 +101,16 @@ class RefindConfig:
                                     f"{self.max_view_angle_deg!r}, {self.max_depth_ratio!r}")
 
 
+def readout_shift(px: np.ndarray, cy: float, height: int, readout_s: np.ndarray, velocity_px_s: np.ndarray
+                  ) -> np.ndarray:
+    """(N, 2) how far each geometric pixel's raw image lies from it: row v is exposed (v - cy) / height x readout
+    after the centre row, while the scene moves by the velocity ((N,) readouts, (N, 2) or (1, 2) velocities)."""
+    readout = np.asarray(readout_s, np.float64).reshape(-1, 1)
+    dt_row = (px[:, 1:2] - cy) / int(height) * readout
+    with np.errstate(invalid="ignore"):
+        return np.where(readout == 0.0, 0.0, np.asarray(velocity_px_s, np.float64) * dt_row)  # global shutter: 0
+
+
 @dataclass(frozen=True, eq=False)
 class KeyframeImage:
     """A keyframe's (H, W) uint8 undistorted grey image, with what relates its raw pixels to the geometric ones of
@@ -112,10 +122,8 @@ class KeyframeImage:
     velocity_px_s: np.ndarray = field(default_factory=lambda: np.zeros(2))
 
     def _shift(self, px: np.ndarray, cy: float) -> np.ndarray:
-        if self.readout_s == 0.0:
-            return np.zeros_like(px)
-        dt_row = (px[:, 1:2] - cy) / self.pixels.shape[0] * float(self.readout_s)
-        return np.asarray(self.velocity_px_s, np.float64).reshape(1, 2) * dt_row
+        return readout_shift(px, cy, self.pixels.shape[0], np.full(len(px), float(self.readout_s)),
+                             np.asarray(self.velocity_px_s, np.float64).reshape(1, 2))
 
     def raw_from_geometric(self, px: np.ndarray, cy: float) -> np.ndarray:
         """Where in the image the (N, 2) geometric pixels are (to first order in the readout)."""
@@ -273,26 +281,32 @@ def find_pairs(ring: KeyframeRing, poses: Mapping[int, np.ndarray], K: np.ndarra
     cy = float(K[1, 2])
     sources, which = np.unique(source, return_inverse=True)
     source_pose = np.stack([poses[s] for s in sources.tolist()])[which]
-    rows_l, uv_l, warp_l = [], [], []
-    for t in np.unique(target).tolist():  # per target keyframe: projection, view gates, the change of view's warp
-        im = ring.image(t)
-        sel = np.flatnonzero(target == t)
-        if im is None or len(sel) == 0:
-            continue
-        pose = np.asarray(poses[t], np.float64)
-        sel = sel[seen_alike(pose, X[sel], source_pose[sel], config)]
-        inside, uv = in_image(pose, X[sel], K, im.pixels.shape[1::-1], config.border_px)
-        sel = sel[inside]
-        warps = affine_warps(pose, source_pose[sel], X[sel], K)  # d(target pixel) / d(source pixel)
-        with np.errstate(invalid="ignore"):
-            det = np.linalg.det(warps)
-        good = np.isfinite(det) & (np.abs(det) > 1e-6)
-        rows_l.append(sel[good])
-        uv_l.append(im.raw_from_geometric(uv[good], cy))
-        warp_l.append(warps[good])
-    if not rows_l or sum(len(r) for r in rows_l) == 0:
+    # every pair at once: the target's projection, the view gates, the change of view's warp
+    targets, t_which = np.unique(target, return_inverse=True)
+    images = [ring.image(t) for t in targets.tolist()]
+    if all(im is None for im in images):
         return none
-    rows, raw, warps = np.concatenate(rows_l), np.vstack(uv_l), np.concatenate(warp_l)
+    kept = np.array([im is not None for im in images])
+    target_pose = np.stack([np.asarray(poses[t], np.float64) if im is not None else np.eye(4)
+                            for t, im in zip(targets.tolist(), images)])[t_which]
+    size = next(im for im in images if im is not None).pixels.shape[1::-1]
+    rows = np.flatnonzero(kept[t_which])
+    rows = rows[seen_alike(target_pose[rows], X[rows], source_pose[rows], config)]
+    inside, uv = in_image(target_pose[rows], X[rows], K, size, config.border_px)
+    rows = rows[inside]
+    warps = affine_warps(target_pose[rows], source_pose[rows], X[rows], K)  # d(target pixel) / d(source pixel)
+    with np.errstate(invalid="ignore"):
+        det = np.linalg.det(warps)
+    good = np.isfinite(det) & (np.abs(det) > 1e-6)
+    rows, uv, warps = rows[good], uv[good], warps[good]
+    if len(rows) == 0:
+        return none
+    order = np.argsort(target[rows], kind="stable")  # by target keyframe, then as given
+    rows, uv, warps = rows[order], uv[order], warps[order]
+    readout = np.array([0.0 if im is None else float(im.readout_s) for im in images])[t_which[rows]]
+    velocity = np.stack([np.zeros(2) if im is None else np.asarray(im.velocity_px_s, np.float64).reshape(2)
+                         for im in images])[t_which[rows]]
+    raw = uv + readout_shift(uv, cy, size[1], readout, velocity)
     T, P = int(config.tile_px), int(config.patch_px)
     inverse = np.linalg.inv(warps)  # a target pixel offset o is the source offset inverse @ o
     src_tiles = np.empty((len(rows), T, T), np.uint8)
