@@ -254,6 +254,7 @@ class _MapperBase:
         self._kf_points: dict[int, list[int]] = {}  # keyframe -> points it observes in the graph
         # every factor in the graph (the gauge factors apart), kept to rebuild the graph after a degenerate update
         self._factors: list[gtsam.NonlinearFactor | None] = []
+        self._factor_vars: list[tuple[int | None, tuple[int, ...]]] = []  # each factor's (keyframe, points): its keys
         self._point_factors: dict[int, list[int]] = {}  # point -> indices into _factors
         self._pose_factors: dict[int, list[int]] = {}  # keyframe -> indices into _factors
         self._dff_specs: dict[int, tuple[int, tuple[int, ...], float, float]] = {}  # factor index -> (kf, points, depth_m, sigma_m)
@@ -417,8 +418,10 @@ class _MapperBase:
                                                     pose_key(kf_id), point_key(pid), self._cal, False, False)
 
     def _keep(self, factor: gtsam.NonlinearFactor, kf_id: int | None, pids: Sequence[int]) -> None:
+        """Keep a factor whose keys are exactly keyframe ``kf_id``'s pose (None: no pose) and points ``pids``."""
         index = len(self._factors)
         self._factors.append(factor)
+        self._factor_vars.append((None if kf_id is None else int(kf_id), tuple(int(p) for p in pids)))
         if kf_id is not None:
             self._pose_factors.setdefault(int(kf_id), []).append(index)
         for pid in pids:
@@ -666,7 +669,7 @@ class _MapperBase:
             self._point_kfs.pop(p, None)
         self._compact()
         # a frozen keyframe still seen by an active point stays, held, at the boundary; the others leave
-        used = {gtsam.Symbol(k).index() for f in self._factors for k in f.keys() if gtsam.Symbol(k).chr() == _X}
+        used = {kf for f, (kf, _) in zip(self._factors, self._factor_vars) if f is not None and kf is not None}
         self._boundary = {k for k in self._frozen_kfs if k in used}
         gone = [k for k in self._frozen_kfs if k not in self._boundary and values.exists(pose_key(k))]
         kept = gtsam.Values()
@@ -688,29 +691,24 @@ class _MapperBase:
     def _compact(self) -> None:
         """Drop the factors that touch no active point and re-index the rest."""
         keep: list[int] = []
-        for i, f in enumerate(self._factors):
+        for i, (f, (kf, pts)) in enumerate(zip(self._factors, self._factor_vars)):
             if f is None:
                 continue
-            keys = [gtsam.Symbol(k) for k in f.keys()]
-            pts = [k.index() for k in keys if k.chr() == _L]
             if pts and any(p in self._frozen_points for p in pts):
                 spec = self._dff_specs.get(i)
                 if spec is not None and any(p in self._points_in_graph for p in pts):
                     keep.append(i)  # a DFF factor with active points left: rebuilt over them below
                     continue
                 continue  # (a reading on frozen points only still counts: its scale is in the frozen map)
-            if not pts and all(k.index() in self._frozen_kfs for k in keys if k.chr() == _X):
+            if not pts and (kf is None or kf in self._frozen_kfs):
                 continue  # a recovery prior on a frozen keyframe
             keep.append(i)
-        old_specs, old_factors = self._dff_specs, self._factors
-        self._factors, self._dff_specs = [], {}
+        old_specs, old_factors, old_vars = self._dff_specs, self._factors, self._factor_vars
+        self._factors, self._factor_vars, self._dff_specs = [], [], {}
         self._point_factors, self._pose_factors = {}, {}
-        point_kfs, self._point_kfs = self._point_kfs, {}
+        self._point_kfs = {}
         for i in keep:
-            f = old_factors[i]
-            keys = [gtsam.Symbol(k) for k in f.keys()]
-            kf = next((k.index() for k in keys if k.chr() == _X), None)
-            pts = [k.index() for k in keys if k.chr() == _L]
+            f, (kf, pts) = old_factors[i], old_vars[i]
             spec = old_specs.get(i)
             if spec is not None:
                 rest = tuple(p for p in spec[1] if p in self._points_in_graph)
@@ -719,7 +717,6 @@ class _MapperBase:
                     continue
                 self._dff_specs[len(self._factors)] = spec
             self._keep(f, kf, pts)
-        del point_kfs
 
     def _set_active_values(self, values: gtsam.Values) -> None:
         self._estimate = values

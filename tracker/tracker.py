@@ -244,6 +244,7 @@ class Tracker:
         self._prev_img: np.ndarray | None = None
         self._prev_ts = 0.0
         self._tracks = Tracks.empty()
+        self._following = Tracks.empty()  # the tracks at a loss, followed frame to frame while lost
         self._last_pose = np.eye(4)
         self._velocity: np.ndarray | None = None  # cam_now_from_cam_previous
         self._kf_id, self._kf_frame, self._kf_ts, self._n_at_kf = -1, 0, 0.0, 0
@@ -686,7 +687,9 @@ class Tracker:
         ref = self._kf_id
         kf = self.map.add_keyframe(self._frame_index, ts, pose, img)
         mapped = self.map.is_point(self._tracks.track_id)
-        self.map.set_keyframe_points(kf, self._tracks.track_id[mapped], self._tracks.px[mapped])
+        # every track, candidates too: the points the mapper makes of them are what re-localises a tracker that the
+        # mapper's lag left short of points (re-localisation takes the keyframe's tracks that are points by then)
+        self.map.set_keyframe_points(kf, self._tracks.track_id, self._tracks.px)
         self._index_due = (kf, img, self._tracks.track_id[mapped].copy(), self._tracks.px[mapped].copy())
         self._add_candidates(img, pose)
         self.map.count_keyframe_observations(self._tracks.track_id)
@@ -933,7 +936,7 @@ class Tracker:
         logger.info("frame %d lost: %s", self._frame_index, reason)
         self._state = TrackerState.LOST
         self._lost_frames = 0
-        self._tracks = Tracks.empty()
+        following, self._tracks = self._tracks, Tracks.empty()
         self._velocity = None
         for reading in self._requested:
             self._skip(reading, f"tracking was lost at frame {self._frame_index} before the reading's keyframe")
@@ -941,12 +944,19 @@ class Tracker:
         self._bands_due, self._reserved_ids, self._late = 0, np.zeros(0, np.int64), None
         self._index_keyframe()
         out = self._relocalise(img, ts)
-        return out if out.get("pose") is not None else dict(out, reason=reason)
+        if out.get("pose") is None:
+            self._following = following  # (in this frame already)
+            return dict(out, reason=reason)
+        return out
 
     def _relocalise(self, img, ts) -> dict:
-        """Against the recent keyframes first (KLT from their images: precise near them), then against every
-        keyframe of the map (the index's closest thumbnails, ORB matches, PnP RANSAC)."""
+        """From the tracks followed since the loss first (``_resume_following``), then against the recent keyframes
+        (KLT from their images: precise near them), then against every keyframe of the map (the index's closest
+        thumbnails, ORB matches, PnP RANSAC)."""
         tcfg = self.config.tracking
+        resumed = self._resume_following(img, ts)
+        if resumed is not None:
+            return resumed
         for kf in self.map.recent_keyframes():
             alive = self.map.is_point(kf.point_ids)
             ids, obs = kf.point_ids[alive], kf.points_px[alive]
@@ -973,6 +983,7 @@ class Tracker:
             self.map = TrackerMap(self.map.generation + 1, *self.map.next_ids, keep_images=tcfg.relocalisation_keyframes)
             self._traj, self._unit_scale, self._kf_id, self._kf_track_ids = [], [1.0], -1, None
             self._recent.clear()
+            self._following = Tracks.empty()
             self._unplaced = None
             self._index = self._new_index()
             self._pending_merges = []
@@ -981,6 +992,38 @@ class Tracker:
             self._state = TrackerState.WAITING
             return dict(self._wait(img, ts), reason="re-initialising after being lost")
         return dict(reason=f"lost for {self._lost_frames} frames; re-localisation failed")
+
+    def _resume_following(self, img, ts) -> dict | None:
+        """The tracks at the loss, followed on from the previous frame by KLT: a tracker lost for lack of map points
+        (a mapper that fell behind a fast motion sends the points of the keyframes' candidate tracks late) resumes
+        from them as soon as enough of them are points and PnP places the frame; the candidates stay tracks. None
+        while that is not so (the following stops once fewer than ``min_map_points`` tracks are left)."""
+        following = self._following
+        if len(following) == 0 or self._prev_img is None:
+            return None
+        min_points = self.config.tracking.min_map_points
+        following = following.select(~self.map.is_dead(following.track_id))
+        r = track(self._prev_img, img, following.px, self.config.klt)
+        following = following.moved(r.points_px, ts - self._prev_ts).select(r.ok)
+        self._following = following if len(following) >= min_points else Tracks.empty()
+        mapped = self.map.is_point(following.track_id)
+        if int(mapped.sum()) < min_points:
+            return None
+        ids = following.track_id[mapped]
+        px = self._geometric_px(following.px[mapped], following.velocity_px_s[mapped])
+        est = estimate_pose(self.map.positions(ids), px, self._K, self.config.pnp, self._last_pose)
+        if est.status is not PoseStatus.OK or est.n_inliers < min_points:
+            return None
+        keep = np.ones(len(following), dtype=bool)
+        keep[np.flatnonzero(mapped)[~est.inliers]] = False
+        self._tracks, self._following = following.select(keep), Tracks.empty()
+        self._last_pose, self._velocity = est.cam_from_world, None
+        self._kf_track_ids, self._n_at_kf = self._tracks.track_id.copy(), est.n_inliers
+        self._record_pose(ts, self._last_pose)
+        self._state = TrackerState.TRACKING
+        logger.info("frame %d re-localised by the tracks followed since the loss", self._frame_index)
+        return dict(pose=self._last_pose, n_tracked=len(ids), n_inliers=est.n_inliers,
+                    reason=f"re-localised by the tracks followed for {self._lost_frames + 1} lost frame(s)")
 
     def _relocalise_by_index(self, img):
         """(keyframe id, point ids, pixels, pose) from the keyframe index, or None: the matches of the keyframes
@@ -1025,7 +1068,7 @@ class Tracker:
         return est if est.status is PoseStatus.OK and est.n_inliers >= min_points else None
 
     def _relocalised(self, ts: float, kf_id: int, ids: np.ndarray, px: np.ndarray, est, how: str) -> dict:
-        self._tracks = Tracks.new(px[est.inliers], ids[est.inliers])
+        self._tracks, self._following = Tracks.new(px[est.inliers], ids[est.inliers]), Tracks.empty()
         self._last_pose, self._velocity = est.cam_from_world, None
         self._kf_id, self._kf_frame, self._kf_ts = kf_id, self._frame_index, ts
         self._kf_track_ids, self._n_at_kf = self._tracks.track_id.copy(), est.n_inliers
