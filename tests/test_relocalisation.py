@@ -91,3 +91,65 @@ def test_config_is_checked():
     for bad in (dict(thumbnail_px=(2, 30)), dict(ratio=0.0), dict(candidates=0), dict(search_radius_px=0.0)):
         with pytest.raises(InvalidInputError):
             KeyframeIndexConfig(**bad)
+
+
+def test_a_lost_tracker_follows_its_tracks_and_resumes_from_them(orbit):
+    """A tracker lost for lack of map points (a mapper late with the points of a fast motion's keyframes) keeps
+    following its tracks frame to frame, and resumes from them as soon as enough of them are points: the frame is
+    placed where it was tracked before, and the candidates stay tracks (the mapper's points for them still come).
+    The re-localisation against the recent keyframes' images and the index is switched off (no keyframe images,
+    an empty index), so only the followed tracks can place the frame. (The deterministic reproduction on the
+    rendered 300 s session: ``benchmarks.mapper_stall``.)"""
+    camera = orbit.camera.without_distortion()
+    reference = Tracker(camera, TrackerConfig())
+    poses = [reference.process(orbit.image(i), float(orbit.timestamps_s[i])).cam_from_world for i in range(80)]
+    tracker = Tracker(camera, TrackerConfig(tracking=TrackingConfig(relocalisation_keyframes=0)))
+    for i in range(70):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    assert tracker._state is TrackerState.TRACKING
+    n_tracks = len(tracker._tracks)
+    tracker._index, tracker._index_due = tracker._new_index(), None  # nothing to re-localise against but the tracks
+    tracker._lose(orbit.image(69), float(orbit.timestamps_s[69]), "lost in a test")
+    assert tracker._state is TrackerState.LOST and len(tracker._following) == n_tracks
+    r = tracker.process(orbit.image(70), float(orbit.timestamps_s[70]))
+    assert r.state is TrackerState.TRACKING and r.reason.startswith("re-localised by the tracks followed"), r.reason
+    assert len(tracker._tracks) > r.n_inliers  # the candidates too
+    for i in range(71, 80):
+        r = tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+        assert r.state is TrackerState.TRACKING
+    c = lambda T: -T[:3, :3].T @ T[:3, 3]  # noqa: E731
+    scale = np.linalg.norm(c(poses[79]) - c(poses[20])) or 1.0
+    assert np.linalg.norm(c(r.cam_from_world) - c(poses[79])) < 0.02 * scale
+    assert _angle_deg(r.cam_from_world, poses[79]) < 0.5
+
+
+def test_the_following_stops_when_too_few_tracks_are_left(orbit):
+    camera = orbit.camera.without_distortion()
+    tracker = Tracker(camera, TrackerConfig(tracking=TrackingConfig(relocalisation_keyframes=0)))
+    for i in range(60):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    tracker._index, tracker._index_due = tracker._new_index(), None
+    tracker._lose(orbit.image(59), float(orbit.timestamps_s[59]), "lost in a test")
+    assert len(tracker._following) > 0
+    noise = np.random.default_rng(0).integers(0, 256, orbit.image(0).shape, dtype=np.uint8)
+    r = tracker.process(noise, float(orbit.timestamps_s[60]))  # nothing of the view: KLT keeps no track
+    assert r.state is TrackerState.LOST and len(tracker._following) == 0
+
+
+def test_the_recent_keyframes_keep_their_candidate_tracks(orbit):
+    """A recent keyframe keeps every track it had, the candidates too: when the mapper's points for them arrive
+    after the tracker was lost, the re-localisation against that keyframe's image can use them."""
+    tracker = Tracker(orbit.camera.without_distortion(), TrackerConfig())
+    kept = []
+    original = tracker.map.set_keyframe_points
+
+    def record(kf, ids, px):
+        kept.append((len(ids), int(tracker.map.is_point(ids).sum()), len(tracker._tracks)))
+        original(kf, ids, px)
+
+    tracker.map.set_keyframe_points = record
+    for i in range(60):
+        tracker.process(orbit.image(i), float(orbit.timestamps_s[i]))
+    assert len(kept) > 3
+    n_ids, n_points, n_tracks = np.array(kept[2:]).T  # (the initialisation's keyframes apart: all points)
+    assert np.all(n_ids == n_tracks) and np.all(n_points < n_ids)

@@ -1,8 +1,10 @@
 """A PTAM-style monocular tracker: two-view initialisation, KLT tracking, PnP, keyframes; mapping runs elsewhere.
 
 State machine: WAITING (no reference frame) -> INITIALISING (tracking from a reference frame until the two-view
-initialisation accepts) -> TRACKING <-> LOST (re-localisation against the recent keyframes' images, then against
-every keyframe of the map through :mod:`tracker.keyframe_index`; after
+initialisation accepts) -> TRACKING <-> LOST (the tracks at the loss are followed on by KLT and resume tracking once
+enough of them are map points, e.g. when a mapper that fell behind sends its points; re-localisation against the
+recent keyframes' images, every track of theirs that is a point by then, then against every keyframe of the map
+through :mod:`tracker.keyframe_index`; after
 ``TrackingConfig.reinitialise_after_lost_frames`` failed frames the map is set aside (kept as an
 :class:`EarlierMap`) and initialisation restarts).
 
@@ -96,6 +98,7 @@ class TrackingConfig:
     cull_min_visible: int = 4
     max_keyframes_in_flight: int = 2
     recent_frames: int = 240  # frame poses kept for the DFF hunt-to-keyframe motion correction
+    follow_tracks_when_lost: bool = True  # a lost tracker follows its tracks on and resumes from them (_resume_following)
 
 
 @dataclass(frozen=True)
@@ -945,7 +948,8 @@ class Tracker:
         self._index_keyframe()
         out = self._relocalise(img, ts)
         if out.get("pose") is None:
-            self._following = following  # (in this frame already)
+            if self.config.tracking.follow_tracks_when_lost:
+                self._following = following  # (in this frame already)
             return dict(out, reason=reason)
         return out
 
