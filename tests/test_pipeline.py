@@ -240,3 +240,32 @@ def test_a_mapper_failure_keeps_the_map_its_frame_and_its_metric_unit(tum, metri
     ev = evaluate_result(r, tum.groundtruth)
     # the loose tier of the run without a failure (a fresh stand-in that knew nothing of the map made it -35 %)
     assert abs(ev["scale_error"]) < 0.10 and ev["ate_se3_mm"] < 20.0, ev
+
+
+def test_real_time_playback_gives_frames_at_the_camera_rate(tum):
+    """``playback_real_time``: each frame reaches the tracker no earlier than its time after the first frame's (a
+    live camera), the playback never waits for the mapper, and the summary says how late the frames came."""
+    import time
+
+    import tracker.pipeline as pipeline
+
+    handed = []  # (wall clock, frame time) as each frame goes to the tracker
+    original = pipeline._TrackingLoop._at_camera_time
+
+    def at_camera_time(self, t):
+        original(self, t)
+        handed.append((time.perf_counter(), t))
+
+    config = PipelineConfig(mode=MappingMode.PARALLEL, playback_real_time=True)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(pipeline._TrackingLoop, "_at_camera_time", at_camera_time)
+        r = run_pipeline(tum, config)
+    wall, t = np.array(handed).T
+    assert len(handed) == len(tum) and r.lateness_s is not None and len(r.lateness_s) == len(tum)
+    assert np.all(wall - wall[0] >= t - t[0] - 1e-3)  # never ahead of the camera
+    assert len(r.mapper_waits_s) == 0  # never waits for the mapper
+    timing = summary_dict(r, None, [], "tum")["timing"]
+    assert timing["playback"] == "real-time" and "real_time_lateness_p95_ms" in timing
+    assert summary_dict(run_pipeline(tum, DETERMINISTIC), None, [], "tum")["timing"]["playback"] == "fast"
+    with pytest.raises(InvalidInputError, match="playback_real_time"):
+        PipelineConfig(playback_real_time="yes")
