@@ -672,15 +672,12 @@ class _MapperBase:
         used = {kf for f, (kf, _) in zip(self._factors, self._factor_vars) if f is not None and kf is not None}
         self._boundary = {k for k in self._frozen_kfs if k in used}
         gone = [k for k in self._frozen_kfs if k not in self._boundary and values.exists(pose_key(k))]
-        kept = gtsam.Values()
-        for key in values.keys():
-            sym = gtsam.Symbol(key)
-            if sym.chr() == _X and sym.index() in gone:
-                self._frozen.insert(key, values.atPose3(key))
-            elif sym.chr() == _X:
-                kept.insert(key, values.atPose3(key))
-            elif sym.index() not in self._frozen_points:
-                kept.insert(key, values.atPoint3(key))
+        kept = gtsam.Values(values)  # without the keyframes that left and the points frozen now
+        for k in gone:
+            self._frozen.insert(pose_key(k), values.atPose3(pose_key(k)))
+            kept.erase(pose_key(k))
+        for p in points:
+            kept.erase(point_key(p))
         self._set_active_values(kept)
         self._pending_dff = [d for d in self._pending_dff if d[1] not in self._frozen_kfs]
         self._frozen_arrays = None
