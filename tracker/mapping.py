@@ -162,7 +162,7 @@ class BatchMapperConfig:
 class IncrementalMapperConfig:
     """relinearize_threshold: tangent-space magnitude above which iSAM2 re-linearises a variable;
     relinearize_skip: check for re-linearisation every this many updates; extra_updates: additional iSAM2
-    iterations after each update (more after the map turns metric)."""
+    iterations after each update (more after the map turns metric; none after the rebuild that follows a freeze)."""
 
     mapper: MapperConfig = field(default_factory=MapperConfig)
     relinearize_threshold: float = 0.01
@@ -1003,7 +1003,10 @@ class IncrementalMapper(_MapperBase):
         self._maybe_baseline(merged)
         rebuild = first_metric or froze or self._isam.size() == 0
         values = self._metric_start(merged) if first_metric else merged
-        extra = self._inc_cfg.extra_updates_after_first_dff if first_metric else self._inc_cfg.extra_updates
+        # a rebuild after a freeze starts from the converged estimate: its own Gauss-Newton step is enough (the extra
+        # iteration cost 40-150 ms more there on the 300 s session, inside the mapper's longest silence)
+        extra = (self._inc_cfg.extra_updates_after_first_dff if first_metric
+                 else 0 if froze else self._inc_cfg.extra_updates)
         while True:
             try:
                 if rebuild:

@@ -15,6 +15,7 @@ threads).
 from __future__ import annotations
 
 import enum
+import gc
 import logging
 import queue
 import signal
@@ -134,6 +135,9 @@ def _worker_main(conn) -> None:
             if messages:
                 for update in core.process(messages, keyframe_waiting=conn.poll):
                     conn.send(update)
+                # what survived the batch is the map: out of the collector's full passes, which otherwise scan it
+                # all (up to 105 ms at a time on the 300 s session's mapper) while the tracker waits for points
+                gc.freeze()
             if finishing:
                 conn.send(core.finish())
                 break
