@@ -1004,7 +1004,7 @@ class IncrementalMapper(_MapperBase):
         rebuild = first_metric or froze or self._isam.size() == 0
         values = self._metric_start(merged) if first_metric else merged
         # a rebuild after a freeze starts from the converged estimate: its own Gauss-Newton step is enough (the extra
-        # iteration cost 40-150 ms more there on the 300 s session, inside the mapper's longest silence)
+        # iteration cost 26-160 ms more there on the 300 s session, inside the mapper's longest silence)
         extra = (self._inc_cfg.extra_updates_after_first_dff if first_metric
                  else 0 if froze else self._inc_cfg.extra_updates)
         while True:
